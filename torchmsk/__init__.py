@@ -1,0 +1,14 @@
+"""torchmsk: differentiable musculoskeletal motion conversion in PyTorch.
+
+Implements Komura, Shinagawa & Ebisuzaki, "Motion Conversion based on the Musculoskeletal System"
+(Graphics Interface 2001) on OpenSim models. The public surface is small; see the README.
+"""
+from __future__ import annotations
+
+from .data import resolve
+from .errors import ConfigError, DataNotFoundError, ModelError, MotionError, TorchmskError
+
+__version__ = "0.1.0"
+
+__all__ = ["resolve", "TorchmskError", "ModelError", "MotionError", "DataNotFoundError",
+           "ConfigError", "__version__"]
