@@ -1,0 +1,413 @@
+"""The numeric model: an ``nn.Module`` built once from a parsed ``.osim`` file.
+
+:class:`Model` holds the model's constants as buffers (so ``model.to(device, dtype)`` moves them)
+and computes, batched over leading dims and differentiably:
+
+- :meth:`Model.body_poses` — every body's rotation and origin in ground (forward kinematics);
+- :meth:`Model.markers`, :meth:`Model.body_coms`, :meth:`Model.center_of_mass`;
+- :meth:`Model.muscle_lengths` and :meth:`Model.moment_arms` (r = -dl_MT/dq, OpenSim's sign).
+
+Joints of every type are OpenSim ``SpatialTransform``s: rotations about three axes in succession
+(each axis in the frame left by the previous rotations), then translations along three axes of the
+parent frame, each axis driven by a function of one coordinate. The tree is flattened once into
+depth levels, so forward kinematics loops over tree depth (about 6), never over bodies or frames.
+Dependent coordinates of ``CoordinateCouplerConstraint``s always follow their independent ones.
+"""
+from __future__ import annotations
+
+import os
+from collections.abc import Iterable
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from ..errors import ModelError, MotionError
+from .functions import FunctionBank
+from .kinematics import apply, axis_angle_matrix, compose, rotate, skew
+from .osim import read_osim
+from .paths import MusclePaths
+from .spec import ModelSpec
+
+__all__ = ["Model", "Kinematics", "load_model"]
+
+
+@dataclass
+class Kinematics:
+    """The result of :meth:`Model.kinematics` (see there for shapes)."""
+    q: torch.Tensor
+    R: torch.Tensor
+    p: torch.Tensor
+    Jw: torch.Tensor | None = None
+    Jv: torch.Tensor | None = None
+
+
+class Model(nn.Module):
+    """A musculoskeletal model (OpenSim's bodies, joints, coordinates, muscles) in torch.
+
+    Build it with :func:`load_model`. Index conventions: bodies are ``["ground", *BodySet]`` (so
+    ``body_poses(q)[0][..., 0]`` is the identity), coordinates in OpenSim's CoordinateSet order,
+    muscles in ForceSet order. Buffers are float64; ``model.float()`` gives a float32 model.
+    """
+
+    def __init__(self, spec: ModelSpec):
+        super().__init__()
+        self.spec = spec
+        self.body_names = ["ground"] + [b.name for b in spec.bodies]
+        self.coordinate_names = [c.name for c in spec.coordinates]
+        self.joint_names = [j.name for j in spec.joints]
+        self.muscle_names = [m.name for m in spec.muscles]
+        self.marker_names = [m.name for m in spec.markers]
+        self.body_index = {n: i for i, n in enumerate(self.body_names)}
+        self.coordinate_index = {n: i for i, n in enumerate(self.coordinate_names)}
+        self.n_q = len(self.coordinate_names)
+        f64 = torch.float64
+
+        # -- joints: the six axes of each, their functions, and the fixed offset frames --------
+        nj = len(spec.joints)
+        funcs, inputs, axes = [], [], np.zeros((nj, 6, 3))
+        parent_R, parent_p = np.zeros((nj, 3, 3)), np.zeros((nj, 3))
+        child_R, child_p = np.zeros((nj, 3, 3)), np.zeros((nj, 3))
+        parent_body, child_body = [], []
+        for j, joint in enumerate(spec.joints):
+            for k, ax in enumerate(joint.axes):
+                axes[j, k] = ax.axis
+                funcs.append(ax.function)
+                inputs.append(-1 if ax.coordinate is None else self.coordinate_index[ax.coordinate])
+            parent_R[j], parent_p[j] = joint.parent.R, joint.parent.p
+            # child body in the joint's child frame M: inverse of the child frame's offset
+            child_R[j] = joint.child.R.T
+            child_p[j] = -joint.child.R.T @ joint.child.p
+            parent_body.append(self.body_index[joint.parent.body])
+            child_body.append(self.body_index[joint.child.body])
+        self.joint_functions = FunctionBank(funcs, inputs)
+        # column of each rotation / translation axis in the flattened (joint, coordinate) Jacobian;
+        # axes without a coordinate go to a dummy column n_q of their joint
+        cols = [[j * (self.n_q + 1) + (self.n_q if inputs[6 * j + k] < 0 else inputs[6 * j + k])
+                 for k in range(6)] for j in range(nj)]
+        self.register_buffer("_rot_column", torch.tensor([c for row in cols for c in row[:3]],
+                                                         dtype=torch.long).reshape(-1))
+        self.register_buffer("_lin_column", torch.tensor([c for row in cols for c in row[3:]],
+                                                         dtype=torch.long).reshape(-1))
+        self.register_buffer("joint_axes", torch.tensor(axes, dtype=f64))
+        self.register_buffer("parent_R", torch.tensor(parent_R, dtype=f64))
+        self.register_buffer("parent_p", torch.tensor(parent_p, dtype=f64))
+        self.register_buffer("child_R", torch.tensor(child_R, dtype=f64))
+        self.register_buffer("child_p", torch.tensor(child_p, dtype=f64))
+        self.register_buffer("joint_parent", torch.tensor(parent_body, dtype=torch.long))
+        self.register_buffer("joint_child", torch.tensor(child_body, dtype=torch.long))
+        self._levels = self._tree_levels(spec, parent_body, child_body)
+        for d, level in enumerate(self._levels):
+            self.register_buffer(f"_level{d}", torch.tensor(level, dtype=torch.long))
+
+        # -- coupled coordinates -----------------------------------------------------------------
+        order = self._coupler_order(spec)
+        self.couplers = FunctionBank([spec.couplers[i].function for i in order],
+                                     [self.coordinate_index[spec.couplers[i].independent] for i in order])
+        self.register_buffer("coupler_dependent", torch.tensor(
+            [self.coordinate_index[spec.couplers[i].dependent] for i in order], dtype=torch.long))
+        self.register_buffer("coupler_independent", torch.tensor(
+            [self.coordinate_index[spec.couplers[i].independent] for i in order], dtype=torch.long))
+        self.register_buffer("coupler_scale", torch.tensor(
+            [spec.couplers[i].scale_factor for i in order], dtype=f64))
+        self._coupler_chained = len({c.independent for c in spec.couplers}
+                                    & {c.dependent for c in spec.couplers}) > 0
+
+        # -- coordinates --------------------------------------------------------------------------
+        c = spec.coordinates
+        self.register_buffer("default_q", torch.tensor([x.default_value for x in c], dtype=f64))
+        self.register_buffer("range_lo", torch.tensor([x.range[0] for x in c], dtype=f64))
+        self.register_buffer("range_hi", torch.tensor([x.range[1] for x in c], dtype=f64))
+        self.register_buffer("locked", torch.tensor([x.locked for x in c], dtype=torch.bool))
+        self.register_buffer("clamped", torch.tensor([x.clamped for x in c], dtype=torch.bool))
+        dependent = np.zeros(self.n_q, dtype=bool)
+        dependent[[self.coordinate_index[cp.dependent] for cp in spec.couplers]] = True
+        self.register_buffer("dependent", torch.tensor(dependent))
+
+        # -- inertia ------------------------------------------------------------------------------
+        mass = [0.0] + [b.mass for b in spec.bodies]
+        com = [(0.0, 0.0, 0.0)] + [b.mass_center for b in spec.bodies]
+        inertia = np.zeros((len(mass), 3, 3))
+        for i, b in enumerate(spec.bodies, start=1):
+            xx, yy, zz, xy, xz, yz = b.inertia
+            inertia[i] = [[xx, xy, xz], [xy, yy, yz], [xz, yz, zz]]
+        self.register_buffer("body_mass", torch.tensor(mass, dtype=f64))
+        self.register_buffer("body_com", torch.tensor(com, dtype=f64))
+        self.register_buffer("body_inertia", torch.tensor(inertia, dtype=f64))
+        self.register_buffer("gravity", torch.tensor(spec.gravity, dtype=f64))
+
+        # -- markers --------------------------------------------------------------------------------
+        self.register_buffer("marker_body", torch.tensor(
+            [self.body_index[m.frame.body] for m in spec.markers], dtype=torch.long))
+        self.register_buffer("marker_local", torch.tensor(
+            np.array([m.frame.R @ np.asarray(m.location) + m.frame.p for m in spec.markers]).reshape(-1, 3),
+            dtype=f64))
+
+        self.paths = MusclePaths(spec, self.body_index, self.coordinate_index)
+
+    # ---- construction helpers ------------------------------------------------------------------
+    def _tree_levels(self, spec: ModelSpec, parent: list[int], child: list[int]) -> list[list[int]]:
+        """Joint indices grouped by the depth of their child body below ground."""
+        owner: dict[int, int] = {}
+        for j, c in enumerate(child):
+            if c in owner:
+                raise ModelError(f"{spec.file}: body {self.body_names[c]!r} is the child of two joints "
+                                 f"({spec.joints[owner[c]].name!r}, {spec.joints[j].name!r}); closed "
+                                 f"kinematic loops are not supported")
+            owner[c] = j
+        missing = [self.body_names[b] for b in range(1, len(self.body_names)) if b not in owner]
+        if missing:
+            raise ModelError(f"{spec.file}: bodies {missing} are not connected by any joint")
+        depth = {0: 0}
+        levels: list[list[int]] = []
+        pending = list(range(len(child)))
+        while pending:
+            ready = [j for j in pending if parent[j] in depth]
+            if not ready:
+                names = [spec.joints[j].name for j in pending]
+                raise ModelError(f"{spec.file}: joints {names} do not connect to ground (a loop?)")
+            for j in ready:
+                d = depth[parent[j]] + 1
+                depth[child[j]] = d
+                while len(levels) < d:
+                    levels.append([])
+                levels[d - 1].append(j)
+            pending = [j for j in pending if j not in ready]
+        return levels
+
+    @staticmethod
+    def _coupler_order(spec: ModelSpec) -> list[int]:
+        """Couplers ordered so that a dependent coordinate is set before it drives another."""
+        order, done = [], set()
+        remaining = list(range(len(spec.couplers)))
+        dependents = {c.dependent for c in spec.couplers}
+        while remaining:
+            ready = [i for i in remaining if spec.couplers[i].independent not in dependents - done]
+            if not ready:
+                raise ModelError(f"{spec.file}: CoordinateCouplerConstraints form a cycle")
+            for i in ready:
+                order.append(i)
+                done.add(spec.couplers[i].dependent)
+            remaining = [i for i in remaining if i not in ready]
+        return order
+
+    @property
+    def levels(self) -> list[torch.Tensor]:
+        return [getattr(self, f"_level{d}") for d in range(len(self._levels))]
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.joint_axes.dtype
+
+    @property
+    def device(self) -> torch.device:
+        return self.joint_axes.device
+
+    # ---- coordinates ------------------------------------------------------------------------------
+    def check_q(self, q: torch.Tensor, name: str = "q") -> None:
+        if not isinstance(q, torch.Tensor):
+            raise MotionError(f"{name} must be a tensor of shape (..., {self.n_q})")
+        if q.shape[-1:] != (self.n_q,):
+            raise MotionError(f"{name} has shape {tuple(q.shape)}; model {self.spec.name!r} has "
+                              f"{self.n_q} coordinates, so the last dim must be {self.n_q}")
+
+    def enforce_couplers(self, q: torch.Tensor) -> torch.Tensor:
+        """``q`` with every coupled (dependent) coordinate set from its independent one."""
+        if len(self.coupler_dependent) == 0:
+            return q
+        if not self._coupler_chained:
+            values = self.couplers(q)[0] * self.coupler_scale
+            return q.index_copy(-1, self.coupler_dependent, values)
+        for i in range(len(self.coupler_dependent)):  # chained couplers: in dependency order
+            value = self.couplers(q)[0][..., i:i + 1] * self.coupler_scale[i]
+            q = q.index_copy(-1, self.coupler_dependent[i:i + 1], value)
+        return q
+
+    def default_pose(self) -> torch.Tensor:
+        """The model's default coordinates ``(n_q,)``, couplers enforced."""
+        return self.enforce_couplers(self.default_q.clone())
+
+    def clamp(self, q: torch.Tensor) -> torch.Tensor:
+        """Clamp ``clamped`` coordinates into their ranges (as OpenSim does when setting values)."""
+        lo = torch.where(self.clamped, self.range_lo, torch.full_like(self.range_lo, -torch.inf))
+        hi = torch.where(self.clamped, self.range_hi, torch.full_like(self.range_hi, torch.inf))
+        return torch.maximum(torch.minimum(q, hi), lo)
+
+    # ---- kinematics ---------------------------------------------------------------------------------
+    def _joint_motion(self, q: torch.Tensor, jacobians: bool):
+        """Per-joint transform F->M pieces: rotation, translation and (optionally) the joint's
+        angular and linear velocity per unit coordinate speed, expressed in F."""
+        vals = self.joint_functions(q, order=1 if jacobians else 0)
+        v = vals[0].unflatten(-1, (-1, 6))                                  # (..., nj, 6)
+        a = self.joint_axes                                                 # (nj, 6, 3)
+        R1 = axis_angle_matrix(a[:, 0], v[..., 0])
+        R12 = R1 @ axis_angle_matrix(a[:, 1], v[..., 1])
+        R = R12 @ axis_angle_matrix(a[:, 2], v[..., 2])
+        t = (v[..., 3:, None] * a[:, 3:]).sum(-2)                            # in F
+        if not jacobians:
+            return R, t, None, None
+        dv = vals[1].unflatten(-1, (-1, 6))
+        # body-fixed successive rotations: axis k is seen in F through the earlier rotations
+        w_axes = torch.stack([a[:, 0].expand(R1.shape[:-1]), rotate(R1, a[:, 1]), rotate(R12, a[:, 2])], -1)
+        w = w_axes * dv[..., None, :3]                                      # (..., nj, 3, 3 axes)
+        lin = a[:, 3:].transpose(-1, -2) * dv[..., None, 3:]                # (..., nj, 3, 3 axes)
+        return R, t, w, lin
+
+    def _scatter_axes(self, x: torch.Tensor, column: torch.Tensor) -> torch.Tensor:
+        """(..., nj, 3, 3 axes) per-axis columns -> (..., nj, 3, n_q) per-coordinate columns."""
+        nj = len(self.joint_names)
+        flat = x.transpose(-3, -2).reshape(x.shape[:-3] + (3, nj * 3))     # (..., 3, nj*3)
+        out = x.new_zeros(x.shape[:-3] + (3, nj * (self.n_q + 1)))
+        out = out.index_add(-1, column, flat)
+        return out.unflatten(-1, (nj, self.n_q + 1))[..., :self.n_q].transpose(-3, -2)
+
+    def kinematics(self, q: torch.Tensor, *, jacobians: bool = False, couplers: bool = True,
+                   fold: bool = True) -> "Kinematics":
+        """Forward kinematics, optionally with every body's Jacobian.
+
+        Args:
+            q: ``(..., n_q)`` coordinates (rad, m) in the model's order.
+            jacobians: also compute ``Jw``/``Jv``.
+            couplers: enforce CoordinateCouplerConstraints first (leave True unless ``q`` already
+                satisfies them).
+            fold: fold the dependent coordinates' Jacobian columns into their independent ones
+                (False leaves the partial derivatives with respect to every coordinate).
+        Returns:
+            :class:`Kinematics` with body orientations ``R (..., n_bodies, 3, 3)`` and origins
+            ``p (..., n_bodies, 3)`` in ground (body 0 is ground), and with ``jacobians=True`` the
+            angular ``Jw`` and origin-linear ``Jv`` Jacobians ``(..., n_bodies, 3, n_q)``: body
+            velocities are ``Jw @ qdot`` and ``Jv @ qdot``. Columns are derivatives with respect
+            to the independent coordinates (coupled ones folded in by the chain rule, their own
+            columns zero).
+        """
+        self.check_q(q)
+        if couplers:
+            q = self.enforce_couplers(q)
+        R_FM, p_FM, w, lin = self._joint_motion(q, jacobians)
+        R_FC, p_FC = compose(R_FM, p_FM, self.child_R, self.child_p)
+        R_PC, p_PC = compose(self.parent_R, self.parent_p, R_FC, p_FC)
+        nb = len(self.body_names)
+        R = torch.eye(3, dtype=q.dtype, device=q.device).expand(q.shape[:-1] + (nb, 3, 3))
+        p = q.new_zeros(q.shape[:-1] + (nb, 3))
+        if jacobians:
+            Wj, Lj = self._scatter_axes(w, self._rot_column), self._scatter_axes(lin, self._lin_column)         # (..., nj, 3, n_q) in F
+            Jw = q.new_zeros(q.shape[:-1] + (nb, 3, self.n_q))
+            Jv = q.new_zeros(q.shape[:-1] + (nb, 3, self.n_q))
+        for level in self.levels:
+            parent, child = self.joint_parent[level], self.joint_child[level]
+            Rp, pp = R[..., parent, :, :], p[..., parent, :]
+            Rc, pc = compose(Rp, pp, R_PC[..., level, :, :], p_PC[..., level, :])
+            if jacobians:
+                R_WF = Rp @ self.parent_R[level]
+                o_M = pp + rotate(Rp, rotate(self.parent_R[level], p_FM[..., level, :]) + self.parent_p[level])
+                wj = R_WF @ Wj[..., level, :, :]
+                Jw_p, Jv_p = Jw[..., parent, :, :], Jv[..., parent, :, :]
+                Jw_c = Jw_p + wj
+                Jv_c = (Jv_p - skew(pc - pp) @ Jw_p - skew(pc - o_M) @ wj
+                        + R_WF @ Lj[..., level, :, :])
+                Jw = Jw.index_copy(-3, child, Jw_c)
+                Jv = Jv.index_copy(-3, child, Jv_c)
+            R = R.index_copy(-3, child, Rc)
+            p = p.index_copy(-2, child, pc)
+        if not jacobians:
+            return Kinematics(q, R, p)
+        if fold:
+            Jw, Jv = self.fold_couplers(q, Jw), self.fold_couplers(q, Jv)
+        return Kinematics(q, R, p, Jw, Jv)
+
+    def fold_couplers(self, q: torch.Tensor, J: torch.Tensor) -> torch.Tensor:
+        """Chain rule through CoordinateCouplerConstraints on the last dim of ``J`` (..., n_q):
+        d/dq_ind += d/dq_dep * scale * f'(q_ind); the dependent columns become 0."""
+        if len(self.coupler_dependent) == 0:
+            return J
+        if self._coupler_chained:
+            raise NotImplementedError("Jacobians through chained couplers are not implemented")
+        dfdq = self.couplers(q, order=1)[1] * self.coupler_scale             # (..., n_c)
+        dfdq = dfdq.reshape(q.shape[:-1] + (1,) * (J.dim() - q.dim()) + dfdq.shape[-1:])
+        dep = J[..., self.coupler_dependent] * dfdq
+        J = J.index_add(-1, self.coupler_independent, dep)
+        return J.index_fill(-1, self.coupler_dependent, 0.0)
+
+    def body_poses(self, q: torch.Tensor, *, couplers: bool = True
+                   ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Every body's orientation ``(..., n_bodies, 3, 3)`` and origin ``(..., n_bodies, 3)`` in
+        ground (body 0 is ground); see :meth:`kinematics`."""
+        kin = self.kinematics(q, couplers=couplers)
+        return kin.R, kin.p
+
+    def point_jacobians(self, kin: "Kinematics", body: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """Jacobians ``(..., n, 3, n_q)`` of points ``x`` (..., n, 3) in ground fixed on ``body`` (n,)."""
+        r = x - kin.p[..., body, :]
+        return kin.Jv[..., body, :, :] - skew(r) @ kin.Jw[..., body, :, :]
+
+    def points_in_ground(self, R: torch.Tensor, p: torch.Tensor, body: torch.Tensor,
+                         local: torch.Tensor) -> torch.Tensor:
+        """Points fixed on bodies ``body`` (n,) at ``local`` (..., n, 3) -> ground (..., n, 3)."""
+        return apply(R[..., body, :, :], p[..., body, :], local)
+
+    def markers(self, q: torch.Tensor) -> torch.Tensor:
+        """Marker positions in ground ``(..., n_markers, 3)``."""
+        R, p = self.body_poses(q)
+        return self.points_in_ground(R, p, self.marker_body, self.marker_local)
+
+    def body_coms(self, q: torch.Tensor) -> torch.Tensor:
+        """Each body's centre of mass in ground ``(..., n_bodies, 3)`` (ground's is its origin)."""
+        R, p = self.body_poses(q)
+        return apply(R, p, self.body_com)
+
+    def center_of_mass(self, q: torch.Tensor) -> torch.Tensor:
+        """The whole model's centre of mass in ground ``(..., 3)``."""
+        coms = self.body_coms(q)
+        return (coms * self.body_mass[:, None]).sum(-2) / self.body_mass.sum()
+
+    @property
+    def total_mass(self) -> float:
+        return float(self.body_mass.sum())
+
+    # ---- muscle paths ---------------------------------------------------------------------------------
+    def muscle_lengths(self, q: torch.Tensor) -> torch.Tensor:
+        """Musculotendon lengths l_MT ``(..., n_muscles)`` in metres."""
+        kin = self.kinematics(q)
+        return self.paths.lengths(kin.q, kin.R, kin.p)
+
+    def moment_arms(self, q: torch.Tensor, *, create_graph: bool = False
+                    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Musculotendon lengths and moment arms r = -dl_MT/dq (OpenSim's ``computeMomentArm``).
+
+        Exact derivatives of the path lengths, for all muscles and coordinates at once: the
+        gradient of each length with respect to its path points (one reverse pass) contracted
+        with the bodies' kinematic Jacobians, plus the moving points' own motion. Coupled
+        coordinates are folded in by the chain rule (their own columns are 0), as in OpenSim.
+
+        Args:
+            q: ``(..., n_q)``.
+            create_graph: keep the result differentiable with respect to ``q`` (for optimisation
+                through moment arms).
+        Returns:
+            l_MT ``(..., n_muscles)`` and r ``(..., n_muscles, n_q)`` (metres).
+        """
+        kin = self.kinematics(q, jacobians=True, fold=False)
+        l, dl = self.paths.length_gradients(kin, create_graph=create_graph)
+        return l, -self.fold_couplers(kin.q, dl)
+
+    def extra_repr(self) -> str:
+        return (f"name={self.spec.name!r}, bodies={len(self.body_names) - 1}, "
+                f"coordinates={self.n_q}, muscles={len(self.muscle_names)}, "
+                f"markers={len(self.marker_names)}")
+
+
+def load_model(path: str | os.PathLike, *, skip: Iterable[str] = (), skip_unknown: bool = False,
+               dtype: torch.dtype = torch.float64, device: str | torch.device | None = None) -> Model:
+    """Load an OpenSim ``.osim`` model (a path or a data key, see :func:`torchmsk.resolve`).
+
+    Args:
+        path: model file or data key such as
+            ``"opensim-models/Models/Gait2392_Simbody/gait2392_thelen2003muscle.osim"``.
+        skip: element tags to leave out instead of failing on them (listed in ``model.spec.skipped``).
+        skip_unknown: leave out every element torchmsk does not understand.
+        dtype, device: of the model's buffers.
+    """
+    from ..data import resolve
+    spec = read_osim(resolve(path), skip=skip, skip_unknown=skip_unknown)
+    return Model(spec).to(device=device, dtype=dtype)

@@ -1,0 +1,178 @@
+"""Muscle paths: where every path point is, which are active, and how long each path is.
+
+All muscles at once: path points are packed into one table at construction (fixed and conditional
+points as body-frame locations, moving points as functions of coordinates), and each muscle's path
+is a padded row of ``P`` points. A frame's lengths are one gather, one masked difference and one
+norm — no Python loop over muscles or frames. Wrapping over cylinders, spheres and ellipsoids is
+applied for the muscles that have PathWraps (see :mod:`torchmsk.model.wrap`).
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import nn
+
+from .functions import FunctionBank
+from .kinematics import apply
+from .spec import ModelSpec
+
+__all__ = ["MusclePaths", "CONDITIONAL_TOLERANCE"]
+
+CONDITIONAL_TOLERANCE = 1e-5  # OpenSim's ConditionalPathPoint::isActive widens the range by this
+
+
+class MusclePaths(nn.Module):
+    """Geometry paths of a model's muscles.
+
+    Args:
+        spec: the parsed model.
+        body_index: body name -> index in the model's body poses (ground is 0).
+        coordinate_index: coordinate name -> index in ``q``.
+    """
+
+    def __init__(self, spec: ModelSpec, body_index: dict[str, int], coordinate_index: dict[str, int]):
+        super().__init__()
+        muscles = spec.muscles
+        self.names = [m.name for m in muscles]
+        M = len(muscles)
+        P = max([len(m.path) for m in muscles], default=2)
+        body, local, flat_of = [], [], np.zeros((M, P), dtype=np.int64)
+        valid = np.zeros((M, P), dtype=bool)
+        moving_rows, moving_R, moving_p, moving_funcs, moving_inputs = [], [], [], [], []
+        cond_rows, cond_coord, cond_lo, cond_hi = [], [], [], []
+        for m, muscle in enumerate(muscles):
+            for k, pt in enumerate(muscle.path):
+                row = len(body)
+                flat_of[m, k] = row
+                valid[m, k] = True
+                body.append(body_index[pt.frame.body])
+                local.append(pt.frame.R @ np.asarray(pt.location) + pt.frame.p)
+                if pt.kind == "conditional":
+                    cond_rows.append(row)
+                    cond_coord.append(coordinate_index[pt.coordinate])
+                    cond_lo.append(pt.range[0] - CONDITIONAL_TOLERANCE)
+                    cond_hi.append(pt.range[1] + CONDITIONAL_TOLERANCE)
+                elif pt.kind == "moving":
+                    moving_rows.append(row)
+                    moving_R.append(pt.frame.R)
+                    moving_p.append(pt.frame.p)
+                    for f, c in zip(pt.functions, pt.coordinates):
+                        moving_funcs.append(f)
+                        moving_inputs.append(-1 if c is None else coordinate_index[c])
+        f64 = torch.float64
+        self.register_buffer("point_body", torch.tensor(body, dtype=torch.long))
+        self.register_buffer("point_local", torch.tensor(np.array(local).reshape(-1, 3), dtype=f64))
+        self.register_buffer("layout", torch.tensor(flat_of))
+        self.register_buffer("valid", torch.tensor(valid))
+        self.register_buffer("moving_rows", torch.tensor(moving_rows, dtype=torch.long))
+        self.register_buffer("moving_R", torch.tensor(np.array(moving_R).reshape(-1, 3, 3), dtype=f64))
+        self.register_buffer("moving_p", torch.tensor(np.array(moving_p).reshape(-1, 3), dtype=f64))
+        self.moving = FunctionBank(moving_funcs, moving_inputs)
+        self.register_buffer("cond_rows", torch.tensor(cond_rows, dtype=torch.long))
+        self.register_buffer("cond_coord", torch.tensor(cond_coord, dtype=torch.long))
+        self.register_buffer("cond_lo", torch.tensor(cond_lo, dtype=f64))
+        self.register_buffer("cond_hi", torch.tensor(cond_hi, dtype=f64))
+        self.register_buffer("_arange", torch.arange(P))
+        nb = len(body_index)
+        onehot = np.zeros((M, P, nb))
+        for m in range(M):
+            for k in range(P):
+                if valid[m, k]:
+                    onehot[m, k, body[flat_of[m, k]]] = 1.0
+        self.register_buffer("point_onehot", torch.tensor(onehot, dtype=f64))
+        # where each moving point's three axes land in the (muscle, coordinate) moment-arm table
+        row_to_mk = {int(flat_of[m, k]): (m, k) for m in range(M) for k in range(P) if valid[m, k]}
+        self.register_buffer("moving_slot", torch.tensor(
+            [row_to_mk[r][0] * P + row_to_mk[r][1] for r in moving_rows], dtype=torch.long))
+        nq = len(coordinate_index)
+        self.register_buffer("moving_column", torch.tensor(
+            [row_to_mk[r][0] * (nq + 1) + (nq if c < 0 else c)
+             for i, r in enumerate(moving_rows) for c in moving_inputs[3 * i:3 * i + 3]],
+            dtype=torch.long))
+        self.n_q = nq
+        self.n_muscles, self.max_points = M, P
+
+    def point_locations(self, q: torch.Tensor) -> torch.Tensor:
+        """Every path point in its body's frame, ``(..., n_points, 3)`` (moving points follow q)."""
+        local = self.point_local.expand(q.shape[:-1] + self.point_local.shape)
+        if len(self.moving_rows):
+            xyz = self.moving(q)[0].unflatten(-1, (-1, 3))                # (..., n_moving, 3)
+            local = local.index_copy(-2, self.moving_rows, apply(self.moving_R, self.moving_p, xyz))
+        return local
+
+    def points(self, q: torch.Tensor, R: torch.Tensor, p: torch.Tensor, local: torch.Tensor | None = None
+               ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Path points in ground and which are active.
+
+        Args:
+            q: ``(..., n_q)`` coordinates (dependent coordinates already enforced).
+            R, p: body poses in ground ``(..., n_bodies, 3, 3)``, ``(..., n_bodies, 3)``.
+        Returns:
+            points ``(..., n_muscles, P, 3)`` in path order (padding repeats a valid point) and
+            active ``(..., n_muscles, P)`` (False for inactive conditional points and padding).
+        """
+        if local is None:
+            local = self.point_locations(q)
+        ground = apply(R[..., self.point_body, :, :], p[..., self.point_body, :], local)
+        pts = ground[..., self.layout, :]
+        active = self.valid.expand(q.shape[:-1] + self.valid.shape)
+        if len(self.cond_rows):
+            value = q[..., self.cond_coord]
+            on = (value >= self.cond_lo) & (value <= self.cond_hi)
+            flat = torch.ones(q.shape[:-1] + (self.point_body.shape[0],), dtype=torch.bool,
+                              device=q.device)
+            flat = flat.index_copy(-1, self.cond_rows, on)
+            active = active & flat[..., self.layout]
+        return pts, active
+
+    def segments(self, pts: torch.Tensor, active: torch.Tensor) -> torch.Tensor:
+        """Straight segment lengths ``(..., n_muscles, P)``: entry k is the distance from the
+        previous active point to point k (0 where k is inactive or the first active point)."""
+        idx = torch.where(active, self._arange, torch.full_like(self._arange, -1))
+        prev = torch.cummax(idx, dim=-1).values                              # last active <= k
+        prev = torch.cat([torch.full_like(prev[..., :1], -1), prev[..., :-1]], dim=-1)
+        has_prev = active & (prev >= 0)
+        start = torch.gather(pts, -2, prev.clamp(min=0)[..., None].expand(pts.shape))
+        d = pts - start
+        # a zero-length difference has no gradient direction; keep the norm differentiable
+        sq = (d * d).sum(-1)
+        safe = torch.where(has_prev & (sq > 0), sq, torch.ones_like(sq))
+        return torch.where(has_prev & (sq > 0), safe.sqrt(), torch.zeros_like(sq))
+
+    def lengths(self, q: torch.Tensor, R: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+        """Musculotendon lengths ``(..., n_muscles)`` (metres)."""
+        pts, active = self.points(q, R, p)
+        return self.segments(pts, active).sum(-1)
+
+    def length_gradients(self, kin, create_graph: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+        """Lengths ``(..., M)`` and their partial derivatives dl/dq ``(..., M, n_q)`` with respect
+        to every coordinate (couplers not folded), from the kinematics ``kin`` with Jacobians.
+
+        dl/dq = sum over points of g·(Jv_b + Jw_b × (x - o_b)) + g·(dx/dq of moving points),
+        where g = dl/dx is the gradient of each muscle's length with respect to its own points.
+        """
+        q = kin.q
+        local = self.point_locations(q)
+        pts, active = self.points(q, kin.R, kin.p, local)
+        x = pts if create_graph else pts.detach().requires_grad_(True)
+        with torch.enable_grad():
+            l = self.segments(x, active).sum(-1)
+            g, = torch.autograd.grad(l.sum(), x, create_graph=create_graph)
+        if not create_graph:
+            l = l.detach()
+        o = kin.p[..., self.point_body, :][..., self.layout, :]                 # body origins
+        a = torch.einsum("...mpc,mpb->...mbc", g, self.point_onehot)
+        b = torch.einsum("...mpc,mpb->...mbc", torch.cross(pts - o, g, dim=-1), self.point_onehot)
+        dl = (torch.einsum("...mbc,...bcq->...mq", a, kin.Jv)
+              + torch.einsum("...mbc,...bcq->...mq", b, kin.Jw))
+        if len(self.moving_rows):
+            d = self.moving(q, order=1)[1].unflatten(-1, (-1, 3))             # (..., n_mov, 3 axes)
+            Rb = kin.R[..., self.point_body[self.moving_rows], :, :] @ self.moving_R
+            dx = Rb * d[..., None, :]                                         # columns: axis motion
+            gm = g.flatten(-3, -2)[..., self.moving_slot, :]                  # (..., n_mov, 3)
+            contrib = (gm[..., :, None] * dx).sum(-2).flatten(-2)             # (..., n_mov*3)
+            M = self.n_muscles
+            extra = dl.new_zeros(dl.shape[:-2] + (M * (self.n_q + 1),))
+            extra = extra.index_add(-1, self.moving_column, contrib)
+            dl = dl + extra.unflatten(-1, (M, self.n_q + 1))[..., :self.n_q]
+        return l, dl

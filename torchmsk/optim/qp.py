@@ -1,0 +1,618 @@
+"""The feasibility QP of Komura et al. (2001) §7 as a batched, differentiable box least squares.
+
+Per frame, with joint torques ``τ`` from inverse dynamics (eq. 10), the moment-arm matrix ``A``
+(torque per unit muscle force, eq. 14) and the Hill-model force bounds ``f_min ≤ f ≤ f_max``
+(eq. 7), the paper solves::
+
+    min_f ‖A f − τ‖²   subject to   f_min ≤ f ≤ f_max,                               (§7)
+
+and ``τ_ext = A f* − τ`` is the torque no muscle can make; its squared norm enters the
+feasibility objective ``J`` (eq. 11). :func:`solve_box_lsq` solves thousands of frames at once and
+returns the optimal value with its envelope-theorem gradients (and ``τ_ext``, ``f*`` with their
+implicit-function gradients on the active set).
+
+Method (all frames in one batch, no Python loop over frames; frames that have converged leave
+the working batch):
+
+1. The problem is rewritten on the unit box: ``f = f_min + w ∘ ξ``, ``w = f_max − f_min``,
+   ``ξ ∈ [0, 1]``, ``Â = A diag(w) / s``, ``τ̂ = (τ − A f_min) / s`` with one scale ``s`` per frame,
+   so tolerances are relative and muscles of any strength are treated alike.
+2. Cold start: a primal–dual interior-point method (Mehrotra predictor–corrector) on the unit
+   box. Its Newton system ``(ÂᵀÂ + D) dξ = rhs`` (n_m × n_m, D > 0 diagonal) is solved through the
+   Woodbury identity with one Cholesky factorisation of ``I + Â D⁻¹ Âᵀ`` (n_q × n_q, eigenvalues
+   ≥ 1), so the wide, rank-deficient ``ÂᵀÂ`` needs no regularisation. It stops at a small
+   duality gap (``≈ √tol``), which is enough to read off the active bounds.
+3. Polish / warm start: a primal active-set method (BVLS-like, Stark & Parker 1995). Each
+   iteration solves the least squares on the free muscles exactly, in the row space: with the
+   free columns scaled to unit norm, ``B_F``, it takes the minimum-norm step
+   ``d = −B_Fᵀ (B_F B_Fᵀ)⁺ r`` through one eigen-decomposition of the n_q × n_q matrix
+   ``B_F B_Fᵀ`` (eigenvalues below ``10 n_q ε λ_max`` count as zero). A step that would leave the
+   box is shortened to the first bound it meets, which joins the active set; after a full step
+   the bound with the most wrongly signed multiplier is released. The objective never increases
+   and each iteration changes the active set by one element, so it terminates; from the
+   interior-point estimate it usually needs one or two iterations, from a warm start ``x0`` of a
+   neighbouring problem a few. Warm-started frames that do not finish within ``max_iter`` are
+   restarted cold (step 2), so a bad ``x0`` costs time, never accuracy.
+
+Stopping rule: a frame has converged when the last active-set step was a full step (the free
+muscles solve their least squares exactly) and every active bound's multiplier has the right
+sign up to ``tol`` (relative: ``a_jᵀ r / (‖a_j‖ s) ≥ −tol`` at a lower bound, ``≤ tol`` at an upper
+one). Frames that are not converged after ``max_iter`` iterations keep their best feasible
+iterate, are flagged in ``converged``, counted in a :class:`BoxLSQConvergenceWarning` (unless
+``on_fail="ignore"``), and their ``kkt_violation`` says how far off they are.
+
+Non-unique minimisers. ``A`` is wide (n_q < n_m), so ``f*`` is often not unique; the residual
+``τ_ext`` and the value are. Cold, the tie is broken by the interior-point limit (a point
+strictly inside the optimal face: redundant muscles share the load instead of sitting at a
+bound) followed by the minimum-norm correction, in muscle-capacity units ``‖a_j‖ w_j Δξ_j``, that
+makes it exact; warm, by the minimum-norm corrections from ``x0``. Muscles whose moment arms are
+all zero (or whose bounds coincide) are set to ``f_min``.
+
+Differentiability (:class:`_BoxLSQFunction`). With ``r = A x* − τ``, ``G = 2 Aᵀ r`` (the gradient of
+V in f) and the Lagrangian ``‖A f − τ‖² − μ_lᵀ(f − f_min) − μ_uᵀ(f_max − f)``, stationarity gives
+``μ_l = G`` on lower-active, ``μ_u = −G`` on upper-active muscles (zero on free ones), and the
+envelope theorem::
+
+    dV/dτ = −2 r,   dV/dA = 2 r x*ᵀ,   dV/df_min = μ_l ≥ 0,   dV/df_max = −μ_u ≤ 0
+
+(raising a lower bound can only raise V, raising an upper bound only lower it). ``r`` and ``x*``
+are differentiated implicitly on the active set F (free) / B (bound)::
+
+    dx_F = −(A_FᵀA_F)⁺ dA_Fᵀ r + A_F⁺ (dτ − dA x* − A_B dx_B),   dx_B = d(bound),
+    dr   = (I − P_F)(dA x* + A_B dx_B − dτ) − A_F⁺ᵀ dA_Fᵀ r,        P_F = A_F A_F⁺,
+
+with ``2 rᵀ dr = dV`` exactly (so ``value`` and ``‖residual‖²`` have consistent gradients).
+These are derivatives of V, r, x* wherever those are differentiable: always in τ (V is the
+squared distance from τ to a convex set, hence C¹); in (A, f_min, f_max) under strict
+complementarity and, for ``A``, a unique ``x*`` (free columns independent) or ``r = 0``. Elsewhere
+they are the derivatives along the solution returned (for V an element of its Clarke
+gradient). Second derivatives are not provided (``once_differentiable``).
+"""
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+from torch import Tensor
+from torch.autograd.function import once_differentiable
+
+from torchmsk.errors import ConfigError, ModelError, MotionError
+
+__all__ = ["BoxLSQResult", "BoxLSQConvergenceWarning", "solve_box_lsq"]
+
+
+class BoxLSQConvergenceWarning(RuntimeWarning):
+    """Some frames of :func:`solve_box_lsq` did not reach the KKT tolerance within ``max_iter``."""
+
+
+@dataclass(frozen=True)
+class BoxLSQResult:
+    """Solution of ``min ‖A x − τ‖²`` s.t. ``lower ≤ x ≤ upper`` for a batch of frames.
+
+    Attributes:
+        x: ``(..., n_m)`` minimiser (muscle forces f*), inside the bounds exactly.
+        residual: ``(..., n_q)`` ``A x − τ`` (the paper's τ_ext, §7), differentiable.
+        value: ``(...,)`` ``‖residual‖²``, differentiable with envelope-theorem gradients.
+        active_lower: ``(..., n_m)`` bool, ``x == lower`` held by the bound.
+        active_upper: ``(..., n_m)`` bool, ``x == upper`` held by the bound (both where lower == upper).
+        multiplier_lower: ``(..., n_m)`` ``μ_l = dV/d lower`` (≥ 0 up to tol, zero off the bound).
+        multiplier_upper: ``(..., n_m)`` ``μ_u = −dV/d upper`` (≥ 0 up to tol, zero off the bound).
+        iterations: ``(...,)`` int64, interior-point plus active-set iterations spent on the frame.
+        converged: ``(...,)`` bool, the KKT conditions hold to ``tol``.
+        kkt_violation: ``(...,)`` largest relative violation of stationarity / multiplier signs,
+            ``max_j |a_jᵀ r|_violating / (‖a_j‖ s)`` with ``s`` the frame's scale (≈ ‖τ − A lower‖).
+    """
+
+    x: Tensor
+    residual: Tensor
+    value: Tensor
+    active_lower: Tensor
+    active_upper: Tensor
+    multiplier_lower: Tensor
+    multiplier_upper: Tensor
+    iterations: Tensor
+    converged: Tensor
+    kkt_violation: Tensor
+
+
+# --------------------------------------------------------------------------------------------
+# public entry point
+
+
+def solve_box_lsq(
+    A: Tensor,
+    tau: Tensor,
+    lower: Tensor,
+    upper: Tensor,
+    *,
+    x0: Tensor | None = None,
+    max_iter: int | None = None,
+    tol: float | None = None,
+    max_ipm_iter: int = 60,
+    on_fail: Literal["warn", "ignore"] = "warn",
+) -> BoxLSQResult:
+    """Batched box-constrained least squares, the feasibility QP of Komura et al. (2001) §7.
+
+    Solves ``min_x ‖A x − τ‖²`` subject to ``lower ≤ x ≤ upper`` per frame (module docstring:
+    method, stopping rule, tie-break among minimisers, gradients).
+
+    Args:
+        A: ``(..., n_q, n_m)`` moment-arm matrix (torque per unit muscle force), n_m ≥ 1.
+        tau: ``(..., n_q)`` joint torques from inverse dynamics.
+        lower: ``(..., n_m)`` lower force bounds f_min (eq. 7), finite.
+        upper: ``(..., n_m)`` upper force bounds f_max (eq. 7), finite, ``≥ lower``.
+            Leading dims of all inputs broadcast against each other.
+        x0: optional ``(..., n_m)`` warm start (e.g. the previous solution); clamped into the box.
+        max_iter: active-set iterations allowed per phase (default ``n_m + 20``).
+        tol: relative KKT tolerance (default ``ε^0.6``: 4e-10 in float64, 7e-5 in float32).
+        max_ipm_iter: interior-point iterations allowed (cold start).
+        on_fail: ``"warn"`` emits a :class:`BoxLSQConvergenceWarning` naming how many frames did
+            not converge; ``"ignore"`` leaves it to ``result.converged``.
+
+    Returns:
+        :class:`BoxLSQResult`; ``x``, ``residual`` and ``value`` carry autograd gradients with
+        respect to ``A``, ``tau``, ``lower`` and ``upper`` (not ``x0``).
+    """
+    if on_fail not in ("warn", "ignore"):
+        raise ConfigError(f"solve_box_lsq: on_fail={on_fail!r}; expected 'warn' or 'ignore'")
+    A, tau, lower, upper, x0, batch = _broadcast_inputs(A, tau, lower, upper, x0)
+    n_q, n_m = A.shape[-2:]
+    work_dtype = torch.promote_types(A.dtype, torch.float32)
+    eps = torch.finfo(work_dtype).eps
+    tol = eps**0.6 if tol is None else float(tol)
+    max_iter = n_m + 20 if max_iter is None else int(max_iter)
+    if tol <= 0 or max_iter < 1 or max_ipm_iter < 0:
+        raise ConfigError(
+            f"solve_box_lsq: tol={tol}, max_iter={max_iter}, max_ipm_iter={max_ipm_iter}; "
+            "expected tol > 0, max_iter ≥ 1, max_ipm_iter ≥ 0"
+        )
+
+    with torch.no_grad():
+        flat = [t.detach().reshape(-1, *t.shape[len(batch):]).to(work_dtype)
+                for t in (A, tau, lower, upper)]
+        x0_flat = None if x0 is None else x0.detach().reshape(-1, n_m).to(work_dtype)
+        sol = _solve_flat(*flat, x0_flat, max_iter=max_iter, tol=tol, max_ipm_iter=max_ipm_iter)
+        x_flat, at_lower, at_upper, iterations, converged, kkt = sol
+
+    unconverged = int((~converged).sum())
+    if unconverged and on_fail == "warn":
+        warnings.warn(
+            f"solve_box_lsq: {unconverged} of {converged.numel()} frames did not reach the KKT "
+            f"tolerance {tol:g} within max_iter={max_iter} active-set iterations "
+            f"(worst relative violation {float(kkt.max()):.3g}); raise max_iter or check the "
+            "inputs (result.converged marks them)",
+            BoxLSQConvergenceWarning,
+            stacklevel=2,
+        )
+
+    def unflat(t: Tensor) -> Tensor:
+        return t.reshape(*batch, *t.shape[1:])
+
+    x_star = unflat(x_flat).to(A.dtype)
+    at_lower, at_upper = unflat(at_lower), unflat(at_upper)
+    x, residual, value = _BoxLSQFunction.apply(A, tau, lower, upper, x_star, at_lower, at_upper)
+    with torch.no_grad():
+        grad_x = 2.0 * (A.mT @ residual.unsqueeze(-1)).squeeze(-1)
+        lower_attr, upper_attr = _attribute_bounds(at_lower, at_upper, grad_x)
+        mult_lower = torch.where(lower_attr, grad_x, 0.0)
+        mult_upper = torch.where(upper_attr, -grad_x, 0.0)
+    return BoxLSQResult(
+        x=x,
+        residual=residual,
+        value=value,
+        active_lower=at_lower,
+        active_upper=at_upper,
+        multiplier_lower=mult_lower,
+        multiplier_upper=mult_upper,
+        iterations=unflat(iterations),
+        converged=unflat(converged),
+        kkt_violation=unflat(kkt).to(A.dtype),
+    )
+
+
+def _broadcast_inputs(A, tau, lower, upper, x0):
+    """Checks shapes and values, broadcasts the leading dims; returns the tensors and batch shape."""
+    for name, t, nd in (("A", A, 2), ("tau", tau, 1), ("lower", lower, 1), ("upper", upper, 1)):
+        if not isinstance(t, Tensor) or t.ndim < nd or not t.is_floating_point():
+            raise ModelError(
+                f"solve_box_lsq: {name} must be a floating tensor with at least {nd} dim(s), got "
+                f"{type(t).__name__} {getattr(t, 'shape', '')}"
+            )
+    dtype = torch.promote_types(torch.promote_types(A.dtype, tau.dtype),
+                                torch.promote_types(lower.dtype, upper.dtype))
+    A, tau, lower, upper = (t.to(dtype) for t in (A, tau, lower, upper))
+    n_q, n_m = A.shape[-2:]
+    if n_m < 1:
+        raise ModelError("solve_box_lsq: A has no columns (no muscles); expected n_m ≥ 1")
+    if tau.shape[-1] != n_q:
+        raise MotionError(
+            f"solve_box_lsq: tau has {tau.shape[-1]} joint torques but A has n_q={n_q} rows; "
+            "pass the torques of the coordinates A was built for"
+        )
+    for name, t in (("lower", lower), ("upper", upper)) + ((("x0", x0),) if x0 is not None else ()):
+        if t.shape[-1] != n_m:
+            raise ModelError(
+                f"solve_box_lsq: {name} has {t.shape[-1]} entries but A has n_m={n_m} columns "
+                "(muscles); pass one bound per muscle in A's column order"
+            )
+    batch = torch.broadcast_shapes(
+        A.shape[:-2], tau.shape[:-1], lower.shape[:-1], upper.shape[:-1],
+        *(() if x0 is None else (x0.shape[:-1],)),
+    )
+    A = A.expand(*batch, n_q, n_m)
+    tau = tau.expand(*batch, n_q)
+    lower = lower.expand(*batch, n_m)
+    upper = upper.expand(*batch, n_m)
+    x0 = None if x0 is None else x0.expand(*batch, n_m)
+    with torch.no_grad():
+        if not bool(torch.isfinite(tau).all()):
+            raise MotionError("solve_box_lsq: tau has NaN/inf entries; check the motion and its "
+                              "inverse dynamics")
+        if not (bool(torch.isfinite(A).all()) and bool(torch.isfinite(lower).all())
+                and bool(torch.isfinite(upper).all())):
+            raise ModelError("solve_box_lsq: A, lower or upper has NaN/inf entries; muscle "
+                             "moment arms and force bounds must be finite")
+        bad = lower > upper
+        if bool(bad.any()):
+            idx = bad.nonzero()[0].tolist()
+            raise ModelError(
+                f"solve_box_lsq: lower > upper at index {tuple(idx)} "
+                f"({float(lower[tuple(idx)]):g} > {float(upper[tuple(idx)]):g}); the Hill model's "
+                "f_min must not exceed f_max (check the muscle's parameters)"
+            )
+    return A, tau, lower, upper, x0, batch
+
+
+# --------------------------------------------------------------------------------------------
+# the solver on flattened, detached tensors
+
+
+def _solve_flat(A, tau, lower, upper, x0, *, max_iter, tol, max_ipm_iter):
+    """Solves frames ``(B, n_q, n_m)``; returns x, at_lower, at_upper, iterations, converged, kkt."""
+    n_batch, n_q, n_m = A.shape
+    width = upper - lower
+    A_hat, tau_hat, colnorm = _unit_box_problem(A, tau, lower, width)
+    eps = torch.finfo(A.dtype).eps
+    # Columns that cannot move the residual (no moment arm, or lower == upper) sit at f_min.
+    dead = colnorm <= 8 * n_q * eps
+    iterations = torch.zeros(n_batch, dtype=torch.long, device=A.device)
+    converged = torch.zeros(n_batch, dtype=torch.bool, device=A.device)
+    xi = torch.zeros_like(lower)
+    at_lo = torch.zeros_like(dead)
+    at_up = torch.zeros_like(dead)
+
+    if x0 is not None:
+        xi0 = torch.where(width > 0, (x0 - lower) / width.clamp_min(torch.finfo(A.dtype).tiny), 0.0)
+        xi0 = xi0.clamp(0.0, 1.0)
+        xi, at_lo, at_up, it, converged = _active_set(
+            A_hat, tau_hat, colnorm, dead, xi0, (xi0 <= 0) & ~dead, (xi0 >= 1) & ~dead,
+            tol=tol, max_iter=max_iter)
+        iterations += it
+
+    cold = (~converged).nonzero().squeeze(-1)
+    if cold.numel():
+        Ac, tc, cc, dc = A_hat[cold], tau_hat[cold], colnorm[cold], dead[cold]
+        xi_c, lo_c, up_c, it_ipm = _interior_point(Ac, tc, dc, tol=tol, max_iter=max_ipm_iter)
+        xi_c, lo_c, up_c, it_as, conv_c = _active_set(
+            Ac, tc, cc, dc, xi_c, lo_c, up_c, tol=tol, max_iter=max_iter)
+        xi[cold], at_lo[cold], at_up[cold] = xi_c, lo_c, up_c
+        iterations[cold] += it_ipm + it_as
+        converged[cold] = conv_c
+
+    kkt = _kkt_violation(A_hat, tau_hat, colnorm, dead, xi, at_lo, at_up)
+    x = (lower + width * xi).clamp(lower, upper)
+    active_lower = at_lo | dead
+    active_upper = at_up | (width <= 0)
+    x = torch.where(active_lower & ~at_up, lower, torch.where(at_up, upper, x))
+    return x, active_lower, active_upper, iterations, converged, kkt
+
+
+def _unit_box_problem(A, tau, lower, width):
+    """Maps the problem onto ``ξ ∈ [0, 1]^n_m``: returns ``Â (B, n_q, n_m)``, ``τ̂ (B, n_q)``, ``‖â_j‖``.
+
+    ``A f − τ = s (Â ξ − τ̂)`` with ``f = lower + width ∘ ξ``; the scale ``s`` (per frame) makes
+    ``‖τ̂‖ ≤ 1`` and every column norm ``≤ 1``, so all tolerances are relative.
+    """
+    A_hat = A * width.unsqueeze(-2)
+    tau_hat = tau - (A @ lower.unsqueeze(-1)).squeeze(-1)
+    colnorm = torch.linalg.vector_norm(A_hat, dim=-2)
+    scale = torch.maximum(torch.linalg.vector_norm(tau_hat, dim=-1), colnorm.amax(dim=-1))
+    scale = scale.clamp_min(torch.finfo(A.dtype).tiny)
+    return A_hat / scale[:, None, None], tau_hat / scale[:, None], colnorm / scale[:, None]
+
+
+def _matvec(A: Tensor, v: Tensor) -> Tensor:
+    return (A @ v.unsqueeze(-1)).squeeze(-1)
+
+
+def _rmatvec(A: Tensor, v: Tensor) -> Tensor:
+    return (A.mT @ v.unsqueeze(-1)).squeeze(-1)
+
+
+# --------------------------------------------------------------------------------------------
+# cold start: primal-dual interior point on the unit box
+
+
+def _interior_point(A, tau, dead, *, tol, max_iter):
+    """Mehrotra predictor–corrector for ``min ½‖A ξ − τ‖²``, ``0 ≤ ξ ≤ 1`` (batch ``(B, ...)``).
+
+    Duals ``z`` (for ξ ≥ 0) and ``w`` (for ξ ≤ 1). Stops a frame once its duality gap
+    ``ξᵀz + (1−ξ)ᵀw`` is below ``√tol / 10`` (the scaled objective is O(1)); returns ξ, the
+    active-set estimate (``z > ξ``, ``w > 1 − ξ``), and the iterations per frame.
+    """
+    n_batch, n_q, n_m = A.shape
+    gap_tol = math.sqrt(tol) / 10
+    xi = torch.full((n_batch, n_m), 0.5, dtype=A.dtype, device=A.device)
+    grad = _rmatvec(A, _matvec(A, xi) - tau)
+    zeta = grad.abs().mean(-1, keepdim=True).clamp_min(1e-2)
+    z = grad.clamp_min(0.0) + zeta
+    w = (-grad).clamp_min(0.0) + zeta
+    out_xi, out_z, out_w = xi.clone(), z.clone(), w.clone()
+    iterations = torch.zeros(n_batch, dtype=torch.long, device=A.device)
+
+    work = torch.arange(n_batch, device=A.device)
+    A_w, tau_w = A, tau
+    eye = torch.eye(n_q, dtype=A.dtype, device=A.device)
+    for _ in range(max_iter):
+        if work.numel() == 0:
+            break
+        xi, z, w = _ipm_step(A_w, tau_w, xi, z, w, eye)
+        iterations[work] += 1
+        gap = (xi * z + (1 - xi) * w).sum(-1)
+        done = (gap <= gap_tol) | ~torch.isfinite(gap)
+        out_xi[work], out_z[work], out_w[work] = xi, z, w
+        if bool(done.any()):
+            keep = ~done
+            work, xi, z, w, A_w, tau_w = (t[keep] for t in (work, xi, z, w, A_w, tau_w))
+
+    at_lo = (out_z > out_xi) & (out_xi < 0.5) & ~dead
+    at_up = (out_w > 1 - out_xi) & (out_xi >= 0.5) & ~dead
+    out_xi = torch.where(at_lo, 0.0, torch.where(at_up, 1.0, out_xi))
+    return out_xi, at_lo, at_up, iterations
+
+
+def _ipm_step(A, tau, xi, z, w, eye):
+    """One predictor–corrector step; the Newton system goes through Woodbury + n_q×n_q Cholesky."""
+    s_lo, s_up = xi, 1 - xi
+    n = 2 * xi.shape[-1]
+    dual_res = _rmatvec(A, _matvec(A, xi) - tau) - z + w
+    d_inv = 1.0 / (z / s_lo + w / s_up)
+    chol, info = torch.linalg.cholesky_ex(eye + (A * d_inv.unsqueeze(-2)) @ A.mT)
+
+    def newton(rhs):
+        v = d_inv * rhs
+        y = torch.cholesky_solve(_matvec(A, v).unsqueeze(-1), chol).squeeze(-1)
+        return v - d_inv * _rmatvec(A, y)
+
+    mu = (s_lo * z + s_up * w).sum(-1, keepdim=True) / n
+    # predictor (affine scaling)
+    dx = newton(-dual_res - z + w)
+    dz = -z - z * dx / s_lo
+    dw = -w + w * dx / s_up
+    alpha = _step_to_boundary(s_lo, s_up, z, w, dx, dz, dw).clamp_max(1.0)
+    mu_aff = ((s_lo + alpha * dx) * (z + alpha * dz)
+              + (s_up - alpha * dx) * (w + alpha * dw)).sum(-1, keepdim=True) / n
+    sigma = (mu_aff / mu).clamp(0.0, 1.0) ** 3
+    # corrector with Mehrotra's second-order term
+    r_lo = sigma * mu - s_lo * z - dx * dz
+    r_up = sigma * mu - s_up * w + dx * dw
+    dx = newton(-dual_res + r_lo / s_lo - r_up / s_up)
+    dz = (r_lo - z * dx) / s_lo
+    dw = (r_up + w * dx) / s_up
+    alpha = (0.99 * _step_to_boundary(s_lo, s_up, z, w, dx, dz, dw)).clamp_max(1.0)
+    # a failed factorisation (not expected: the matrix is I + PSD) leaves the frame where it was
+    alpha = torch.where(info.unsqueeze(-1) == 0, alpha, 0.0)
+    return xi + alpha * dx, z + alpha * dz, w + alpha * dw
+
+
+def _step_to_boundary(s_lo, s_up, z, w, dx, dz, dw):
+    """Largest α (per frame, shape ``(b, 1)``) keeping ξ+αdξ ∈ [0,1] and z+αdz, w+αdw ≥ 0."""
+    inf = torch.tensor(torch.inf, dtype=dx.dtype, device=dx.device)
+    ratios = torch.stack([
+        torch.where(dx < 0, -s_lo / dx, inf),
+        torch.where(dx > 0, s_up / dx, inf),
+        torch.where(dz < 0, -z / dz, inf),
+        torch.where(dw < 0, -w / dw, inf),
+    ])
+    return ratios.amin(dim=(0, 2)).unsqueeze(-1)
+
+
+# --------------------------------------------------------------------------------------------
+# polish and warm start: primal active set with exact face solves
+
+
+def _active_set(A, tau, colnorm, dead, xi, at_lo, at_up, *, tol, max_iter):
+    """Active-set iterations from a feasible ``ξ`` with bound masks; returns ξ, masks, iters, converged.
+
+    Frames leave the working batch as soon as they satisfy the stopping rule (module docstring).
+    """
+    n_batch, n_q, n_m = A.shape
+    xi, at_lo, at_up = xi.clone(), at_lo.clone(), at_up.clone()
+    iterations = torch.zeros(n_batch, dtype=torch.long, device=A.device)
+    converged = torch.zeros(n_batch, dtype=torch.bool, device=A.device)
+    inv_norm = torch.where(dead, 0.0, 1.0 / colnorm.clamp_min(torch.finfo(A.dtype).tiny))
+    rcond = 10 * n_q * torch.finfo(A.dtype).eps
+
+    work = torch.arange(n_batch, device=A.device)
+    A_w, tau_w, norm_w, inv_w, dead_w = A, tau, colnorm, inv_norm, dead
+    x, lo, up = xi[work], at_lo[work], at_up[work]
+    for _ in range(max_iter):
+        if work.numel() == 0:
+            break
+        free = ~(lo | up | dead_w)
+        x, lo, up, done = _active_set_step(A_w, tau_w, norm_w, inv_w, x, lo, up, free, tol, rcond)
+        xi[work], at_lo[work], at_up[work] = x, lo, up
+        iterations[work] += 1
+        converged[work] = done
+        if bool(done.any()):
+            keep = ~done
+            work, x, lo, up, A_w, tau_w, norm_w, inv_w, dead_w = (
+                t[keep] for t in (work, x, lo, up, A_w, tau_w, norm_w, inv_w, dead_w))
+    return xi, at_lo, at_up, iterations, converged
+
+
+def _active_set_step(A, tau, colnorm, inv_norm, xi, at_lo, at_up, free, tol, rcond):
+    """One iteration for a working batch; returns the new ξ, masks, and which frames converged."""
+    # minimum-norm least-squares step on the free columns, scaled to unit norm (row space)
+    scale_free = torch.where(free, inv_norm, 0.0)
+    B_free = A * scale_free.unsqueeze(-2)
+    lam, U = torch.linalg.eigh(B_free @ B_free.mT)
+    lam_inv = torch.where(lam > rcond * lam[..., -1:].clamp_min(0.0), 1.0 / lam, 0.0)
+    residual = _matvec(A, xi) - tau
+    y = _matvec(U, lam_inv * _rmatvec(U, residual))
+    step = -scale_free * _rmatvec(B_free, y)
+
+    # ratio test: shorten the step at the first bound it meets
+    inf = torch.tensor(torch.inf, dtype=xi.dtype, device=xi.device)
+    to_bound = torch.where(step < 0, -xi / step, torch.where(step > 0, (1 - xi) / step, inf))
+    to_bound = torch.where(free, to_bound, inf)
+    alpha, blocking = to_bound.min(dim=-1)
+    blocked = alpha < 1
+    alpha = alpha.clamp_max(1.0).unsqueeze(-1)
+    xi = (xi + alpha * step).clamp(0.0, 1.0)
+    hit = torch.zeros_like(free).scatter_(-1, blocking.unsqueeze(-1), blocked.unsqueeze(-1))
+    hit_lo, hit_up = hit & (step < 0), hit & (step > 0)
+    at_lo, at_up = at_lo | hit_lo, at_up | hit_up
+    xi = torch.where(hit_lo, 0.0, torch.where(hit_up, 1.0, xi))
+
+    # after a full step: check the multipliers' signs; release the worst wrong one
+    grad = _rmatvec(A, _matvec(A, xi) - tau) * inv_norm
+    wrong = torch.where(at_lo, -grad, 0.0) + torch.where(at_up, grad, 0.0)
+    worst, release = wrong.max(dim=-1)
+    do_release = ~blocked & (worst > tol)
+    rel = torch.zeros_like(free).scatter_(-1, release.unsqueeze(-1), do_release.unsqueeze(-1))
+    at_lo, at_up = at_lo & ~rel, at_up & ~rel
+    done = ~blocked & ~do_release
+    return xi, at_lo, at_up, done
+
+
+def _kkt_violation(A, tau, colnorm, dead, xi, at_lo, at_up):
+    """``(B,)`` largest relative KKT violation: free gradients and wrongly signed multipliers."""
+    grad = _rmatvec(A, _matvec(A, xi) - tau) / colnorm.clamp_min(torch.finfo(A.dtype).tiny)
+    free = ~(at_lo | at_up | dead)
+    viol = torch.where(free, grad.abs(), 0.0)
+    viol = viol + torch.where(at_lo & ~dead, (-grad).clamp_min(0.0), 0.0)
+    viol = viol + torch.where(at_up & ~dead, grad.clamp_min(0.0), 0.0)
+    return viol.amax(dim=-1)
+
+
+# --------------------------------------------------------------------------------------------
+# differentiation
+
+
+def _attribute_bounds(at_lower: Tensor, at_upper: Tensor, grad_x: Tensor):
+    """Disjoint masks saying which bound a bound muscle's force follows.
+
+    A muscle with lower == upper is held by both; it follows the bound whose multiplier is
+    non-negative (lower where ``G ≥ 0``), so ``dV/d lower + dV/d upper = G`` there.
+    """
+    lower_attr = at_lower & ~(at_upper & (grad_x < 0))
+    upper_attr = at_upper & ~lower_attr
+    return lower_attr, upper_attr
+
+
+class _BoxLSQFunction(torch.autograd.Function):
+    """``(A, τ, lower, upper; x*, masks) ↦ (x*, r = A x* − τ, V = ‖r‖²)`` with the analytic backward.
+
+    ``x*`` and the active masks come from the solver (no gradient); the backward implements the
+    envelope theorem for V and implicit differentiation on the active set for x* and r (module
+    docstring). Its plain-autograd twin is :func:`_box_lsq_naive`.
+    """
+
+    @staticmethod
+    def forward(ctx, A, tau, lower, upper, x_star, at_lower, at_upper):
+        x = x_star.clone()
+        residual = _matvec(A, x) - tau
+        value = (residual * residual).sum(-1)
+        grad_x = 2.0 * _rmatvec(A, residual)
+        lower_attr, upper_attr = _attribute_bounds(at_lower, at_upper, grad_x)
+        ctx.save_for_backward(A, x, residual, grad_x, lower_attr, upper_attr)
+        ctx.set_materialize_grads(False)
+        return x, residual, value
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, g_x, g_residual, g_value):
+        A, x, r, grad_x, lower_attr, upper_attr = ctx.saved_tensors
+        bound = lower_attr | upper_attr
+        g_A = torch.zeros_like(A)
+        g_tau = torch.zeros_like(r)
+        g_bound = torch.zeros_like(x)  # cotangent of the bound muscles' forces x_B
+
+        if g_value is not None:  # envelope theorem
+            c = g_value.unsqueeze(-1)
+            g_tau = g_tau - 2.0 * c * r
+            g_A = g_A + 2.0 * (c * r).unsqueeze(-1) * x.unsqueeze(-2)
+            g_bound = g_bound + c * grad_x
+
+        if g_residual is not None or g_x is not None:  # implicit differentiation on the face
+            free = ~bound
+            proj, pinv_T, pinv = _face_operators(A, free)
+            w_r = torch.zeros_like(r) if g_residual is None else g_residual
+            v_x = torch.zeros_like(x) if g_x is None else g_x
+            v_free = torch.where(free, v_x, 0.0)
+            s = w_r - _matvec(proj, w_r)                 # (I − P_F) w
+            p = pinv(w_r)                                # A_F⁺ w
+            q = pinv_T(v_free)                           # A_F⁺ᵀ v_F
+            zz = pinv(q)                                 # (A_FᵀA_F)⁺ v_F = A_F⁺ A_F⁺ᵀ v_F
+            sq = s - q
+            g_tau = g_tau - sq
+            g_A = g_A + sq.unsqueeze(-1) * x.unsqueeze(-2) - r.unsqueeze(-1) * (p + zz).unsqueeze(-2)
+            g_bound = g_bound + _rmatvec(A, sq) + v_x
+
+        g_bound = torch.where(bound, g_bound, 0.0)
+        g_lower = torch.where(lower_attr, g_bound, 0.0)
+        g_upper = torch.where(upper_attr, g_bound, 0.0)
+        return g_A, g_tau, g_lower, g_upper, None, None, None
+
+
+def _face_operators(A: Tensor, free: Tensor):
+    """Projector ``P_F (..., n_q, n_q)`` and maps ``v ↦ A_F⁺ᵀ v``, ``w ↦ A_F⁺ w`` of the free columns.
+
+    The pseudo-inverse is weighted like the solver's tie-break (free columns scaled to unit
+    norm, ``A_F⁺ = N⁻¹ B_F⁺``); it equals the plain pseudo-inverse when the free columns are
+    independent, the case where x* is differentiable. Computed in the row space from one
+    eigen-decomposition of ``B_F B_Fᵀ``.
+    """
+    n_q = A.shape[-2]
+    norm = torch.linalg.vector_norm(A, dim=-2)
+    inv_norm = torch.where(free & (norm > 0), 1.0 / norm.clamp_min(torch.finfo(A.dtype).tiny), 0.0)
+    B = A * inv_norm.unsqueeze(-2)
+    lam, U = torch.linalg.eigh(B @ B.mT)
+    rank = lam > 10 * n_q * torch.finfo(A.dtype).eps * lam[..., -1:].clamp_min(0.0)
+    lam_inv = torch.where(rank, 1.0 / lam, 0.0)
+    U_rank = U * rank.to(A.dtype).unsqueeze(-2)
+    proj = U_rank @ U_rank.mT
+
+    def m_pinv(v):  # (B Bᵀ)⁺ v
+        return _matvec(U, lam_inv * _rmatvec(U, v))
+
+    def pinv_T(v):  # A_F⁺ᵀ v = (B Bᵀ)⁺ B N⁻¹ v
+        return m_pinv(_matvec(B, inv_norm * v))
+
+    def pinv(w):  # A_F⁺ w = N⁻¹ Bᵀ (B Bᵀ)⁺ w
+        return inv_norm * _rmatvec(B, m_pinv(w))
+
+    return proj, pinv_T, pinv
+
+
+def _box_lsq_naive(A: Tensor, tau: Tensor, lower: Tensor, upper: Tensor,
+                   active_lower: Tensor, active_upper: Tensor):
+    """Plain-autograd twin of :class:`_BoxLSQFunction` (tests only): ``(x*, r, V)`` re-solved on a face.
+
+    Given the active masks (no gradient), solves the free muscles' normal equations
+    ``A_FᵀA_F x_F = A_Fᵀ(τ − A_B x_B)`` with ``torch.linalg.solve`` so autograd differentiates
+    through the solve. Requires independent free columns (a unique x*).
+    """
+    free = ~(active_lower | active_upper)
+    x_bound = torch.where(active_lower, lower, torch.where(active_upper, upper, 0.0))
+    A_free = A * free.to(A.dtype).unsqueeze(-2)
+    rhs = _rmatvec(A_free, tau - _matvec(A, x_bound))
+    gram = A_free.mT @ A_free + torch.diag_embed((~free).to(A.dtype))
+    x_free = torch.linalg.solve(gram, rhs.unsqueeze(-1)).squeeze(-1)
+    x = x_bound + torch.where(free, x_free, 0.0)
+    residual = _matvec(A, x) - tau
+    return x, residual, (residual * residual).sum(-1)
