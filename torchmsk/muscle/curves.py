@@ -670,13 +670,18 @@ class _SegmentedQuinticBezier(nn.Module):
             u = u - (self._poly(ax, u) - x) / self._poly_du(ax, u)
         return u
 
+    @staticmethod
+    def _inside(x: Tensor, x0: Tensor, x1: Tensor) -> Tensor:
+        # torch.where rather than min/max, whose gradient is halved at x == x0 or x1.
+        return torch.where(x < x0, x0, torch.where(x > x1, x1, x))
+
     def _end(self, i: int, x: Tensor) -> Tensor:
         return self.ends[i].to(dtype=x.dtype, device=x.device)
 
     def forward(self, x: Tensor) -> Tensor:
         """y(x), ``(..., n_muscles)``."""
         x0, x1, y0, y1, s0, s1 = (self._end(i, x) for i in range(6))
-        inside = torch.minimum(torch.maximum(x, x0), x1)
+        inside = self._inside(x, x0, x1)
         ax, ay = self._segment_coefficients(inside)
         y = self._poly(ay, self._solve_u(ax, inside))
         return torch.where(x < x0, y0 + s0 * (x - x0), torch.where(x > x1, y1 + s1 * (x - x1), y))
@@ -684,7 +689,7 @@ class _SegmentedQuinticBezier(nn.Module):
     def derivative(self, x: Tensor) -> Tensor:
         """dy/dx = y'(u)/x'(u) inside, the end slopes outside; ``(..., n_muscles)``."""
         x0, x1, _, _, s0, s1 = (self._end(i, x) for i in range(6))
-        inside = torch.minimum(torch.maximum(x, x0), x1)
+        inside = self._inside(x, x0, x1)
         ax, ay = self._segment_coefficients(inside)
         u = self._solve_u(ax, inside)
         d = self._poly_du(ay, u) / self._poly_du(ax, u)

@@ -340,11 +340,12 @@ def _interior_point(A, tau, dead, *, tol, max_iter):
     """Mehrotra predictor–corrector for ``min ½‖A ξ − τ‖²``, ``0 ≤ ξ ≤ 1`` (batch ``(B, ...)``).
 
     Duals ``z`` (for ξ ≥ 0) and ``w`` (for ξ ≤ 1). Stops a frame once its duality gap
-    ``ξᵀz + (1−ξ)ᵀw`` is below ``√tol / 10`` (the scaled objective is O(1)); returns ξ, the
-    active-set estimate (``z > ξ``, ``w > 1 − ξ``), and the iterations per frame.
+    ``ξᵀz + (1−ξ)ᵀw`` is below ``tol`` (the scaled objective is O(1)), close enough for the
+    active-set estimate (``z > ξ``, ``w > 1 − ξ``) to need one polishing step in most frames;
+    returns ξ, that estimate, and the iterations per frame.
     """
     n_batch, n_q, n_m = A.shape
-    gap_tol = math.sqrt(tol) / 10
+    gap_tol = tol
     xi = torch.full((n_batch, n_m), 0.5, dtype=A.dtype, device=A.device)
     grad = _rmatvec(A, _matvec(A, xi) - tau)
     zeta = grad.abs().mean(-1, keepdim=True).clamp_min(1e-2)
@@ -434,36 +435,38 @@ def _active_set(A, tau, colnorm, dead, xi, at_lo, at_up, *, tol, max_iter):
     iterations = torch.zeros(n_batch, dtype=torch.long, device=A.device)
     converged = torch.zeros(n_batch, dtype=torch.bool, device=A.device)
     inv_norm = torch.where(dead, 0.0, 1.0 / colnorm.clamp_min(torch.finfo(A.dtype).tiny))
-    rcond = 10 * n_q * torch.finfo(A.dtype).eps
 
     work = torch.arange(n_batch, device=A.device)
-    A_w, tau_w, norm_w, inv_w, dead_w = A, tau, colnorm, inv_norm, dead
+    A_w, inv_w, dead_w, tau_w = A, inv_norm, dead, tau
     x, lo, up = xi[work], at_lo[work], at_up[work]
+    precise = torch.zeros_like(work, dtype=torch.bool)
     for _ in range(max_iter):
         if work.numel() == 0:
             break
-        free = ~(lo | up | dead_w)
-        x, lo, up, done = _active_set_step(A_w, tau_w, norm_w, inv_w, x, lo, up, free, tol, rcond)
+        x, lo, up, done, precise = _active_set_step(A_w, tau_w, inv_w, dead_w, x, lo, up, precise, tol)
         xi[work], at_lo[work], at_up[work] = x, lo, up
         iterations[work] += 1
         converged[work] = done
         if bool(done.any()):
             keep = ~done
-            work, x, lo, up, A_w, tau_w, norm_w, inv_w, dead_w = (
-                t[keep] for t in (work, x, lo, up, A_w, tau_w, norm_w, inv_w, dead_w))
+            work, x, lo, up, precise, A_w, tau_w, inv_w, dead_w = (
+                t[keep] for t in (work, x, lo, up, precise, A_w, tau_w, inv_w, dead_w))
     return xi, at_lo, at_up, iterations, converged
 
 
-def _active_set_step(A, tau, colnorm, inv_norm, xi, at_lo, at_up, free, tol, rcond):
-    """One iteration for a working batch; returns the new ξ, masks, and which frames converged."""
-    # minimum-norm least-squares step on the free columns, scaled to unit norm (row space)
+def _active_set_step(A, tau, inv_norm, dead, xi, at_lo, at_up, precise, tol):
+    """One iteration for a working batch; returns ξ, the masks, which frames converged, ``precise``.
+
+    ``precise`` marks frames whose face solve goes through an SVD of ``B_F`` instead of the
+    eigen-decomposition of ``B_F B_Fᵀ``: the latter squares the condition number, so nearly
+    dependent free columns (σ below ~√ε σ_max) are lost, which a free gradient above ``tol``
+    after a full step reveals; such a frame switches to the SVD for its remaining iterations.
+    """
+    free = ~(at_lo | at_up | dead)
     scale_free = torch.where(free, inv_norm, 0.0)
     B_free = A * scale_free.unsqueeze(-2)
-    lam, U = torch.linalg.eigh(B_free @ B_free.mT)
-    lam_inv = torch.where(lam > rcond * lam[..., -1:].clamp_min(0.0), 1.0 / lam, 0.0)
     residual = _matvec(A, xi) - tau
-    y = _matvec(U, lam_inv * _rmatvec(U, residual))
-    step = -scale_free * _rmatvec(B_free, y)
+    step = -scale_free * _min_norm_solve(B_free, residual, precise)
 
     # ratio test: shorten the step at the first bound it meets
     inf = torch.tensor(torch.inf, dtype=xi.dtype, device=xi.device)
@@ -471,22 +474,42 @@ def _active_set_step(A, tau, colnorm, inv_norm, xi, at_lo, at_up, free, tol, rco
     to_bound = torch.where(free, to_bound, inf)
     alpha, blocking = to_bound.min(dim=-1)
     blocked = alpha < 1
-    alpha = alpha.clamp_max(1.0).unsqueeze(-1)
-    xi = (xi + alpha * step).clamp(0.0, 1.0)
+    xi = (xi + alpha.clamp_max(1.0).unsqueeze(-1) * step).clamp(0.0, 1.0)
     hit = torch.zeros_like(free).scatter_(-1, blocking.unsqueeze(-1), blocked.unsqueeze(-1))
     hit_lo, hit_up = hit & (step < 0), hit & (step > 0)
     at_lo, at_up = at_lo | hit_lo, at_up | hit_up
     xi = torch.where(hit_lo, 0.0, torch.where(hit_up, 1.0, xi))
 
-    # after a full step: check the multipliers' signs; release the worst wrong one
+    # after a full step: stationarity of the free muscles, then the multipliers' signs
     grad = _rmatvec(A, _matvec(A, xi) - tau) * inv_norm
+    free_ok = torch.where(free, grad.abs(), 0.0).amax(dim=-1) <= tol
+    go_precise = ~blocked & ~free_ok & ~precise
     wrong = torch.where(at_lo, -grad, 0.0) + torch.where(at_up, grad, 0.0)
     worst, release = wrong.max(dim=-1)
-    do_release = ~blocked & (worst > tol)
+    do_release = ~blocked & ~go_precise & (worst > tol)
     rel = torch.zeros_like(free).scatter_(-1, release.unsqueeze(-1), do_release.unsqueeze(-1))
     at_lo, at_up = at_lo & ~rel, at_up & ~rel
-    done = ~blocked & ~do_release
-    return xi, at_lo, at_up, done
+    done = ~blocked & ~go_precise & ~do_release
+    return xi, at_lo, at_up, done, precise | go_precise
+
+
+def _min_norm_solve(B: Tensor, r: Tensor, precise: Tensor) -> Tensor:
+    """``B⁺ r`` for ``B (b, n_q, n_m)``, ``r (b, n_q)``: row-space eigen-decomposition, or SVD where ``precise``.
+
+    Singular values below ``10 n_q ε`` (eigen) / ``n_m ε`` (SVD) times the largest count as zero,
+    so exactly dependent muscles (e.g. two crossing only the same joint) share the step.
+    """
+    n_q, n_m = B.shape[-2:]
+    eps = torch.finfo(B.dtype).eps
+    lam, U = torch.linalg.eigh(B @ B.mT)
+    lam_inv = torch.where(lam > 10 * n_q * eps * lam[..., -1:].clamp_min(0.0), 1.0 / lam, 0.0)
+    out = _rmatvec(B, _matvec(U, lam_inv * _rmatvec(U, r)))
+    idx = precise.nonzero().squeeze(-1)
+    if idx.numel():
+        U, S, Vh = torch.linalg.svd(B[idx], full_matrices=False)
+        s_inv = torch.where(S > n_m * eps * S[..., :1], 1.0 / S, 0.0)
+        out[idx] = _rmatvec(Vh, s_inv * _rmatvec(U, r[idx]))
+    return out
 
 
 def _kkt_violation(A, tau, colnorm, dead, xi, at_lo, at_up):
@@ -574,27 +597,24 @@ def _face_operators(A: Tensor, free: Tensor):
 
     The pseudo-inverse is weighted like the solver's tie-break (free columns scaled to unit
     norm, ``A_F⁺ = N⁻¹ B_F⁺``); it equals the plain pseudo-inverse when the free columns are
-    independent, the case where x* is differentiable. Computed in the row space from one
-    eigen-decomposition of ``B_F B_Fᵀ``.
+    independent, the case where x* is differentiable. One SVD of ``B_F`` (not of ``B_F B_Fᵀ``,
+    whose squared condition number would lose nearly dependent columns).
     """
-    n_q = A.shape[-2]
+    n_q, n_m = A.shape[-2:]
     norm = torch.linalg.vector_norm(A, dim=-2)
     inv_norm = torch.where(free & (norm > 0), 1.0 / norm.clamp_min(torch.finfo(A.dtype).tiny), 0.0)
     B = A * inv_norm.unsqueeze(-2)
-    lam, U = torch.linalg.eigh(B @ B.mT)
-    rank = lam > 10 * n_q * torch.finfo(A.dtype).eps * lam[..., -1:].clamp_min(0.0)
-    lam_inv = torch.where(rank, 1.0 / lam, 0.0)
+    U, S, Vh = torch.linalg.svd(B, full_matrices=False)
+    rank = S > n_m * torch.finfo(A.dtype).eps * S[..., :1]
+    s_inv = torch.where(rank, 1.0 / S, 0.0)
     U_rank = U * rank.to(A.dtype).unsqueeze(-2)
     proj = U_rank @ U_rank.mT
 
-    def m_pinv(v):  # (B Bᵀ)⁺ v
-        return _matvec(U, lam_inv * _rmatvec(U, v))
+    def pinv_T(v):  # A_F⁺ᵀ v = U S⁺ Vᵀ N⁻¹ v
+        return _matvec(U, s_inv * _matvec(Vh, inv_norm * v))
 
-    def pinv_T(v):  # A_F⁺ᵀ v = (B Bᵀ)⁺ B N⁻¹ v
-        return m_pinv(_matvec(B, inv_norm * v))
-
-    def pinv(w):  # A_F⁺ w = N⁻¹ Bᵀ (B Bᵀ)⁺ w
-        return inv_norm * _rmatvec(B, m_pinv(w))
+    def pinv(w):  # A_F⁺ w = N⁻¹ V S⁺ Uᵀ w
+        return inv_norm * _rmatvec(Vh, s_inv * _rmatvec(U, w))
 
     return proj, pinv_T, pinv
 

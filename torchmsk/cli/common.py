@@ -1,0 +1,50 @@
+"""Pieces shared by the command-line tools: default data, model/motion loading, option parsing."""
+from __future__ import annotations
+
+import argparse
+
+from ..errors import ConfigError
+
+# The embedded default: OpenSim's gait2392 scaled to subject01, and that subject's walk.
+DEFAULT_MODEL = "opensim-models/Pipelines/Gait2392_Simbody/OutputReference/subject01_simbody.osim"
+DEFAULT_MOTION = "opensim-models/Pipelines/Gait2392_Simbody/subject01_walk1_ik.mot"
+DEFAULT_EXTERNAL_LOADS = "opensim-models/Pipelines/Gait2392_Simbody/subject01_walk1_grf.xml"
+
+
+def add_model_args(p: argparse.ArgumentParser, motion: bool = True) -> None:
+    p.add_argument("--model", default=DEFAULT_MODEL,
+                   help="OpenSim .osim model: a path or a data key under $TORCHMSK_DATA "
+                        f"(default: {DEFAULT_MODEL})")
+    p.add_argument("--skip", action="append", default=[], metavar="TAG",
+                   help="leave out model elements with this tag instead of failing (repeatable)")
+    if motion:
+        p.add_argument("--motion", default=DEFAULT_MOTION,
+                       help=f"OpenSim .mot/.sto coordinates (default: {DEFAULT_MOTION})")
+        p.add_argument("--ignore-unknown-columns", action="store_true",
+                       help="ignore motion columns that are not model coordinates")
+        p.add_argument("--missing-default", action="store_true",
+                       help="hold coordinates the motion lacks at their default values")
+
+
+def load(args, motion: bool = True):
+    from ..io.motion import read_motion
+    from ..model.model import load_model
+    model = load_model(args.model, skip=args.skip)
+    if not motion:
+        return model, None
+    return model, read_motion(args.motion)
+
+
+def motion_to_q(args, model, mot):
+    return mot.to_model(model, missing="default" if args.missing_default else "error",
+                        unknown="ignore" if args.ignore_unknown_columns else "error")
+
+
+def float_list(text: str, name: str, n: int | None = None) -> list[float]:
+    try:
+        values = [float(x) for x in text.split(",") if x.strip() != ""]
+    except ValueError:
+        raise ConfigError(f"{name}: expected comma-separated numbers, got {text!r}") from None
+    if n is not None and len(values) != n:
+        raise ConfigError(f"{name}: expected {n} comma-separated numbers, got {text!r}")
+    return values

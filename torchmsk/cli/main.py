@@ -1,0 +1,36 @@
+"""The ``torchmsk`` command: OpenSim-like analysis tools and the experiment runner."""
+from __future__ import annotations
+
+import argparse
+import sys
+
+from ..errors import TorchmskError
+from . import inspect_model, muscles
+
+TOOLS = [inspect_model, muscles]
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="torchmsk", description=__doc__)
+    sub = p.add_subparsers(dest="tool", metavar="TOOL")
+    for tool in TOOLS:
+        tool.add_parser(sub)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    p = parser()
+    args = p.parse_args(argv)
+    if not getattr(args, "run", None):
+        p.print_help()
+        return 2
+    try:
+        return int(args.run(args) or 0)
+    except TorchmskError as e:
+        print(f"torchmsk {args.tool}: error: {e}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
