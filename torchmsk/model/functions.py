@@ -143,6 +143,9 @@ class FunctionBank(nn.Module):
         self.register_buffer("coeffs", torch.tensor(coeffs, dtype=torch.float64))
         self.register_buffer("base", torch.tensor(base, dtype=torch.float64))
         self.register_buffer("inputs", torch.tensor(list(inputs), dtype=torch.long))
+        # OpenSim evaluates x == last knot on the last inner segment (it matters for d²f only)
+        last = [b[-1] if len(b) > 1 else np.nan for b, _ in tables]
+        self.register_buffer("last_break", torch.tensor(last, dtype=torch.float64))
         self.register_buffer("_powers", torch.arange(D, dtype=torch.float64))
         self.n_functions = F
 
@@ -164,6 +167,7 @@ class FunctionBank(nn.Module):
         lead = x.shape[:-1]
         xf = x.reshape(-1, F).transpose(0, 1).contiguous()              # (F, N)
         seg = torch.searchsorted(self.breaks, xf.detach(), right=True)   # (F, N) in [0, K]
+        seg = seg - (xf.detach() == self.last_break[:, None]).long()
         rows = torch.arange(F, device=q.device)[:, None]
         c = self.coeffs[rows, seg]                                       # (F, N, D)
         dx = xf - self.base[rows, seg]
