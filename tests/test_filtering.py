@@ -272,7 +272,7 @@ def test_other_misuse_raises():
     with pytest.raises(MotionError, match="outside the samples' range"):
         spline_derivatives(times, values, at=[times[-1] + 0.01])
     with pytest.raises(MotionError, match="outside the samples' range"):
-        prepare_coordinates(times, values, 6.0, at=[times[0] - 0.01])
+        prepare_coordinates(times, values, 6.0, at=[times[0] - 0.05])
     with pytest.raises(ConfigError, match="derivative order"):
         spline_derivatives(times, values, orders=(6,))
     jittered = times + np.where(np.arange(times.size) % 2, 1e-4, 0.0)

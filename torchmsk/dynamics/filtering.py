@@ -364,10 +364,12 @@ def prepare_coordinates(times, q, lowpass_hz: float | None = None, at=None) -> t
     cols, layout = _columns(v, t.size, "q")
     _check_finite(cols, "q")
     where = t if at is None else _numpy64(at, "at").reshape(-1)
-    _check_within(where, t)
     knots, samples = t, cols
     if lowpass_hz is not None:
         knots, samples, _, _ = _opensim_filter(t, cols, lowpass_hz, "q")
+    # ID's grid times may precede the data by a rounding of one step; allow one step either side
+    step = float(np.min(np.diff(t)))
+    _check_within(where, np.array([t[0] - step, t[-1] + step]))
     spline = _natural_quintic(knots, samples)
     return tuple(_like(_restore(spline(where, nu=order), layout), q) for order in (0, 1, 2))
 

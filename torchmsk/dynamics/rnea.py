@@ -1,0 +1,210 @@
+"""Inverse dynamics: the recursive Newton–Euler algorithm for OpenSim's function-based joints.
+
+For coordinates q, speeds q̇ and accelerations q̈ ``(..., n_q)`` it returns the generalized forces
+τ ``(..., n_q)`` that the model's actuators must supply, in OpenSim's units and order (N·m for
+rotational, N for translational coordinates) — what OpenSim's InverseDynamicsTool reports:
+τ = M(q) q̈ + c(q, q̇) − g(q) − (external loads mapped to coordinates).
+
+Joints are exact, not linearised: every ``SpatialTransform`` axis carries its function's value and
+first two derivatives (spline knee translations, coupled coordinates), so the joint's velocity
+and acceleration include the f'' q̇² terms. The forward pass runs over tree depth levels (root to
+leaves) computing body angular/linear velocities and accelerations in ground; the backward pass
+sums each subtree's wrench (about the ground origin) and projects it onto each joint axis through
+the joint frame's origin. No loop over frames or bodies: batched over leading dims.
+
+Coupled coordinates (``CoordinateCouplerConstraint``): their values, speeds and accelerations are
+set from the independent ones (q̇_d = s f' q̇_i, q̈_d = s (f'' q̇_i² + f' q̈_i)). As in OpenSim
+(``calcResidualForceIgnoringConstraints``) each coordinate gets its own residual force; with
+``fold=True`` the dependent ones are folded into their independent coordinates by the chain rule
+(the generalized force the independent coordinate must supply when the constraint holds).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from ..model.kinematics import axis_angle_matrix, compose, rotate, skew
+
+__all__ = ["inverse_dynamics", "coupled_derivatives", "BodyLoads", "mass_matrix", "fold_generalized"]
+
+
+@dataclass
+class BodyLoads:
+    """External loads on bodies, all in ground: forces ``force (..., n, 3)`` applied at points
+    ``point (..., n, 3)`` on bodies ``body (n,)`` (model body indices), plus free torques
+    ``torque (..., n, 3)``."""
+    body: torch.Tensor
+    force: torch.Tensor
+    point: torch.Tensor
+    torque: torch.Tensor
+
+    @staticmethod
+    def cat(loads: list["BodyLoads"]) -> "BodyLoads | None":
+        loads = [l for l in loads if l is not None]
+        if not loads:
+            return None
+        if len(loads) == 1:
+            return loads[0]
+        shape = torch.broadcast_shapes(*[l.force.shape[:-2] for l in loads])
+
+        def b(x):
+            return x.expand(shape + x.shape[-2:])
+        return BodyLoads(torch.cat([l.body for l in loads]), torch.cat([b(l.force) for l in loads], -2),
+                         torch.cat([b(l.point) for l in loads], -2), torch.cat([b(l.torque) for l in loads], -2))
+
+
+def coupled_derivatives(model, q, qd, qdd):
+    """q, q̇, q̈ with the dependent (coupled) coordinates following their independent ones."""
+    if len(model.coupler_dependent) == 0:
+        return q, qd, qdd
+    if model._coupler_chained:
+        raise NotImplementedError("inverse dynamics through chained couplers is not implemented")
+    f, d1, d2 = model.couplers(q, order=2)
+    s = model.coupler_scale
+    ind, dep = model.coupler_independent, model.coupler_dependent
+    qdi, qddi = qd[..., ind], qdd[..., ind]
+    q = q.index_copy(-1, dep, s * f)
+    qd = qd.index_copy(-1, dep, s * d1 * qdi)
+    qdd = qdd.index_copy(-1, dep, s * (d2 * qdi * qdi + d1 * qddi))
+    return q, qd, qdd
+
+
+def fold_generalized(model, q, tau):
+    """Fold dependent coordinates' generalized forces into their independent ones (chain rule)."""
+    if len(model.coupler_dependent) == 0:
+        return tau
+    d1 = model.couplers(q, order=1)[1] * model.coupler_scale
+    tau = tau.index_add(-1, model.coupler_independent, tau[..., model.coupler_dependent] * d1)
+    return tau.index_fill(-1, model.coupler_dependent, 0.0)
+
+
+def _per_axis(x, column, n_q):
+    """Gather per-axis rates from per-coordinate ones: ``x (..., n_q)`` -> ``(..., nj, 3)`` for the
+    axes listed in ``column`` (flattened (joint, coordinate) index as in Model._rot_column)."""
+    nj = column.numel() // 3
+    padded = torch.cat([x, x.new_zeros(x.shape[:-1] + (1,))], -1)            # dummy column n_q
+    idx = column % (n_q + 1)
+    return padded[..., idx].unflatten(-1, (nj, 3))
+
+
+def inverse_dynamics(model, q: torch.Tensor, qd: torch.Tensor, qdd: torch.Tensor, *,
+                     gravity: torch.Tensor | None = None, loads: BodyLoads | None = None,
+                     fold: bool = False) -> torch.Tensor:
+    """Generalized forces τ ``(..., n_q)`` for ``q, qd, qdd (..., n_q)``.
+
+    Args:
+        model: a :class:`torchmsk.Model`.
+        gravity: ``(3,)`` or ``(..., 3)`` in ground; default the model's.
+        loads: external loads (e.g. measured ground reactions, springs) acting on the bodies.
+        fold: fold coupled coordinates' forces into their independent coordinates.
+    """
+    model.check_q(q)
+    q, qd, qdd = coupled_derivatives(model, q, qd, qdd)
+    g = model.gravity if gravity is None else gravity
+    nq = model.n_q
+    f0, f1, f2 = model.joint_functions(q, order=2)
+    v = f0.unflatten(-1, (-1, 6))
+    d1 = f1.unflatten(-1, (-1, 6))
+    d2 = f2.unflatten(-1, (-1, 6))
+    # coordinate speed/acceleration driving each axis
+    qd_r = _per_axis(qd, model._rot_column, nq)
+    qd_t = _per_axis(qd, model._lin_column, nq)
+    qdd_r = _per_axis(qdd, model._rot_column, nq)
+    qdd_t = _per_axis(qdd, model._lin_column, nq)
+    th_d = torch.cat([d1[..., :3] * qd_r, d1[..., 3:] * qd_t], -1)                 # axis rates
+    th_dd = torch.cat([d2[..., :3] * qd_r ** 2 + d1[..., :3] * qdd_r,
+                       d2[..., 3:] * qd_t ** 2 + d1[..., 3:] * qdd_t], -1)
+
+    a = model.joint_axes                                                           # (nj, 6, 3)
+    R1 = axis_angle_matrix(a[:, 0], v[..., 0])
+    R12 = R1 @ axis_angle_matrix(a[:, 1], v[..., 1])
+    R_FM = R12 @ axis_angle_matrix(a[:, 2], v[..., 2])
+    p_FM = (v[..., 3:, None] * a[:, 3:]).sum(-2)
+    u0 = a[:, 0].expand(R1.shape[:-1])
+    u1 = rotate(R1, a[:, 1])
+    u2 = rotate(R12, a[:, 2])
+    w1 = u0 * th_d[..., 0:1]
+    w12 = w1 + u1 * th_d[..., 1:2]
+    wJ = w12 + u2 * th_d[..., 2:3]                                                 # in F
+    dwJ = (u0 * th_dd[..., 0:1] + u1 * th_dd[..., 1:2] + torch.cross(w1, u1, dim=-1) * th_d[..., 1:2]
+           + u2 * th_dd[..., 2:3] + torch.cross(w12, u2, dim=-1) * th_d[..., 2:3])
+    tJ = (a[:, 3:] * th_d[..., 3:, None]).sum(-2)
+    dtJ = (a[:, 3:] * th_dd[..., 3:, None]).sum(-2)
+    R_FC, p_FC = compose(R_FM, p_FM, model.child_R, model.child_p)
+    R_PC, p_PC = compose(model.parent_R, model.parent_p, R_FC, p_FC)
+
+    lead = q.shape[:-1]
+    nb = len(model.body_names)
+    R = torch.eye(3, dtype=q.dtype, device=q.device).expand(lead + (nb, 3, 3))
+    z = q.new_zeros(lead + (nb, 3))
+    p, w, v_o, al, a_o = z, z, z, z, z
+    a_o = a_o - (g.unsqueeze(-2) if g.dim() > 1 else g)   # gravity: ground accelerates upward
+    nj = len(model.joint_names)
+    oM_all = q.new_zeros(lead + (nj, 3))
+    axis_w = q.new_zeros(lead + (nj, 3, 3))         # rotation axes in ground (columns k)
+    axis_t = q.new_zeros(lead + (nj, 3, 3))         # translation axes in ground
+    for level in model.levels:
+        par, ch = model.joint_parent[level], model.joint_child[level]
+        Rp, pp, wp, vp, alp, ap = (R[..., par, :, :], p[..., par, :], w[..., par, :],
+                                   v_o[..., par, :], al[..., par, :], a_o[..., par, :])
+        R_WF = Rp @ model.parent_R[level]
+        oM = pp + rotate(Rp, rotate(model.parent_R[level], p_FM[..., level, :]) + model.parent_p[level])
+        wJ_g = rotate(R_WF, wJ[..., level, :])
+        tJ_g = rotate(R_WF, tJ[..., level, :])
+        wc = wp + wJ_g
+        alc = alp + torch.cross(wp, wJ_g, dim=-1) + rotate(R_WF, dwJ[..., level, :])
+        rM = oM - pp
+        vM = vp + torch.cross(wp, rM, dim=-1) + tJ_g
+        aM = (ap + torch.cross(alp, rM, dim=-1) + torch.cross(wp, vM - vp, dim=-1)
+              + torch.cross(wp, tJ_g, dim=-1) + rotate(R_WF, dtJ[..., level, :]))
+        Rc, pc = compose(Rp, pp, R_PC[..., level, :, :], p_PC[..., level, :])
+        rc = pc - oM
+        vc = vM + torch.cross(wc, rc, dim=-1)
+        ac = aM + torch.cross(alc, rc, dim=-1) + torch.cross(wc, torch.cross(wc, rc, dim=-1), dim=-1)
+        R, p = R.index_copy(-3, ch, Rc), p.index_copy(-2, ch, pc)
+        w, v_o, al, a_o = (w.index_copy(-2, ch, wc), v_o.index_copy(-2, ch, vc),
+                           al.index_copy(-2, ch, alc), a_o.index_copy(-2, ch, ac))
+        oM_all = oM_all.index_copy(-2, level, oM)
+        axis_w = axis_w.index_copy(-3, level, R_WF @ torch.stack([u0[..., level, :], u1[..., level, :],
+                                                                   u2[..., level, :]], -1))
+        axis_t = axis_t.index_copy(-3, level, R_WF @ a[level, 3:].transpose(-1, -2))
+
+    # Newton–Euler wrench of each body (about the ground origin), ground excluded
+    r = rotate(R, model.body_com)
+    c = p + r
+    a_c = a_o + torch.cross(al, r, dim=-1) + torch.cross(w, torch.cross(w, r, dim=-1), dim=-1)
+    force = model.body_mass[:, None] * a_c
+    I_w = R @ model.body_inertia @ R.transpose(-1, -2)
+    moment = rotate(I_w, al) + torch.cross(w, rotate(I_w, w), dim=-1) + torch.cross(c, force, dim=-1)
+    if loads is not None:
+        x = loads.point
+        force = force.index_add(-2, loads.body, -loads.force.expand(lead + loads.force.shape[-2:]))
+        m_ext = torch.cross(x, loads.force, dim=-1) + loads.torque
+        moment = moment.index_add(-2, loads.body, -m_ext.expand(lead + m_ext.shape[-2:]))
+    # backward pass: subtree sums, leaves to root
+    for level in reversed(model.levels):
+        par, ch = model.joint_parent[level], model.joint_child[level]
+        force = force.index_add(-2, par, force[..., ch, :])
+        moment = moment.index_add(-2, par, moment[..., ch, :])
+    f_sub = force[..., model.joint_child, :]                                      # (..., nj, 3)
+    n_sub = moment[..., model.joint_child, :] - torch.cross(oM_all, f_sub, dim=-1)  # about o_M
+    tau_r = (axis_w * n_sub[..., :, None]).sum(-2) * d1[..., :3]                   # (..., nj, 3)
+    tau_t = (axis_t * f_sub[..., :, None]).sum(-2) * d1[..., 3:]
+    out = q.new_zeros(lead + (nj * (nq + 1),))
+    out = out.index_add(-1, model._rot_column, tau_r.flatten(-2))
+    out = out.index_add(-1, model._lin_column, tau_t.flatten(-2))
+    tau = out.unflatten(-1, (nj, nq + 1))[..., :nq].sum(-2)
+    return fold_generalized(model, q, tau) if fold else tau
+
+
+def mass_matrix(model, q: torch.Tensor) -> torch.Tensor:
+    """Joint-space mass matrix ``(..., n_q, n_q)`` from the body Jacobians,
+    M = Σ_b m_b J_c,bᵀ J_c,b + J_ω,bᵀ I_b J_ω,b (couplers folded in, i.e. with respect to the
+    independent coordinates)."""
+    kin = model.kinematics(q, jacobians=True)
+    r = rotate(kin.R, model.body_com)
+    Jc = kin.Jv - skew(r) @ kin.Jw
+    I_w = kin.R @ model.body_inertia @ kin.R.transpose(-1, -2)
+    M = (model.body_mass[:, None, None] * Jc.transpose(-1, -2) @ Jc).sum(-3)
+    return M + (kin.Jw.transpose(-1, -2) @ I_w @ kin.Jw).sum(-3)

@@ -1,0 +1,169 @@
+"""OpenSim ``ExternalLoads`` XML files and their data (e.g. measured ground reaction forces).
+
+An ``ExternalLoads`` file lists ``ExternalForce``s: which body a force is applied to, in which
+frames its force and point are expressed, and the column prefixes (``force_identifier``,
+``point_identifier``, ``torque_identifier``) of the three x/y/z columns in the ``datafile``
+(a ``.mot``). As OpenSim's ExternalForce does, each column is interpolated in time by an
+interpolating natural cubic spline (``GCVSpline`` of degree 3 with zero error variance).
+"""
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from scipy.interpolate import CubicSpline
+
+from ..errors import ModelError, MotionError
+from .storage import Storage, read_storage
+from .xmltree import parse_xml
+
+__all__ = ["ExternalForceSpec", "ExternalLoads", "read_external_loads"]
+
+
+@dataclass
+class ExternalForceSpec:
+    name: str
+    body: str
+    force_frame: str
+    point_frame: str
+    force_columns: list[str]
+    point_columns: list[str] | None
+    torque_columns: list[str] | None
+
+
+def _columns(storage: Storage, prefix: str | None, what: str, where: str) -> list[str] | None:
+    if not prefix:
+        return None
+    picked = [l for l in storage.labels if l.startswith(prefix) and len(l) == len(prefix) + 1
+              and l[-1].lower() in "xyz"]
+    if len(picked) != 3:
+        picked = [l for l in storage.labels if l.startswith(prefix)]
+    if len(picked) != 3:
+        raise MotionError(f"{where}: {what} identifier {prefix!r} must match exactly 3 columns of "
+                          f"{storage.file}, found {picked}")
+    return picked
+
+
+class ExternalLoads:
+    """External forces from an ExternalLoads XML and its data file, evaluated at any times."""
+
+    def __init__(self, forces: list[ExternalForceSpec], data: Storage, file: str = ""):
+        self.forces = forces
+        self.data = data
+        self.file = file
+        self._splines: dict[str, CubicSpline] = {}
+
+    @property
+    def time_range(self) -> tuple[float, float]:
+        return float(self.data.time[0]), float(self.data.time[-1])
+
+    def _spline(self, label: str):
+        if label not in self._splines:
+            t, y = self.data.time, self.data.column(label)
+            if not np.all(np.isfinite(y)):
+                k = int(np.argmax(~np.isfinite(y)))
+                raise MotionError(f"{self.data.file}: column {label!r} is {y[k]} at t={t[k]:g}")
+            self._splines[label] = (CubicSpline(t, y, bc_type="natural") if len(t) >= 4
+                                    else (lambda x, t=t, y=y: np.interp(x, t, y)))
+        return self._splines[label]
+
+    def sample(self, labels: list[str], times: np.ndarray) -> np.ndarray:
+        return np.stack([self._spline(l)(times) for l in labels], -1)
+
+    def check_covers(self, times: np.ndarray) -> None:
+        lo, hi = self.time_range
+        eps = 1e-6
+        if times.min() < lo - eps or times.max() > hi + eps:
+            raise MotionError(
+                f"{self.file}: the load data {self.data.file} cover {lo:g}..{hi:g} s but the motion "
+                f"needs {times.min():g}..{times.max():g} s; pass a time range inside the data")
+
+    def check_model(self, model) -> None:
+        for f in self.forces:
+            for frame in (f.body, f.force_frame, f.point_frame):
+                if frame not in model.body_index:
+                    raise ModelError(f"{self.file}: ExternalForce {f.name!r} names body {frame!r}, "
+                                     f"which model {model.spec.name!r} does not have")
+
+    def body_loads(self, model, times, kin=None, dtype=None, device=None):
+        """The loads at ``times`` (T,) as :class:`torchmsk.dynamics.rnea.BodyLoads` in ground.
+
+        ``kin``: the model's :class:`~torchmsk.model.Kinematics` at those times, needed only when
+        a force or point is expressed in a body frame.
+        """
+        from ..dynamics.rnea import BodyLoads
+        self.check_model(model)
+        times = np.asarray(times, dtype=float)
+        self.check_covers(times)
+        dtype = dtype or model.dtype
+        device = device or model.device
+
+        def t(x):
+            return torch.as_tensor(x, dtype=dtype, device=device)
+        forces, points, torques = [], [], []
+        for f in self.forces:
+            F = t(self.sample(f.force_columns, times))
+            P = t(self.sample(f.point_columns, times)) if f.point_columns else t(np.zeros((len(times), 3)))
+            M = t(self.sample(f.torque_columns, times)) if f.torque_columns else torch.zeros_like(F)
+            body = model.body_index[f.body]
+            for frame, which in ((f.force_frame, "force"), (f.point_frame, "point")):
+                if frame != "ground" and kin is None:
+                    raise MotionError(f"{self.file}: {f.name} {which} is expressed in {frame!r}; "
+                                      f"kinematics are needed")
+            if f.force_frame != "ground":
+                Rf = kin.R[..., model.body_index[f.force_frame], :, :]
+                F, M = (Rf @ F[..., None])[..., 0], (Rf @ M[..., None])[..., 0]
+            if not f.point_columns:
+                P = kin.p[..., body, :] if kin is not None else P
+            elif f.point_frame != "ground":
+                i = model.body_index[f.point_frame]
+                P = (kin.R[..., i, :, :] @ P[..., None])[..., 0] + kin.p[..., i, :]
+            forces.append(F)
+            points.append(P)
+            torques.append(M)
+        body = torch.tensor([model.body_index[f.body] for f in self.forces], device=device)
+        return BodyLoads(body, torch.stack(forces, -2), torch.stack(points, -2), torch.stack(torques, -2))
+
+
+def read_external_loads(path: str | os.PathLike, datafile: str | os.PathLike | None = None) -> ExternalLoads:
+    """Read an OpenSim ExternalLoads XML (any format version) and its data file.
+
+    Args:
+        path: the XML (a path or data key).
+        datafile: the data file, if not the one the XML names (resolved beside the XML).
+    """
+    from ..data import resolve
+    path = str(resolve(path))
+    root = parse_xml(path)
+    node = root if root.tag == "ExternalLoads" else root.find("ExternalLoads")
+    if node is None:
+        raise ModelError(f"{path}: no <ExternalLoads> element")
+    name = datafile or (node.child_text("datafile") or "").strip()
+    if not name:
+        raise ModelError(f"{path}: <datafile> is empty; give the data file")
+    data_path = name if os.path.isabs(name) or os.path.exists(name) else os.path.join(os.path.dirname(path), name)
+    if not os.path.exists(data_path):
+        raise MotionError(f"{path}: data file {name!r} not found (looked at {data_path})")
+    data = read_storage(data_path)
+    forces = []
+    objects = node.find("objects")
+    for f in ([] if objects is None else objects.children):
+        if f.tag != "ExternalForce":
+            raise f.error(f"unknown element <{f.tag}> in ExternalLoads (expected ExternalForce)")
+        if f.bool("isDisabled", False) or not f.bool("appliesForce", True):
+            continue
+        where = f.where()
+        body = (f.child_text("applied_to_body") or "").strip()
+        if not body:
+            raise f.error("ExternalForce without <applied_to_body>")
+        forces.append(ExternalForceSpec(
+            f.name or "", body, (f.child_text("force_expressed_in_body") or "ground").strip(),
+            (f.child_text("point_expressed_in_body") or "ground").strip(),
+            _columns(data, (f.child_text("force_identifier") or "").strip(), "force", where),
+            _columns(data, (f.child_text("point_identifier") or "").strip(), "point", where),
+            _columns(data, (f.child_text("torque_identifier") or "").strip(), "torque", where)))
+        if forces[-1].force_columns is None:
+            raise f.error("ExternalForce without <force_identifier>")
+    return ExternalLoads(forces, data, path)
