@@ -5,9 +5,9 @@ import argparse
 import sys
 
 from ..errors import TorchmskError
-from . import inspect_model, muscles
+from . import inspect_model, inverse_dynamics, muscles
 
-TOOLS = [inspect_model, muscles]
+TOOLS = [inspect_model, muscles, inverse_dynamics]
 
 
 def parser() -> argparse.ArgumentParser:

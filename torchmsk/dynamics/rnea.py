@@ -26,7 +26,7 @@ import torch
 
 from ..model.kinematics import axis_angle_matrix, compose, rotate, skew
 
-__all__ = ["inverse_dynamics", "coupled_derivatives", "BodyLoads", "mass_matrix", "fold_generalized"]
+__all__ = ["inverse_dynamics", "Dynamics", "coupled_derivatives", "BodyLoads", "mass_matrix", "fold_generalized"]
 
 
 @dataclass
@@ -88,9 +88,20 @@ def _per_axis(x, column, n_q):
     return padded[..., idx].unflatten(-1, (nj, 3))
 
 
+@dataclass
+class Dynamics:
+    """:func:`inverse_dynamics` with ``full=True``: τ ``(..., n_q)`` and the *net external wrench*
+    the motion needs from its surroundings beyond the given loads — ``force (..., 3)`` and
+    ``moment (..., 3)`` about the ground origin (the rate of change of the model's momentum minus
+    gravity and the given loads), i.e. what the ground must supply."""
+    tau: torch.Tensor
+    force: torch.Tensor
+    moment: torch.Tensor
+
+
 def inverse_dynamics(model, q: torch.Tensor, qd: torch.Tensor, qdd: torch.Tensor, *,
                      gravity: torch.Tensor | None = None, loads: BodyLoads | None = None,
-                     fold: bool = False) -> torch.Tensor:
+                     fold: bool = False, full: bool = False):
     """Generalized forces τ ``(..., n_q)`` for ``q, qd, qdd (..., n_q)``.
 
     Args:
@@ -98,6 +109,7 @@ def inverse_dynamics(model, q: torch.Tensor, qd: torch.Tensor, qdd: torch.Tensor
         gravity: ``(3,)`` or ``(..., 3)`` in ground; default the model's.
         loads: external loads (e.g. measured ground reactions, springs) acting on the bodies.
         fold: fold coupled coordinates' forces into their independent coordinates.
+        full: return a :class:`Dynamics` with the net external wrench as well.
     """
     model.check_q(q)
     q, qd, qdd = coupled_derivatives(model, q, qd, qdd)
@@ -195,7 +207,11 @@ def inverse_dynamics(model, q: torch.Tensor, qd: torch.Tensor, qdd: torch.Tensor
     out = out.index_add(-1, model._rot_column, tau_r.flatten(-2))
     out = out.index_add(-1, model._lin_column, tau_t.flatten(-2))
     tau = out.unflatten(-1, (nj, nq + 1))[..., :nq].sum(-2)
-    return fold_generalized(model, q, tau) if fold else tau
+    if fold:
+        tau = fold_generalized(model, q, tau)
+    if full:  # every body's wrench has been summed into ground (body 0)
+        return Dynamics(tau, force[..., 0, :], moment[..., 0, :])
+    return tau
 
 
 def mass_matrix(model, q: torch.Tensor) -> torch.Tensor:

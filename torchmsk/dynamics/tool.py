@@ -57,3 +57,46 @@ def prepare_motion(model, motion, *, lowpass_hz: float | None = None, time_range
     def t(x):
         return torch.as_tensor(x, dtype=model.dtype, device=model.device)
     return PreparedMotion(at, model.enforce_couplers(t(q)), t(qd), t(qdd))
+
+
+@dataclass
+class InverseDynamicsResult:
+    """What :func:`run_inverse_dynamics` computed: generalized forces ``tau (T, n_q)`` at
+    ``time (T,)``, and when the ground reactions were estimated, the :class:`Balance`."""
+    time: np.ndarray
+    tau: torch.Tensor
+    balance: object | None = None
+    loads: object | None = None
+
+
+def run_inverse_dynamics(model, prepared: PreparedMotion, *, external_loads=None, gravity=None,
+                         contact=None, extra_loads=None) -> InverseDynamicsResult:
+    """OpenSim's InverseDynamicsTool on a prepared motion.
+
+    With ``external_loads`` (an :class:`~torchmsk.io.external_loads.ExternalLoads`), the measured
+    loads are applied. Without, the ground reactions are estimated by the paper's ground model
+    (``contact``: a :class:`~torchmsk.dynamics.contact.GroundContact`, default one fitted to the
+    motion: plane height and treadmill speed estimated, phases from height and speed).
+    ``extra_loads``: further :class:`BodyLoads` (springs, ...) applied in both cases.
+    """
+    from .contact import GroundContact
+    from .rnea import BodyLoads, inverse_dynamics
+    g = model.gravity if gravity is None else torch.as_tensor(gravity, dtype=model.dtype, device=model.device)
+    kin = model.kinematics(prepared.q)
+    if external_loads is not None:
+        measured = external_loads.body_loads(model, prepared.time, kin)
+        loads = BodyLoads.cat([measured, extra_loads])
+        tau = inverse_dynamics(model, prepared.q, prepared.qd, prepared.qdd, gravity=g, loads=loads)
+        return InverseDynamicsResult(prepared.time, tau, None, measured)
+    need = inverse_dynamics(model, prepared.q, prepared.qd, prepared.qdd, gravity=g,
+                            loads=extra_loads, full=True)
+    if contact is None:
+        contact = GroundContact(model).to(dtype=model.dtype, device=model.device)
+        x = contact.positions(kin)
+        contact.fit_plane_height(x)
+    x = contact.positions(kin)
+    phases = contact.phases_from_motion(x, prepared.time)
+    balance = contact.balance(kin, need.force, need.moment, phases, model.center_of_mass(prepared.q), g)
+    loads = BodyLoads.cat([balance.loads, extra_loads])
+    tau = inverse_dynamics(model, prepared.q, prepared.qd, prepared.qdd, gravity=g, loads=loads)
+    return InverseDynamicsResult(prepared.time, tau, balance, balance.loads)

@@ -80,6 +80,18 @@ class ExternalLoads:
                 f"{self.file}: the load data {self.data.file} cover {lo:g}..{hi:g} s but the motion "
                 f"needs {times.min():g}..{times.max():g} s; pass a time range inside the data")
 
+    def _check_units(self, f: ExternalForceSpec, F, P, origin, reach: float = 3.0) -> None:
+        """A loaded point metres away from the body it acts on means wrong units (e.g. mm)."""
+        loaded = F.norm(dim=-1) > 10.0
+        if not loaded.any():
+            return
+        far = (P - origin).norm(dim=-1)[loaded].max()
+        if far > reach:
+            raise MotionError(
+                f"{self.file}: ExternalForce {f.name!r} acts {float(far):.1f} m from body "
+                f"{f.body!r} (columns {f.point_columns} of {self.data.file}); point data must be "
+                f"in metres in the frame {f.point_frame!r} — are they millimetres?")
+
     def check_model(self, model) -> None:
         for f in self.forces:
             for frame in (f.body, f.force_frame, f.point_frame):
@@ -120,6 +132,8 @@ class ExternalLoads:
             elif f.point_frame != "ground":
                 i = model.body_index[f.point_frame]
                 P = (kin.R[..., i, :, :] @ P[..., None])[..., 0] + kin.p[..., i, :]
+            if kin is not None and f.point_columns:
+                self._check_units(f, F, P, kin.p[..., body, :])
             forces.append(F)
             points.append(P)
             torques.append(M)

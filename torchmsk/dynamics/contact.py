@@ -1,0 +1,339 @@
+"""Ground contact, the zero-moment point and the balance violation (paper §6.1–6.2, eq. 8).
+
+The ground can support the body only through the feet in contact. For the net wrench a motion
+needs from the ground (force f and moment m, from :func:`~torchmsk.dynamics.rnea.inverse_dynamics`
+with ``full=True``):
+
+- the **zero-moment point** (ZMP) is the point p of the ground plane (point o, unit normal n)
+  about which the ground moment has no tangential part: p = o + n × m_o / (f·n), m_o the moment
+  about o;
+- the **support polygon** is the convex hull of the in-contact contact points, projected onto the
+  plane;
+- the **balance violation** s = τ+ (eq. 8) is the least moment to add so that the ground's part of
+  the wrench acts inside the polygon: the tangential moment about p*, the polygon point nearest
+  to the ZMP. Zero when the ZMP is inside. A pulling (negative normal) force and any wrench needed
+  in flight cannot come from the ground: they are reported as the infeasible ``force_residual``
+  (and, in flight, the whole moment about the COM's projection counts in s).
+- **double support**: the ground wrench is split between the feet in proportion to the inverse of
+  each foot's distance from the centre of mass projected (along gravity) onto the ground (§6.1).
+
+All functions are batched over leading dims and differentiable (the polygon's combinatorics are
+piecewise constant; distances and moments are smooth inside each piece).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from ..errors import ConfigError
+from .rnea import BodyLoads
+
+__all__ = ["ContactPoint", "GroundPlane", "GroundContact", "Balance", "default_contact_points",
+           "zero_moment_point", "closest_point_in_hull"]
+
+
+@dataclass(frozen=True)
+class ContactPoint:
+    name: str
+    body: str
+    location: tuple[float, float, float]
+    foot: str          # "right" | "left"
+
+
+# Sole points of Delp's foot (gait2392 and the models built on it: calcn and toes bodies, right
+# side; z mirrored on the left), from the foot.vtp / bofoot.vtp meshes: heel, first and fifth
+# metatarsal heads, hallux and fifth toe. Scaled by the body's mesh scale factors.
+_DELP_FOOT = {
+    "calcn": [("heel_medial", (0.012, -0.010, -0.010)), ("heel_lateral", (0.012, -0.010, 0.012)),
+              ("meta1", (0.165, -0.010, -0.028)), ("meta5", (0.150, -0.010, 0.022))],
+    "toes": [("hallux", (0.055, -0.009, -0.022)), ("toe5", (0.030, -0.009, 0.035))],
+}
+
+
+def default_contact_points(model) -> list[ContactPoint]:
+    """Sole contact points on the feet of models with Delp-style ``calcn_r/l`` and ``toes_r/l``
+    bodies (gait2392, Rajagopal2016, Hamner2010, ...), scaled like the bodies' meshes."""
+    points = []
+    for side, suffix, mirror in (("right", "_r", 1.0), ("left", "_l", -1.0)):
+        for part, pts in _DELP_FOOT.items():
+            body = part + suffix
+            if body not in model.body_index:
+                continue
+            spec = model.spec.body(body)
+            scale = np.asarray(spec.meshes[0].scale if spec.meshes else (1.0, 1.0, 1.0))
+            for name, loc in pts:
+                x = np.array(loc) * np.array([1.0, 1.0, mirror]) * scale
+                points.append(ContactPoint(f"{name}{suffix}", body, tuple(x), side))
+    if not points:
+        raise ConfigError(f"model {model.spec.name!r} has no calcn_r/l or toes_r/l bodies: give "
+                          f"contact points explicitly (body, location, foot)")
+    return points
+
+
+class GroundPlane(nn.Module):
+    """A ground plane through ``point`` with unit ``normal`` (any orientation)."""
+
+    def __init__(self, normal=(0.0, 1.0, 0.0), point=(0.0, 0.0, 0.0)):
+        super().__init__()
+        n = torch.as_tensor(normal, dtype=torch.float64)
+        if n.shape != (3,) or n.norm() == 0:
+            raise ConfigError(f"ground normal must be a non-zero 3-vector, got {normal}")
+        n = n / n.norm()
+        helper = torch.tensor([1.0, 0.0, 0.0], dtype=torch.float64)
+        if abs(float(n @ helper)) > 0.9:
+            helper = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)
+        e1 = torch.linalg.cross(helper, n)
+        e1 = e1 / e1.norm()
+        e2 = torch.linalg.cross(n, e1)
+        self.register_buffer("normal", n)
+        self.register_buffer("point", torch.as_tensor(point, dtype=torch.float64).reshape(3))
+        self.register_buffer("basis", torch.stack([e1, e2]))          # (2, 3) in-plane axes
+
+    def height(self, x: torch.Tensor) -> torch.Tensor:
+        """Signed distance of points ``(..., 3)`` above the plane."""
+        return (x - self.point) @ self.normal
+
+    def to_plane(self, x: torch.Tensor) -> torch.Tensor:
+        """In-plane coordinates ``(..., 2)`` of the points' orthogonal projections."""
+        return (x - self.point) @ self.basis.T
+
+    def from_plane(self, uv: torch.Tensor) -> torch.Tensor:
+        return self.point + uv @ self.basis
+
+    def project_along(self, x: torch.Tensor, direction: torch.Tensor) -> torch.Tensor:
+        """Points ``(..., 3)`` moved along ``direction`` (3,) onto the plane."""
+        d = direction / direction.norm()
+        denom = d @ self.normal
+        if abs(float(denom)) < 1e-9:
+            raise ConfigError("gravity is parallel to the ground plane: cannot project the COM")
+        return x - (self.height(x) / denom)[..., None] * d
+
+
+def zero_moment_point(plane: GroundPlane, force: torch.Tensor, moment: torch.Tensor,
+                      min_normal: float = 1e-6) -> torch.Tensor:
+    """ZMP ``(..., 3)`` of a ground wrench (``force``, ``moment`` about the ground origin, (..., 3))
+    on ``plane``: p = o + n × m_o / (f·n) with f·n floored at ``min_normal`` newtons."""
+    n, o = plane.normal, plane.point
+    m_o = moment - torch.linalg.cross(o.expand_as(force), force)
+    fn = (force @ n).clamp(min=min_normal)
+    return o + torch.linalg.cross(n.expand_as(m_o), m_o) / fn[..., None]
+
+
+def closest_point_in_hull(p: torch.Tensor, pts: torch.Tensor, mask: torch.Tensor
+                          ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Closest point of the convex hull of the active 2-D points to ``p``.
+
+    Args:
+        p: ``(..., 2)``; pts: ``(..., K, 2)``; mask: ``(..., K)`` bool (at least one True where
+            the result is used).
+    Returns:
+        (closest ``(..., 2)``, inside ``(...,)`` bool). For p outside the hull the closest point
+        lies on a hull edge, hence on the nearest of all segments between active points (every
+        segment lies inside the hull), so the search over all pairs is exact for small K.
+    """
+    K = pts.shape[-2]
+    a = pts[..., :, None, :].expand(pts.shape[:-2] + (K, K, 2))          # segment starts i
+    b = pts[..., None, :, :].expand(pts.shape[:-2] + (K, K, 2))          # segment ends j
+    ab = b - a
+    L2 = (ab * ab).sum(-1)
+    t = ((p[..., None, None, :] - a) * ab).sum(-1) / torch.where(L2 > 0, L2, torch.ones_like(L2))
+    t = t.clamp(0.0, 1.0)
+    c = a + t[..., None] * ab
+    d2 = ((p[..., None, None, :] - c) ** 2).sum(-1)
+    pair = mask[..., :, None] & mask[..., None, :]
+    d2 = torch.where(pair, d2, torch.full_like(d2, torch.inf))
+    best = d2.flatten(-2).argmin(-1)
+    closest = torch.gather(c.flatten(-3, -2), -2, best[..., None, None].expand(best.shape + (1, 2)))[..., 0, :]
+    # inside: no hull edge has p strictly outside. Edge (i, j) is a hull edge when every active
+    # point lies on its left (cross >= 0); p is outside it when cross(ab, p - a) < 0.
+    rel = pts[..., :, None, None, :] - a[..., None, :, :, :]               # (..., K(pt), K, K, 2)
+    cr = ab[..., None, :, :, 0] * rel[..., 1] - ab[..., None, :, :, 1] * rel[..., 0]
+    tol = 1e-12
+    all_left = ((cr >= -tol) | ~mask[..., :, None, None]).all(-3)        # (..., K, K)
+    edge = pair & (L2 > 0) & all_left
+    cp = ab[..., 0] * (p[..., None, None, 1] - a[..., 1]) - ab[..., 1] * (p[..., None, None, 0] - a[..., 0])
+    outside_edge = edge & (cp < -tol)
+    n_active = mask.sum(-1)
+    has_area = edge.any(-1).any(-1) & (n_active >= 3)
+    inside = has_area & ~outside_edge.any(-1).any(-1)
+    return torch.where(inside[..., None], p, closest), inside
+
+
+@dataclass
+class Balance:
+    """Per-frame ground contact and balance of a motion (see :meth:`GroundContact.balance`)."""
+    contact: torch.Tensor          # (..., K) bool: contact points in contact
+    points: torch.Tensor           # (..., K, 3) contact points in ground
+    zmp: torch.Tensor              # (..., 3) on the plane
+    cop: torch.Tensor              # (..., 3) the nearest polygon point to the ZMP (= ZMP inside)
+    inside: torch.Tensor           # (...,) bool: ZMP inside the support polygon
+    s: torch.Tensor                # (..., 3) balance violation τ+ (N·m), eq. 8
+    force_residual: torch.Tensor   # (..., 3) force the ground cannot give (pulling, flight)
+    loads: BodyLoads               # the ground reactions, split between the feet
+    weights: torch.Tensor          # (..., 2) right/left share of the ground wrench
+
+
+class GroundContact(nn.Module):
+    """Contact points on the feet, contact phases, and the paper's ground model.
+
+    Args:
+        model: the :class:`torchmsk.Model`.
+        points: contact points (default :func:`default_contact_points`).
+        plane: the ground plane (default: normal opposite to gravity through the origin).
+        height_threshold: a point is in contact when it is less than this (m) above the plane ...
+        speed_threshold: ... and moves slower than this (m/s) relative to the ground — for phases
+            detected from motion.
+        ground_velocity: velocity (3,) of the ground surface, e.g. a treadmill belt (m/s); None
+            estimates it from the motion (the median velocity of the points near the ground; the
+            subject01 walk, for one, is on a treadmill moving at ~1.15 m/s).
+        split: how double support shares the ground wrench: ``"com"`` — the paper's rule, in
+            proportion to the inverse distance of each foot from the centre of mass projected on
+            the ground; ``"zmp"`` — the same with the distance from the zero-moment point, which
+            follows the transfer of weight from the trailing to the leading foot.
+    """
+
+    def __init__(self, model, points: list[ContactPoint] | None = None, plane: GroundPlane | None = None,
+                 height_threshold: float = 0.04, speed_threshold: float = 0.6,
+                 ground_velocity=None, split: str = "zmp"):
+        super().__init__()
+        points = default_contact_points(model) if points is None else list(points)
+        for c in points:
+            if c.body not in model.body_index:
+                raise ConfigError(f"contact point {c.name!r} is on body {c.body!r}, which model "
+                                  f"{model.spec.name!r} does not have")
+            if c.foot not in ("right", "left"):
+                raise ConfigError(f"contact point {c.name!r}: foot must be 'right' or 'left'")
+        self.names = [c.name for c in points]
+        self.register_buffer("body", torch.tensor([model.body_index[c.body] for c in points]))
+        self.register_buffer("local", torch.tensor([c.location for c in points], dtype=torch.float64))
+        self.register_buffer("foot", torch.tensor([0 if c.foot == "right" else 1 for c in points]))
+        if plane is None:
+            g = model.gravity
+            plane = GroundPlane((-g / g.norm()).tolist())
+        self.plane = plane
+        self.height_threshold = height_threshold
+        self.speed_threshold = speed_threshold
+        self.ground_velocity = (None if ground_velocity is None else
+                                torch.as_tensor(ground_velocity, dtype=torch.float64))
+        self.estimated_ground_velocity = None
+        if split not in ("com", "zmp"):
+            raise ConfigError(f"split must be 'com' (the paper) or 'zmp', got {split!r}")
+        self.split = split
+
+    def positions(self, kin) -> torch.Tensor:
+        """Contact points in ground ``(..., K, 3)``."""
+        return (kin.R[..., self.body, :, :] @ self.local[..., None])[..., 0] + kin.p[..., self.body, :]
+
+    def fit_plane_height(self, x: torch.Tensor, quantile: float = 0.02) -> None:
+        """Move the plane along its normal to the level of the lowest contact points of a
+        captured motion ``x (T, K, 3)`` (the ``quantile`` of each point's height, lowest point):
+        captured feet rarely sit exactly on the lab's floor."""
+        h = self.plane.height(x.detach()).reshape(-1, x.shape[-2])
+        level = torch.quantile(h, quantile, dim=0).min()
+        self.plane.point.add_(level * self.plane.normal)
+
+    def phases_from_motion(self, x: torch.Tensor, times) -> torch.Tensor:
+        """Contact from height and speed of the points ``x (T, K, 3)`` over time ``(T,)``:
+        ``(T, K)`` bool. Speeds by central differences (not differentiable; phases are data)."""
+        x = x.detach()
+        h = self.plane.height(x)
+        low = h < self.height_threshold
+        v = self._velocity(x, times)
+        belt = self.ground_velocity
+        if belt is None:  # "auto": the median velocity of low points (a treadmill's belt)
+            belt = v[low].median(0).values if low.any() else v.new_zeros(3)
+            belt = belt - (belt @ self.plane.normal) * self.plane.normal
+            self.estimated_ground_velocity = belt
+        return low & ((v - belt).norm(dim=-1) < self.speed_threshold)
+
+    @staticmethod
+    def _velocity(x: torch.Tensor, times) -> torch.Tensor:
+        t = torch.as_tensor(np.asarray(times, float), dtype=x.dtype, device=x.device)
+        if x.shape[0] < 2:
+            return torch.zeros_like(x)
+        return torch.gradient(x, spacing=(t,), dim=0)[0]
+
+    def phases_from_loads(self, x: torch.Tensor, loads: BodyLoads, threshold: float = 20.0) -> torch.Tensor:
+        """Contact of each point where the measured load on its foot pushes with more than
+        ``threshold`` newtons along the plane normal: ``(..., K)`` bool."""
+        push = loads.force @ self.plane.normal                                # (..., n_loads)
+        foot_of_load = torch.full((len(loads.body),), -1, dtype=torch.long, device=x.device)
+        for i, b in enumerate(loads.body.tolist()):
+            hit = (self.body == b).nonzero()
+            if len(hit):
+                foot_of_load[i] = self.foot[hit[0, 0]]
+        on = torch.zeros(push.shape[:-1] + (2,), dtype=torch.bool, device=x.device)
+        for f in (0, 1):
+            sel = foot_of_load == f
+            if sel.any():
+                on[..., f] = (push[..., sel] > threshold).any(-1)
+        return on[..., self.foot] & (self.plane.height(x) < 2 * self.height_threshold)
+
+    def balance(self, kin, force: torch.Tensor, moment: torch.Tensor, contact: torch.Tensor,
+                com: torch.Tensor, gravity: torch.Tensor, eps: float = 1e-3) -> Balance:
+        """The paper's ground model for a required ground wrench.
+
+        Args:
+            kin: model kinematics at the frames; force, moment: ``(..., 3)`` net wrench the
+                motion needs from the ground (moment about the ground origin); contact
+                ``(..., K)`` bool; com ``(..., 3)`` the model's centre of mass; gravity ``(3,)``.
+        """
+        plane = self.plane
+        x = self.positions(kin)
+        n = plane.normal
+        any_contact = contact.any(-1)
+        zmp = zero_moment_point(plane, force, moment)
+        uv = plane.to_plane(x)
+        hull_mask = torch.where(any_contact[..., None], contact, torch.ones_like(contact))
+        cop_uv, inside = closest_point_in_hull(plane.to_plane(zmp), uv, hull_mask)
+        cop = plane.from_plane(cop_uv)
+        inside = inside & any_contact
+        fn = force @ n
+        pushing = any_contact & (fn > 0)
+        # tangential moment about the nearest support point (exactly 0 at the ZMP itself)
+        m_cop = moment - torch.linalg.cross(cop, force)
+        m_tan = m_cop - (m_cop @ n)[..., None] * n
+        com_g = plane.project_along(com, gravity)
+        m_com = moment - torch.linalg.cross(com_g, force)
+        s = torch.where(pushing[..., None], m_tan, torch.where(any_contact[..., None], m_tan, m_com))
+        # the ground cannot pull; in flight it gives nothing
+        f_bad = torch.where(any_contact[..., None], torch.clamp(-fn, min=0.0)[..., None] * -n, force)
+        # inverse-distance split between the feet (§6.1): foot i takes the share w_i of the force
+        W, centres, foot_masks = [], [], []
+        ref_uv = plane.to_plane(com_g) if self.split == "com" else cop_uv
+        for f in (0, 1):
+            m = contact & (self.foot == f)
+            cnt = m.sum(-1)
+            centre = (uv * m[..., None]).sum(-2) / cnt.clamp(min=1)[..., None]
+            d = (centre - ref_uv).norm(dim=-1)
+            W.append(torch.where(cnt > 0, 1.0 / (d + eps), torch.zeros_like(d)))
+            centres.append(centre)
+            foot_masks.append(torch.where(cnt[..., None] > 0, m, torch.ones_like(m)))
+        W = torch.stack(W, -1)
+        W = W / W.sum(-1, keepdim=True).clamp(min=1e-12)
+        # each foot's centre of pressure: nearest to its centre such that the shares' weighted mean
+        # is the (feasible) ZMP — parallel forces w_i f at c_i then give the ZMP's moment — kept
+        # inside its own foot
+        mean = sum(W[..., f:f + 1] * centres[f] for f in (0, 1))
+        mu = (cop_uv - mean) / (W ** 2).sum(-1, keepdim=True).clamp(min=1e-12)
+        cops = [closest_point_in_hull(centres[f] + W[..., f:f + 1] * mu, uv, foot_masks[f])[0]
+                for f in (0, 1)]
+        m_normal = (m_cop @ n)[..., None] * n
+        feet = [f for f in (0, 1) if bool((self.foot == f).any())]
+        applied = torch.zeros_like(moment)
+        forces, points = [], []
+        for f in feet:
+            F = W[..., f:f + 1] * force
+            P = plane.from_plane(cops[f])
+            forces.append(F)
+            points.append(P)
+            applied = applied + torch.linalg.cross(P, F) + W[..., f:f + 1] * m_normal
+        leftover = moment - applied        # the balance violation (and any CoP clamping) as torque
+        torques = [W[..., f:f + 1] * (m_normal + leftover) for f in feet]
+        bodies = [self.body[(self.foot == f).nonzero()[0, 0]] for f in feet]
+        loads = BodyLoads(torch.stack(bodies), torch.stack(forces, -2), torch.stack(points, -2),
+                          torch.stack(torques, -2))
+        return Balance(contact, x, zmp, cop, inside, s, f_bad, loads, W)
