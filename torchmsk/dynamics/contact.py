@@ -225,7 +225,7 @@ class GroundContact(nn.Module):
 
     def positions(self, kin) -> torch.Tensor:
         """Contact points in ground ``(..., K, 3)``."""
-        return (kin.R[..., self.body, :, :] @ self.local[..., None])[..., 0] + kin.p[..., self.body, :]
+        return (kin.R.index_select(-3, self.body) @ self.local[..., None])[..., 0] + kin.p.index_select(-2, self.body)
 
     def fit_plane_height(self, x: torch.Tensor, quantile: float = 0.02) -> None:
         """Move the plane along its normal to the level of the lowest contact points of a

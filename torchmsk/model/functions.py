@@ -163,15 +163,14 @@ class FunctionBank(nn.Module):
             z = q.new_zeros(q.shape[:-1] + (0,))
             return [z] * (order + 1)
         zero = q.new_zeros(q.shape[:-1] + (1,))
-        x = torch.cat([q, zero], dim=-1)[..., torch.where(self.inputs < 0, q.shape[-1], self.inputs)]
+        x = torch.cat([q, zero], dim=-1).index_select(-1, torch.where(self.inputs < 0, q.shape[-1], self.inputs))
         lead = x.shape[:-1]
         xf = x.reshape(-1, F).transpose(0, 1).contiguous()              # (F, N)
         seg = torch.searchsorted(self.breaks, xf.detach(), right=True)   # (F, N) in [0, K]
         seg = seg - (xf.detach() == self.last_break[:, None]).long()
-        rows = torch.arange(F, device=q.device)[:, None]
-        c = self.coeffs[rows, seg]                                       # (F, N, D)
-        dx = xf - self.base[rows, seg]
-        D = c.shape[-1]
+        D = self.coeffs.shape[-1]
+        c = torch.gather(self.coeffs, 1, seg[..., None].expand(F, seg.shape[1], D))   # (F, N, D)
+        dx = xf - torch.gather(self.base, 1, seg)
         # Horner for value and derivatives
         out = []
         for k in range(order + 1):

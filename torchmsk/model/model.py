@@ -98,8 +98,21 @@ class Model(nn.Module):
         self.register_buffer("joint_parent", torch.tensor(parent_body, dtype=torch.long))
         self.register_buffer("joint_child", torch.tensor(child_body, dtype=torch.long))
         self._levels = self._tree_levels(spec, parent_body, child_body)
+        # Per level: the joints, and where each joint's parent body sits in the previous level's
+        # output (level -1 is ground alone). Levels are computed as separate tensors and joined
+        # once at the end, in body order (no scattered writes into a full-size tensor per level).
+        position = {0: 0}
+        order = [0]
         for d, level in enumerate(self._levels):
             self.register_buffer(f"_level{d}", torch.tensor(level, dtype=torch.long))
+            self.register_buffer(f"_lpar{d}", torch.tensor([position[parent_body[j]] for j in level],
+                                                           dtype=torch.long))
+            for k, j in enumerate(level):
+                position[child_body[j]] = k
+            order += [child_body[j] for j in level]
+        rank = {b: i for i, b in enumerate(order)}
+        self.register_buffer("_body_order", torch.tensor([rank[b] for b in range(len(order))],
+                                                         dtype=torch.long))
 
         # -- coupled coordinates -----------------------------------------------------------------
         order = self._coupler_order(spec)
@@ -193,8 +206,13 @@ class Model(nn.Module):
         return order
 
     @property
-    def levels(self) -> list[torch.Tensor]:
-        return [getattr(self, f"_level{d}") for d in range(len(self._levels))]
+    def levels(self) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """Per tree depth: (joint indices, index of each joint's parent in the previous level)."""
+        return [(getattr(self, f"_level{d}"), getattr(self, f"_lpar{d}")) for d in range(len(self._levels))]
+
+    def join_levels(self, per_level: list[torch.Tensor], dim: int) -> torch.Tensor:
+        """Concatenate per-level body tensors (ground first) along ``dim`` into body order."""
+        return torch.cat(per_level, dim).index_select(dim, self._body_order)
 
     @property
     def dtype(self) -> torch.dtype:
@@ -287,31 +305,31 @@ class Model(nn.Module):
         R_FM, p_FM, w, lin = self._joint_motion(q, jacobians)
         R_FC, p_FC = compose(R_FM, p_FM, self.child_R, self.child_p)
         R_PC, p_PC = compose(self.parent_R, self.parent_p, R_FC, p_FC)
-        nb = len(self.body_names)
-        R = torch.eye(3, dtype=q.dtype, device=q.device).expand(q.shape[:-1] + (nb, 3, 3))
-        p = q.new_zeros(q.shape[:-1] + (nb, 3))
+        lead = q.shape[:-1]
+        Rs = [torch.eye(3, dtype=q.dtype, device=q.device).expand(lead + (1, 3, 3))]
+        ps = [q.new_zeros(lead + (1, 3))]
         if jacobians:
-            Wj, Lj = self._scatter_axes(w, self._rot_column), self._scatter_axes(lin, self._lin_column)         # (..., nj, 3, n_q) in F
-            Jw = q.new_zeros(q.shape[:-1] + (nb, 3, self.n_q))
-            Jv = q.new_zeros(q.shape[:-1] + (nb, 3, self.n_q))
-        for level in self.levels:
-            parent, child = self.joint_parent[level], self.joint_child[level]
-            Rp, pp = R[..., parent, :, :], p[..., parent, :]
-            Rc, pc = compose(Rp, pp, R_PC[..., level, :, :], p_PC[..., level, :])
+            Wj, Lj = self._scatter_axes(w, self._rot_column), self._scatter_axes(lin, self._lin_column)
+            Jws = [q.new_zeros(lead + (1, 3, self.n_q))]
+            Jvs = [q.new_zeros(lead + (1, 3, self.n_q))]
+        for level, lpar in self.levels:
+            Rp, pp = Rs[-1].index_select(-3, lpar), ps[-1].index_select(-2, lpar)
+            Rc, pc = compose(Rp, pp, R_PC.index_select(-3, level), p_PC.index_select(-2, level))
             if jacobians:
-                R_WF = Rp @ self.parent_R[level]
-                o_M = pp + rotate(Rp, rotate(self.parent_R[level], p_FM[..., level, :]) + self.parent_p[level])
-                wj = R_WF @ Wj[..., level, :, :]
-                Jw_p, Jv_p = Jw[..., parent, :, :], Jv[..., parent, :, :]
-                Jw_c = Jw_p + wj
-                Jv_c = (Jv_p - skew(pc - pp) @ Jw_p - skew(pc - o_M) @ wj
-                        + R_WF @ Lj[..., level, :, :])
-                Jw = Jw.index_copy(-3, child, Jw_c)
-                Jv = Jv.index_copy(-3, child, Jv_c)
-            R = R.index_copy(-3, child, Rc)
-            p = p.index_copy(-2, child, pc)
+                parent_R, parent_p = self.parent_R[level], self.parent_p[level]
+                R_WF = Rp @ parent_R
+                o_M = pp + rotate(Rp, rotate(parent_R, p_FM.index_select(-2, level)) + parent_p)
+                wj = R_WF @ Wj.index_select(-3, level)
+                Jw_p, Jv_p = Jws[-1].index_select(-3, lpar), Jvs[-1].index_select(-3, lpar)
+                Jws.append(Jw_p + wj)
+                Jvs.append(Jv_p - skew(pc - pp) @ Jw_p - skew(pc - o_M) @ wj
+                           + R_WF @ Lj.index_select(-3, level))
+            Rs.append(Rc)
+            ps.append(pc)
+        R, p = self.join_levels(Rs, -3), self.join_levels(ps, -2)
         if not jacobians:
             return Kinematics(q, R, p)
+        Jw, Jv = self.join_levels(Jws, -3), self.join_levels(Jvs, -3)
         if fold:
             Jw, Jv = self.fold_couplers(q, Jw), self.fold_couplers(q, Jv)
         return Kinematics(q, R, p, Jw, Jv)
@@ -338,13 +356,13 @@ class Model(nn.Module):
 
     def point_jacobians(self, kin: "Kinematics", body: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
         """Jacobians ``(..., n, 3, n_q)`` of points ``x`` (..., n, 3) in ground fixed on ``body`` (n,)."""
-        r = x - kin.p[..., body, :]
-        return kin.Jv[..., body, :, :] - skew(r) @ kin.Jw[..., body, :, :]
+        r = x - kin.p.index_select(-2, body)
+        return kin.Jv.index_select(-3, body) - skew(r) @ kin.Jw.index_select(-3, body)
 
     def points_in_ground(self, R: torch.Tensor, p: torch.Tensor, body: torch.Tensor,
                          local: torch.Tensor) -> torch.Tensor:
         """Points fixed on bodies ``body`` (n,) at ``local`` (..., n, 3) -> ground (..., n, 3)."""
-        return apply(R[..., body, :, :], p[..., body, :], local)
+        return apply(R.index_select(-3, body), p.index_select(-2, body), local)
 
     def markers(self, q: torch.Tensor) -> torch.Tensor:
         """Marker positions in ground ``(..., n_markers, 3)``."""

@@ -113,8 +113,8 @@ class MusclePaths(nn.Module):
         """
         if local is None:
             local = self.point_locations(q)
-        ground = apply(R[..., self.point_body, :, :], p[..., self.point_body, :], local)
-        pts = ground[..., self.layout, :]
+        ground = apply(R.index_select(-3, self.point_body), p.index_select(-2, self.point_body), local)
+        pts = self._layout(ground)
         active = self.valid.expand(q.shape[:-1] + self.valid.shape)
         if len(self.cond_rows):
             value = q[..., self.cond_coord]
@@ -122,8 +122,12 @@ class MusclePaths(nn.Module):
             flat = torch.ones(q.shape[:-1] + (self.point_body.shape[0],), dtype=torch.bool,
                               device=q.device)
             flat = flat.index_copy(-1, self.cond_rows, on)
-            active = active & flat[..., self.layout]
+            active = active & flat.index_select(-1, self.layout.flatten()).unflatten(-1, self.layout.shape)
         return pts, active
+
+    def _layout(self, x: torch.Tensor) -> torch.Tensor:
+        """Per-point rows ``(..., n_points, C)`` -> padded muscle layout ``(..., M, P, C)``."""
+        return x.index_select(-2, self.layout.flatten()).unflatten(-2, self.layout.shape)
 
     def segments(self, pts: torch.Tensor, active: torch.Tensor) -> torch.Tensor:
         """Straight segment lengths ``(..., n_muscles, P)``: entry k is the distance from the
@@ -160,16 +164,16 @@ class MusclePaths(nn.Module):
             g, = torch.autograd.grad(l.sum(), x, create_graph=create_graph)
         if not create_graph:
             l = l.detach()
-        o = kin.p[..., self.point_body, :][..., self.layout, :]                 # body origins
+        o = self._layout(kin.p.index_select(-2, self.point_body))             # body origins
         a = torch.einsum("...mpc,mpb->...mbc", g, self.point_onehot)
         b = torch.einsum("...mpc,mpb->...mbc", torch.cross(pts - o, g, dim=-1), self.point_onehot)
         dl = (torch.einsum("...mbc,...bcq->...mq", a, kin.Jv)
               + torch.einsum("...mbc,...bcq->...mq", b, kin.Jw))
         if len(self.moving_rows):
             d = self.moving(q, order=1)[1].unflatten(-1, (-1, 3))             # (..., n_mov, 3 axes)
-            Rb = kin.R[..., self.point_body[self.moving_rows], :, :] @ self.moving_R
+            Rb = kin.R.index_select(-3, self.point_body[self.moving_rows]) @ self.moving_R
             dx = Rb * d[..., None, :]                                         # columns: axis motion
-            gm = g.flatten(-3, -2)[..., self.moving_slot, :]                  # (..., n_mov, 3)
+            gm = g.flatten(-3, -2).index_select(-2, self.moving_slot)         # (..., n_mov, 3)
             contrib = (gm[..., :, None] * dx).sum(-2).flatten(-2)             # (..., n_mov*3)
             M = self.n_muscles
             extra = dl.new_zeros(dl.shape[:-2] + (M * (self.n_q + 1),))
