@@ -120,6 +120,20 @@ def _read(params: Mapping, key: str, default: float | None, where: str) -> float
                          f"file or parameter dict") from None
 
 
+def _read_flag(params: Mapping, key: str, default: bool, where: str) -> bool:
+    value = params.get(key)
+    if value is None:
+        return default
+    if isinstance(value, bool):
+        return value
+    text = str(value).strip().lower()
+    if text in ("true", "1", "1.0"):
+        return True
+    if text in ("false", "0", "0.0"):
+        return False
+    raise ModelError(f"{where}: <{key}> must be true or false, got {value!r}")
+
+
 def _require(ok: bool, where: str, key: str, value: float, expected: str) -> None:
     if not ok:
         raise ModelError(f"{where}: <{key}> = {value!r} but it must be {expected}; fix it in the model "
@@ -427,7 +441,8 @@ class DeGrooteFregly2016Curves(MuscleCurves):
     """De Groote et al. (2016) curves, as OpenSim's ``DeGrooteFregly2016Muscle`` (smooth everywhere).
 
     Parameters per muscle: active_force_width_scale (≥ 1), passive_fiber_strain_at_one_norm_force
-    (e0 > 0), tendon_strain_at_one_norm_force (> 0), max_contraction_velocity.
+    (e0 > 0), tendon_strain_at_one_norm_force (> 0), max_contraction_velocity,
+    ignore_passive_fiber_force (f̃_PE ≡ 0 when true).
 
     - f̃_L(l̃) = Σ_{i=1..3} b1i exp(−½ (x − b2i)² / (b3i + b4i x)²), x = (l̃ − 1)/scale + 1.
     - f̃_PE(l̃) = (exp(kPE (l̃ − 1)/e0) − o)/(exp(kPE) − o), o = exp(kPE (l̃_0 − 1)/e0), with l̃_0 = 0.2
@@ -438,9 +453,10 @@ class DeGrooteFregly2016Curves(MuscleCurves):
     ``constants="opensim"`` (default) uses OpenSim 4.6's values (c2 = 1, c3 = 0.2,
     kT = ln((1 + c3)/c1)/ε₁ from tendon_strain_at_one_norm_force ε₁, shift = 0), which reproduce
     OpenSim to rounding. ``constants="published"`` uses the supplement's rounded b, d, c2 = 0.995,
-    c3 = 0.250, kT = 35 — or, if a muscle's dict gives tendon_strain_at_one_norm_force, the kT that
-    makes f̃_T(1 + ε₁ − 1) = 1 without shift — plus De Groote/Falisse's shift
-    (c1 e^{35(1−c2)} − c1 e^{kT(1−c2)}) that keeps f̃_T at zero strain equal to the kT = 35 curve's.
+    c3 = 0.250 and the passive curve through (1, 0). Its tendon stiffness is the paper's kT = 35
+    (then shift = 0), unless a muscle's dict gives tendon_strain_at_one_norm_force ε₁: then
+    kT = ln((1 + c3)/c1)/(1 + ε₁ − c2) and, as in De Groote's and Falisse's code (getShift), the
+    curve is shifted by c1 (e^{35(1−c2)} − e^{kT(1−c2)}) so that f̃_T(0) stays that of kT = 35.
     """
 
     family = "degroote2016"
@@ -450,30 +466,38 @@ class DeGrooteFregly2016Curves(MuscleCurves):
         if constants not in _DEGROOTE_CONSTANTS:
             raise ConfigError(f"DeGrooteFregly2016 constants={constants!r} is unknown; use one of "
                               f"{sorted(_DEGROOTE_CONSTANTS)}")
-        self.constants = constants
-        k = _DEGROOTE_CONSTANTS[constants]
         names = [_muscle_name(p, i) for i, p in enumerate(params)]
         rows = [self._read_muscle(p, i) for i, p in enumerate(params)]
         col = {key: [r[key] for r in rows] for key in DEGROOTE2016_DEFAULTS}
         super().__init__(names, col["max_contraction_velocity"], [math.pi / 2] * len(rows))
+        self.constants = constants
+        k = _DEGROOTE_CONSTANTS[constants]
+        self._b, self._d, self._c, self._kpe = k["b"], k["d"], k["c"], k["kPE"]
+        self._passive_zero_at = k["passive_zero_at"]
         self._buffer("active_force_width_scale", col["active_force_width_scale"])
         self._buffer("passive_fiber_strain_at_one_norm_force", col["passive_fiber_strain_at_one_norm_force"])
-        c1, c2, c3 = k["c"]
-        if constants == "opensim":
-            k_t = [math.log((1.0 + c3) / c1) / e for e in col["tendon_strain_at_one_norm_force"]]
-        else:
-            k_t = [math.log((1.0 + c3) / c1) / (1.0 + p_strain - c2)
-                   if params[i].get("tendon_strain_at_one_norm_force") is not None else _DEGROOTE_PUBLISHED_KT
-                   for i, p_strain in enumerate(col["tendon_strain_at_one_norm_force"])]
-        shift = [0.0 if constants == "opensim" else
-                 c1 * (math.exp(_DEGROOTE_PUBLISHED_KT * (1.0 - c2)) - math.exp(kt * (1.0 - c2))) for kt in k_t]
+        # OpenSim's ignore_passive_fiber_force makes f_PE (and its derivative) identically 0.
+        self._buffer("passive_on", [0.0 if _read_flag(p, "ignore_passive_fiber_force", False,
+                                                      f"DeGrooteFregly2016Muscle '{n}'") else 1.0
+                                    for p, n in zip(params, names)])
+        given = [p.get("tendon_strain_at_one_norm_force") is not None for p in params]
+        k_t = [self._tendon_stiffness(e, g) for e, g in zip(col["tendon_strain_at_one_norm_force"], given)]
         self._buffer("kT", k_t)
-        self._buffer("tendon_shift", shift)
-        self._b = k["b"]
-        self._d = k["d"]
-        self._c = k["c"]
-        self._kpe = k["kPE"]
-        self._passive_zero_at = k["passive_zero_at"]
+        self._buffer("tendon_shift", [self._tendon_shift(kt) for kt in k_t])
+
+    def _tendon_stiffness(self, strain_at_one: float, given: bool) -> float:
+        """kT with f_T(strain_at_one) = 1 (before the shift); the published curve keeps kT = 35 by default."""
+        c1, c2, c3 = self._c
+        if self.constants == "published" and not given:
+            return _DEGROOTE_PUBLISHED_KT
+        return math.log((1.0 + c3) / c1) / (1.0 + strain_at_one - c2)
+
+    def _tendon_shift(self, k_t: float) -> float:
+        """De Groote/Falisse's getShift: keeps f_T at zero strain equal to the kT = 35 curve's (published)."""
+        if self.constants == "opensim":
+            return 0.0
+        c1, c2, _ = self._c
+        return c1 * (math.exp(_DEGROOTE_PUBLISHED_KT * (1.0 - c2)) - math.exp(k_t * (1.0 - c2)))
 
     @staticmethod
     def _read_muscle(p: Mapping, i: int) -> dict:
@@ -532,11 +556,13 @@ class DeGrooteFregly2016Curves(MuscleCurves):
 
     def passive_force_length(self, l_norm: Tensor) -> Tensor:
         e0, offset = self._passive_offset(l_norm)
-        return (torch.exp(self._kpe * (l_norm - 1.0) / e0) - offset) / (math.exp(self._kpe) - offset)
+        on = self._like(self.passive_on, l_norm)
+        return on * (torch.exp(self._kpe * (l_norm - 1.0) / e0) - offset) / (math.exp(self._kpe) - offset)
 
     def passive_force_length_derivative(self, l_norm: Tensor) -> Tensor:
         e0, offset = self._passive_offset(l_norm)
-        return self._kpe / e0 * torch.exp(self._kpe * (l_norm - 1.0) / e0) / (math.exp(self._kpe) - offset)
+        on = self._like(self.passive_on, l_norm)
+        return on * self._kpe / e0 * torch.exp(self._kpe * (l_norm - 1.0) / e0) / (math.exp(self._kpe) - offset)
 
     # ---- force-velocity (activation-independent)
     def force_velocity(self, v_norm: Tensor, activation: Tensor | float | None = None) -> Tensor:
@@ -608,62 +634,63 @@ class _BezierSpec:
 class _SegmentedQuinticBezier(nn.Module):
     """Per-muscle quintic Bézier spline y(x), evaluated batched over ``(..., n_muscles)``.
 
-    Buffers: ``ax``, ``ay`` (n_muscles, n_segments, 6) power-basis coefficients of x(u) and y(u)
-    per segment; ``starts`` (n_muscles, n_segments) the first x of each segment; ``ends``
-    (6, n_muscles) = x0, x1, y0, y1, dydx0, dydx1. Inside [x0, x1] the segment's u is solved from
-    x(u) = x by bisection then Newton (no graph), then two differentiable Newton steps restore exact
-    first and second derivatives through autograd; outside, y is linear (SmoothSegmentedFunction).
+    Buffers: ``ax``, ``ay`` (6, n_muscles·n_segments) power-basis coefficients of x(u) and y(u)
+    (coefficient k of muscle m's segment s at column m·n_segments + s); ``starts``
+    (n_muscles, n_segments) the first x of each segment; ``ends`` (6, n_muscles) = x0, x1, y0, y1,
+    dydx0, dydx1. Inside [x0, x1] the segment's u is solved from x(u) = x by bisection then Newton
+    (no graph), then two differentiable Newton steps restore exact first and second derivatives
+    through autograd; outside, y is linear (SmoothSegmentedFunction).
     """
 
-    BISECTION_STEPS = 8
-    NEWTON_STEPS = 4
+    # 16 bisections bracket u to 1.5e-5, so that Newton converges even next to an inverse curve's
+    # end (a near-triple root, where it gains only a factor 2/3 per step until close).
+    BISECTION_STEPS = 16
+    NEWTON_STEPS = 5
 
     def __init__(self, specs: list[_BezierSpec]) -> None:
         super().__init__()
         n_seg = {s.px.shape[0] for s in specs}
         assert len(n_seg) == 1, "all muscles' curves of one kind have the same number of segments"
+        self.n_segments = n_seg.pop()
         px = np.stack([s.px for s in specs])
         py = np.stack([s.py for s in specs])
-        self.register_buffer("ax", torch.as_tensor(px @ _BEZIER_TO_POWER.T))
-        self.register_buffer("ay", torch.as_tensor(py @ _BEZIER_TO_POWER.T))
+        # Coefficient-major layout: each gathered coefficient is a contiguous (..., n_muscles) tensor.
+        self.register_buffer("ax", torch.as_tensor((px @ _BEZIER_TO_POWER.T).reshape(-1, 6).T.copy()))
+        self.register_buffer("ay", torch.as_tensor((py @ _BEZIER_TO_POWER.T).reshape(-1, 6).T.copy()))
         self.register_buffer("starts", torch.as_tensor(px[:, :, 0].copy()))
         self.register_buffer("ends", torch.as_tensor(np.array([s.ends for s in specs], dtype=np.float64).T.copy()))
 
     @staticmethod
     def _poly(a: Tensor, u: Tensor) -> Tensor:
-        out = a[..., 5]
+        out = a[5]
         for k in (4, 3, 2, 1, 0):
-            out = out * u + a[..., k]
+            out = out * u + a[k]
         return out
 
     @staticmethod
     def _poly_du(a: Tensor, u: Tensor) -> Tensor:
-        out = 5.0 * a[..., 5]
+        out = 5.0 * a[5]
         for k in (4, 3, 2, 1):
-            out = out * u + k * a[..., k]
+            out = out * u + k * a[k]
         return out
 
     def _segment_coefficients(self, x: Tensor) -> tuple[Tensor, Tensor]:
-        """The power-basis coefficients ``(..., n_muscles, 6)`` of the segment holding each x."""
+        """The power-basis coefficients ``(6, ..., n_muscles)`` of the segment holding each x."""
         starts = self.starts.to(dtype=x.dtype, device=x.device)
-        idx = (x.unsqueeze(-1) >= starts[:, 1:]).sum(-1)  # (..., n_muscles)
-        shape = (*x.shape, self.ax.shape[-2], 6)
-        gather = idx[..., None, None].expand(*x.shape, 1, 6)
-        ax = self.ax.to(dtype=x.dtype, device=x.device).expand(shape).gather(-2, gather).squeeze(-2)
-        ay = self.ay.to(dtype=x.dtype, device=x.device).expand(shape).gather(-2, gather).squeeze(-2)
+        segment = (x.unsqueeze(-1) >= starts[:, 1:]).sum(-1)  # (..., n_muscles)
+        column = segment + self.n_segments * torch.arange(x.shape[-1], device=x.device)
+        ax = self.ax.to(dtype=x.dtype, device=x.device)[:, column]
+        ay = self.ay.to(dtype=x.dtype, device=x.device)[:, column]
         return ax, ay
 
     def _solve_u(self, ax: Tensor, x: Tensor) -> Tensor:
         with torch.no_grad():
-            lo = torch.zeros_like(x)
-            hi = torch.ones_like(x)
             xd = x.detach()
+            u = torch.full_like(xd, 0.5)
+            step = 0.25
             for _ in range(self.BISECTION_STEPS):  # x(u) increases on every segment
-                mid = 0.5 * (lo + hi)
-                below = self._poly(ax, mid) < xd
-                lo = torch.where(below, mid, lo)
-                hi = torch.where(below, hi, mid)
-            u = 0.5 * (lo + hi)
+                u = u + torch.where(self._poly(ax, u) < xd, step, -step)
+                step *= 0.5
             for _ in range(self.NEWTON_STEPS):
                 u = (u - (self._poly(ax, u) - xd) / self._poly_du(ax, u)).clamp(0.0, 1.0)
         for _ in range(2):  # differentiable: du/dx = 1/x'(u) and d2u/dx2 exact at convergence
@@ -684,7 +711,9 @@ class _SegmentedQuinticBezier(nn.Module):
         inside = self._inside(x, x0, x1)
         ax, ay = self._segment_coefficients(inside)
         y = self._poly(ay, self._solve_u(ax, inside))
-        return torch.where(x < x0, y0 + s0 * (x - x0), torch.where(x > x1, y1 + s1 * (x - x1), y))
+        # The ends themselves take the linear branch: exact y0, y1 there, where an inverse curve
+        # (whose end slope was 0) has a triple root in u that Newton would approach only linearly.
+        return torch.where(x <= x0, y0 + s0 * (x - x0), torch.where(x >= x1, y1 + s1 * (x - x1), y))
 
     def derivative(self, x: Tensor) -> Tensor:
         """dy/dx = y'(u)/x'(u) inside, the end slopes outside; ``(..., n_muscles)``."""
@@ -693,7 +722,7 @@ class _SegmentedQuinticBezier(nn.Module):
         ax, ay = self._segment_coefficients(inside)
         u = self._solve_u(ax, inside)
         d = self._poly_du(ay, u) / self._poly_du(ax, u)
-        return torch.where(x < x0, s0.expand_as(d), torch.where(x > x1, s1.expand_as(d), d))
+        return torch.where(x <= x0, s0.expand_as(d), torch.where(x >= x1, s1.expand_as(d), d))
 
 
 # =================================================================================================
@@ -720,15 +749,27 @@ MILLARD2012_CURVE_DEFAULTS = {
         "strain_at_one_norm_force": 0.049, "stiffness_at_one_norm_force": None, "norm_force_at_toe_end": None,
         "curviness": None},
 }
-MILLARD2012_DEFAULTS = {"max_contraction_velocity": 10.0, "maximum_pennation_angle": DEFAULT_MAXIMUM_PENNATION_ANGLE}
+MILLARD2012_DEFAULTS = {"max_contraction_velocity": 10.0, "maximum_pennation_angle": DEFAULT_MAXIMUM_PENNATION_ANGLE,
+                        "fiber_damping": 0.1}
+# An undamped Millard muscle with an elastic tendon needs f_L > 0 and an invertible f_V: OpenSim 4.6
+# then raises these settings to at least these values when the system is initialised (measured
+# with its API: minimum_value 0 -> 0.1, concentric 0.05 -> 0.125 and 0.2 stays, eccentric 0 -> 0.075).
+_MILLARD_UNDAMPED_MINIMA = {("ActiveForceLengthCurve", "minimum_value"): 0.1,
+                            ("ForceVelocityCurve", "concentric_slope_at_vmax"): 0.125,
+                            ("ForceVelocityCurve", "eccentric_slope_at_vmax"): 0.075}
 
 
-def _curve_params(p: Mapping, curve: str, where: str) -> dict:
+def _curve_params(p: Mapping, curve: str, where: str, undamped: bool = False) -> dict:
     nested = p.get(curve) or {}
     if not isinstance(nested, Mapping):
         raise ModelError(f"{where}: <{curve}> must be a dict of its XML elements, got {type(nested).__name__}")
     cwhere = f"{where} <{curve}>"
-    return {k: _read(nested, k, d, cwhere) for k, d in MILLARD2012_CURVE_DEFAULTS[curve].items()}
+    q = {k: _read(nested, k, d, cwhere) for k, d in MILLARD2012_CURVE_DEFAULTS[curve].items()}
+    if undamped:
+        for (c, key), minimum in _MILLARD_UNDAMPED_MINIMA.items():
+            if c == curve:
+                q[key] = max(q[key], minimum)
+    return q
 
 
 def _millard_active_force_length(q: dict, where: str) -> _BezierSpec:
@@ -865,14 +906,17 @@ class Millard2012Curves(MuscleCurves):
     ``{"ActiveForceLengthCurve": {"minimum_value": 0.0}, "ForceVelocityCurve": {...},
     "FiberForceLengthCurve": {...}, "TendonForceLengthCurve": {...}, "max_contraction_velocity": 10}``;
     missing curves and keys take OpenSim's defaults (the optional fibre/tendon curve keys fall back
-    to OpenSim's fitted values only when all of a curve's optional keys are missing). An optional
+    to OpenSim's fitted values only when all of a curve's optional keys are missing). With
+    ``fiber_damping`` = 0 (default 0.1) and a compliant tendon (``ignore_tendon_compliance`` false),
+    OpenSim raises ``minimum_value`` to ≥ 0.1 and the FV end slopes to ≥ 0.125 (concentric) and
+    ≥ 0.075 (eccentric); so do these curves. An optional
     ``"ForceVelocityInverseCurve"`` dict makes :meth:`force_velocity_inverse` use that OpenSim curve;
     without it the inverse is the exact inverse of the muscle's ``ForceVelocityCurve`` (the same
     Bézier control points with axes exchanged), held at ṽ = ∓1 beyond [0, fmax] where an end slope
     is 0.
 
     Submodules ``active``, ``passive``, ``tendon``, ``fv``, ``fv_inverse``, ``tendon_inverse`` are
-    :class:`_SegmentedQuinticBezier` splines whose coefficient buffers are ``(n_muscles, n_seg, 6)``.
+    :class:`_SegmentedQuinticBezier` splines whose coefficient buffers are ``(6, n_muscles·n_seg)``.
     """
 
     family = "millard2012"
@@ -880,38 +924,41 @@ class Millard2012Curves(MuscleCurves):
     def __init__(self, params: Sequence[Mapping]) -> None:
         _check_params_list(params, "Millard2012")
         names = [_muscle_name(p, i) for i, p in enumerate(params)]
-        active, passive, tendon, fv, fv_inv = [], [], [], [], []
-        vmax, max_pennation = [], []
-        for i, p in enumerate(params):
-            where = f"Millard2012EquilibriumMuscle '{names[i]}'"
-            scalars = {k: _read(p, k, d, where) for k, d in MILLARD2012_DEFAULTS.items()}
-            _require(scalars["max_contraction_velocity"] > 0, where, "max_contraction_velocity",
-                     scalars["max_contraction_velocity"], "> 0")
-            _require(0 <= scalars["maximum_pennation_angle"] <= math.pi / 2, where, "maximum_pennation_angle",
-                     scalars["maximum_pennation_angle"], "in [0, pi/2]")
-            vmax.append(scalars["max_contraction_velocity"])
-            max_pennation.append(scalars["maximum_pennation_angle"])
-            active.append(_millard_active_force_length(
-                _curve_params(p, "ActiveForceLengthCurve", where), f"{where} <ActiveForceLengthCurve>"))
-            passive.append(_millard_fiber_force_length(
-                _curve_params(p, "FiberForceLengthCurve", where), f"{where} <FiberForceLengthCurve>"))
-            tendon.append(_millard_tendon_force_length(
-                _curve_params(p, "TendonForceLengthCurve", where), f"{where} <TendonForceLengthCurve>"))
-            fv.append(_millard_force_velocity(
-                _curve_params(p, "ForceVelocityCurve", where), f"{where} <ForceVelocityCurve>", False))
-            if p.get("ForceVelocityInverseCurve") is not None:
-                fv_inv.append(_millard_force_velocity(
-                    _curve_params(p, "ForceVelocityInverseCurve", where),
-                    f"{where} <ForceVelocityInverseCurve>", True).swapped())
-            else:
-                fv_inv.append(fv[-1].swapped())
-        super().__init__(names, vmax, max_pennation)
-        self.active = _SegmentedQuinticBezier(active)
-        self.passive = _SegmentedQuinticBezier(passive)
-        self.tendon = _SegmentedQuinticBezier(tendon)
-        self.tendon_inverse = _SegmentedQuinticBezier([s.swapped() for s in tendon])
-        self.fv = _SegmentedQuinticBezier(fv)
-        self.fv_inverse = _SegmentedQuinticBezier(fv_inv)
+        muscles = [self._read_muscle(p, name) for p, name in zip(params, names)]
+        super().__init__(names, [m["max_contraction_velocity"] for m in muscles],
+                         [m["maximum_pennation_angle"] for m in muscles])
+        self.active = _SegmentedQuinticBezier([m["active"] for m in muscles])
+        self.passive = _SegmentedQuinticBezier([m["passive"] for m in muscles])
+        self.tendon = _SegmentedQuinticBezier([m["tendon"] for m in muscles])
+        self.tendon_inverse = _SegmentedQuinticBezier([m["tendon"].swapped() for m in muscles])
+        self.fv = _SegmentedQuinticBezier([m["fv"] for m in muscles])
+        self.fv_inverse = _SegmentedQuinticBezier([m["fv_inverse"] for m in muscles])
+
+    @staticmethod
+    def _read_muscle(p: Mapping, name: str) -> dict:
+        """One muscle's scalars and curve control points."""
+        where = f"Millard2012EquilibriumMuscle '{name}'"
+        out = {k: _read(p, k, d, where) for k, d in MILLARD2012_DEFAULTS.items()}
+        _require(out["max_contraction_velocity"] > 0, where, "max_contraction_velocity",
+                 out["max_contraction_velocity"], "> 0")
+        _require(0 <= out["maximum_pennation_angle"] <= math.pi / 2, where, "maximum_pennation_angle",
+                 out["maximum_pennation_angle"], "in [0, pi/2]")
+        _require(out["fiber_damping"] >= 0, where, "fiber_damping", out["fiber_damping"], ">= 0")
+        undamped = out["fiber_damping"] == 0 and not _read_flag(p, "ignore_tendon_compliance", False, where)
+
+        def curve(kind: str, raise_minima: bool = False) -> tuple[dict, str]:
+            return _curve_params(p, kind, where, raise_minima), f"{where} <{kind}>"
+
+        out["active"] = _millard_active_force_length(*curve("ActiveForceLengthCurve", undamped))
+        out["passive"] = _millard_fiber_force_length(*curve("FiberForceLengthCurve"))
+        out["tendon"] = _millard_tendon_force_length(*curve("TendonForceLengthCurve"))
+        out["fv"] = _millard_force_velocity(*curve("ForceVelocityCurve", undamped), inverse_curve=False)
+        if p.get("ForceVelocityInverseCurve") is not None:
+            out["fv_inverse"] = _millard_force_velocity(*curve("ForceVelocityInverseCurve"),
+                                                        inverse_curve=True).swapped()
+        else:
+            out["fv_inverse"] = out["fv"].swapped()
+        return out
 
     # The Bézier curves take normalised tendon length 1 + ε.
     def tendon_force(self, strain: Tensor) -> Tensor:

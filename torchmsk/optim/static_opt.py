@@ -1,0 +1,183 @@
+"""Static optimisation: muscle activations and forces that produce a motion's joint torques.
+
+Per frame, ``min Σ_i w_i x_i²  s.t.  B x = τ,  l <= x <= u`` — muscles (and residual/reserve
+actuators) share the generalized forces τ from inverse dynamics (paper, Appendix 1, eq. 14 as
+equality constraints). Two criteria:
+
+- ``"activation-squared"`` — OpenSim's StaticOptimization: x are activations (and actuator
+  controls), B's muscle columns are moment arm × the rigid-tendon active force per unit activation
+  (F0 f̃_L f̃_V cos α, no passive force), bounds [min activation (0.01), 1];
+- ``"crowninshield"`` — the paper's criterion (Crowninshield & Brand 1981, n = 2): x are tendon
+  forces with weights 1/PCSA² (PCSA ∝ F0: the objective is Σ (f/F0)²), bounded by the Hill model's
+  f_min/f_max (eq. 7); activations then follow from the forces (Appendix 2).
+
+The QP is solved by a semismooth Newton method on its dual, batched over frames: for multipliers λ
+the minimiser over the box is x(λ) = clip(W⁻¹Bᵀλ, l, u), and Newton's method on B x(λ) = τ with
+the free variables' Jacobian B_F W_F⁻¹ B_Fᵀ converges in a handful of steps (a backtracking line
+search on the concave dual keeps it monotone). No gradient is propagated (the result is data for
+fatigue or reporting, not an optimisation variable).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from ..errors import ConfigError
+
+__all__ = ["MinNormResult", "solve_min_norm", "StaticOptimizationResult", "static_optimization"]
+
+
+@dataclass
+class MinNormResult:
+    x: torch.Tensor            # (..., n)
+    multipliers: torch.Tensor  # (..., n_q)
+    residual: torch.Tensor     # (..., n_q)  τ − B x
+    converged: torch.Tensor    # (...,) bool
+    iterations: int
+
+
+def _dual_from_z(z, B, tau, lam, w, lo, hi):
+    """D(λ) = min_x ½xᵀWx − λᵀ(Bx − τ), attained at x = clip(z / w) with z = Bᵀλ; for a stack of
+    trial multipliers along dim -2 (z (..., S, n), lam (..., S, n_q))."""
+    x = torch.maximum(torch.minimum(z / w, hi), lo)
+    Bx = (B @ x.transpose(-1, -2)).transpose(-1, -2)                  # (..., S, n_q)
+    return 0.5 * (w * x * x).sum(-1) - (lam * (Bx - tau)).sum(-1), x, Bx
+
+
+@torch.no_grad()
+def solve_min_norm(B: torch.Tensor, tau: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor,
+                   weights: torch.Tensor | None = None, *, max_iter: int = 400, tol: float = 1e-9,
+                   ridge: float = 1e-12) -> MinNormResult:
+    """Solve ``min ½ Σ w x²  s.t.  B x = τ, lower <= x <= upper`` for every frame.
+
+    Args:
+        B: ``(F, n_q, n)``; tau: ``(F, n_q)``; lower, upper: ``(F, n)``; weights ``(F, n)``
+            (positive; default 1). F frames (flatten any batch dims first).
+        tol: stop when ``|τ − B x|∞ <= tol · (1 + |τ|∞)``.
+    Returns:
+        :class:`MinNormResult`; ``converged`` False marks frames whose equality cannot be met in
+        the bounds (or that did not converge) — their residual says by how much.
+    """
+    w = torch.ones_like(lower) if weights is None else weights.expand_as(lower)
+    if bool((w <= 0).any()):
+        raise ConfigError("static optimisation weights must be positive")
+    F, n_q = tau.shape
+    lam = tau.new_zeros(tau.shape)
+    steps = tau.new_tensor([2.0 ** -k for k in range(24)])
+    scale = 1.0 + tau.abs().amax(-1)
+    eye = torch.eye(n_q, dtype=tau.dtype, device=tau.device)
+    active = torch.arange(F, device=tau.device)
+    it = 0
+    for it in range(1, max_iter + 1):
+        Ba, ta, la, wa, lo, hi = B[active], tau[active], lam[active], w[active], lower[active], upper[active]
+        z = (Ba.transpose(-1, -2) @ la[..., None])[..., 0]
+        value, x, Bx = _dual_from_z(z[:, None], Ba, ta[:, None], la[:, None], wa[:, None], lo[:, None], hi[:, None])
+        r = ta - Bx[:, 0]
+        done = r.abs().amax(-1) <= tol * scale[active]
+        if bool(done.all()):
+            active = active[:0]
+            break
+        free = ((z > lo * wa) & (z < hi * wa)).to(B.dtype) / wa
+        H = (Ba * free[:, None, :]) @ Ba.transpose(-1, -2)
+        H = H + (ridge * (1.0 + H.diagonal(dim1=-2, dim2=-1).amax(-1)))[:, None, None] * eye
+        d = torch.linalg.solve(H, r[..., None])[..., 0]
+        zd = (Ba.transpose(-1, -2) @ d[..., None])[..., 0]
+        trial_lam = la[:, None] + steps[:, None] * d[:, None]                  # (F, S, n_q)
+        trial_z = z[:, None] + steps[:, None] * zd[:, None]
+        vals = _dual_from_z(trial_z, Ba, ta[:, None], trial_lam, wa[:, None], lo[:, None], hi[:, None])[0]
+        ok = vals >= value - 1e-12 * value.abs()
+        last = torch.full(ok.shape[:-1], len(steps) - 1, dtype=torch.long, device=ok.device)
+        first = torch.where(ok.any(-1), ok.float().argmax(-1), last)
+        new = la + steps[first][:, None] * d
+        lam = lam.index_copy(0, active, torch.where(done[:, None], la, new))
+        active = active[~done]
+    z = (B.transpose(-1, -2) @ lam[..., None])[..., 0]
+    _, x, Bx = _dual_from_z(z[:, None], B, tau[:, None], lam[:, None], w[:, None], lower[:, None], upper[:, None])
+    x, r = x[:, 0], tau - Bx[:, 0]
+    return MinNormResult(x, lam, r, r.abs().amax(-1) <= tol * scale, it)
+
+
+@dataclass
+class StaticOptimizationResult:
+    time: object                   # (T,) numpy
+    activation: torch.Tensor       # (T, n_muscles)
+    force: torch.Tensor            # (T, n_muscles) tendon forces, N
+    controls: torch.Tensor         # (T, n_actuators) residual / reserve controls
+    actuator_force: torch.Tensor   # (T, n_actuators) controls × optimal force
+    residual: torch.Tensor         # (T, n_q) generalized force not produced (should be ~0)
+    converged: torch.Tensor        # (T,) bool
+    actuator_names: list[str]
+    muscle_names: list[str]
+
+
+def static_optimization(model, prepared, tau: torch.Tensor, *, muscles=None, actuators=None,
+                        criterion: str = "activation-squared") -> StaticOptimizationResult:
+    """Static optimisation over a prepared motion.
+
+    Args:
+        model: the :class:`torchmsk.Model`.
+        prepared: :class:`~torchmsk.dynamics.tool.PreparedMotion` (q, q̇ at the solve times).
+        tau: generalized forces ``(T, n_q)`` from inverse dynamics (with the external loads).
+        muscles: a :class:`~torchmsk.muscle.hill.HillMuscles`; default the model's curve family
+            with OpenSim SO's rigid tendon and no passive force for ``activation-squared``, and
+            the paper's elastic tendon with passive force for ``crowninshield``.
+        actuators: residual/reserve :class:`~torchmsk.dynamics.actuators.Actuator` list; default
+            the model's own plus :func:`~torchmsk.dynamics.actuators.default_reserves`.
+        criterion: ``"activation-squared"`` (OpenSim) or ``"crowninshield"`` (the paper).
+    """
+    from ..dynamics.actuators import default_reserves, from_model, generalized_columns
+    from ..dynamics.rnea import fold_generalized
+    from ..muscle.hill import HillMuscles
+    if criterion not in ("activation-squared", "crowninshield"):
+        raise ConfigError(f"criterion must be 'activation-squared' or 'crowninshield', got {criterion!r}")
+    if muscles is None:
+        family = {"Thelen2003Muscle": "thelen2003", "Millard2012EquilibriumMuscle": "millard2012",
+                  "DeGrooteFregly2016Muscle": "degroote2016"}.get(model.spec.muscles[0].type, "degroote2016")
+        paper = criterion == "crowninshield"
+        muscles = HillMuscles(model.spec.muscles, family=family, tendon="elastic" if paper else "rigid",
+                              passive=paper).to(model.dtype)
+    if actuators is None:
+        actuators = from_model(model) + default_reserves(model)
+    q, qd = prepared.q, prepared.qd
+    kin = model.kinematics(q, jacobians=True)
+    l_mt, r = model.moment_arms(q)
+    v_mt = -(r @ qd[..., None])[..., 0]
+    tau = fold_generalized(model, q, tau)
+    cols = generalized_columns(model, actuators, kin)                         # (T, n_q, n_a)
+    keep = ~model.dependent                                                   # coupled rows are folded
+    lo_a = torch.tensor([a.min_control for a in actuators], dtype=q.dtype, device=q.device)
+    hi_a = torch.tensor([a.max_control for a in actuators], dtype=q.dtype, device=q.device)
+    T, M = l_mt.shape
+    if criterion == "activation-squared":
+        unit = muscles.active_force_per_activation(l_mt, v_mt)                # (T, M)
+        Bm = r.transpose(-1, -2) * unit[..., None, :]
+        lo_m = muscles.min_activation.expand(T, M)
+        hi_m = torch.ones_like(lo_m)
+        wm = torch.ones_like(lo_m)
+    else:
+        f_min, f_max = muscles.bounds(l_mt, v_mt)
+        Bm = r.transpose(-1, -2)
+        lo_m, hi_m = f_min, torch.maximum(f_max, f_min)
+        wm = (1.0 / muscles.max_isometric_force ** 2).expand(T, M)
+    B = torch.cat([Bm, cols], -1)[:, keep]
+    lo = torch.cat([lo_m, lo_a.expand(T, -1)], -1)
+    hi = torch.cat([hi_m, hi_a.expand(T, -1)], -1)
+    w = torch.cat([wm, torch.ones(T, len(actuators), dtype=q.dtype, device=q.device)], -1)
+    sol = solve_min_norm(B.contiguous(), tau[:, keep].contiguous(), lo.contiguous(), hi.contiguous(),
+                         w.contiguous())
+    x = sol.x
+    if criterion == "activation-squared":
+        act = x[:, :M]
+        force = act * unit
+    else:
+        force = x[:, :M]
+        act = muscles.activation(force, l_mt, v_mt, clamp=True)
+    controls = x[:, M:]
+    residual = tau.new_zeros(tau.shape)
+    residual[:, keep] = sol.residual
+    return StaticOptimizationResult(prepared.time, act, force, controls,
+                                    controls * torch.tensor([a.optimal_force for a in actuators],
+                                                            dtype=q.dtype, device=q.device),
+                                    residual, sol.converged, [a.name for a in actuators],
+                                    list(muscles.names))
