@@ -73,5 +73,6 @@ def test_muscle_lengths_and_moment_arms(data_root, name):
                 else:
                     expect, tol = pose["moment_arm"][i][j], TOL
                 assert abs(row[c].item() - expect) < tol, (pose["name"], m["name"], m["moment_arm_coordinates"][j])
-            others = [k for k in range(model.n_q) if k not in cols]
-            assert row[others].abs().max() < 1e-9, (pose["name"], m["name"])
+            # OpenSim reports no moment arms about locked coordinates (ours are geometric)
+            others = [k for k in range(model.n_q) if k not in cols and not model.locked[k]]
+            assert not others or row[others].abs().max() < 1e-9, (pose["name"], m["name"])

@@ -12,6 +12,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from . import wrap as W
 from .functions import FunctionBank
 from .kinematics import apply
 from .spec import ModelSpec
@@ -91,6 +92,57 @@ class MusclePaths(nn.Module):
             dtype=torch.long))
         self.n_q = nq
         self.n_muscles, self.max_points = M, P
+        self._init_wrapping(spec, body_index)
+
+    # ---- wrapping --------------------------------------------------------------------------------
+    _TABLE = ("kind", "radius", "length", "dimensions", "quadrant", "active", "rotation", "translation")
+
+    def _init_wrapping(self, spec: ModelSpec, body_index: dict[str, int]) -> None:
+        """Tables for the muscles with PathWraps. Every (muscle, slot) gets its own copy of its
+        wrap object, so the gradient of each muscle's length with respect to the object's frame
+        stays separate (moment arms need it per muscle)."""
+        objects = list(spec.ground_wrap_objects) + [w for b in spec.bodies for w in b.wrap_objects]
+        muscles = [i for i, m in enumerate(spec.muscles) if m.wraps]
+        self.register_buffer("wrap_muscles", torch.tensor(muscles, dtype=torch.long))
+        self.has_wrapping = bool(muscles)
+        if not muscles:
+            return
+        table = W.WrapObjectTable.from_specs(objects)
+        index = {o.name: i for i, o in enumerate(objects)}
+        obj, rng, meth = W.path_wrap_tables([spec.muscles[i].wraps for i in muscles], index,
+                                            [spec.muscles[i].name for i in muscles])
+        Mw, Wn = obj.shape
+        used = obj >= 0
+        slot = torch.arange(Mw * Wn).reshape(Mw, Wn)
+        virtual = obj.clamp(min=0).reshape(-1)                # one object copy per slot
+        local = table.take(virtual)
+        for name in self._TABLE:
+            self.register_buffer(f"_wrap_{name}", getattr(local, name))
+        self.register_buffer("wrap_slot_object", torch.where(used, slot, torch.full_like(slot, -1)))
+        self.register_buffer("wrap_range", rng)
+        self.register_buffer("wrap_method", meth)
+        bodies = [body_index[o.frame.body] for o in objects]
+        self.register_buffer("wrap_slot_body", torch.tensor(bodies, dtype=torch.long)[virtual])
+        onehot = torch.zeros(Mw, Wn, len(body_index), dtype=torch.float64)
+        for m in range(Mw):
+            for w in range(Wn):
+                if used[m, w]:
+                    onehot[m, w, int(self.wrap_slot_body[m * Wn + w])] = 1.0
+        self.register_buffer("wrap_onehot", onehot)
+
+    def wrap_table(self) -> W.WrapObjectTable:
+        return W.WrapObjectTable(*(getattr(self, f"_wrap_{n}") for n in self._TABLE))
+
+    def wrap_frames(self, R: torch.Tensor, p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Frames in ground of every (wrapping muscle, slot) wrap object copy ``(..., Mw*W, 3, 3)``."""
+        return W.wrap_object_frames(R.index_select(-3, self.wrap_slot_body),
+                                    p.index_select(-2, self.wrap_slot_body), self.wrap_table())
+
+    def _wrapped_lengths(self, pts, active, obj_R, obj_p) -> torch.Tensor:
+        sel = self.wrap_muscles
+        return W.wrapped_path(pts.index_select(-3, sel), active.index_select(-2, sel),
+                              self.wrap_slot_object, self.wrap_range, self.wrap_table(),
+                              obj_R, obj_p, self.wrap_method).length
 
     def point_locations(self, q: torch.Tensor) -> torch.Tensor:
         """Every path point in its body's frame, ``(..., n_points, 3)`` (moving points follow q)."""
@@ -143,10 +195,17 @@ class MusclePaths(nn.Module):
         safe = torch.where(has_prev & (sq > 0), sq, torch.ones_like(sq))
         return torch.where(has_prev & (sq > 0), safe.sqrt(), torch.zeros_like(sq))
 
+    def _lengths(self, pts, active, obj_R=None, obj_p=None) -> torch.Tensor:
+        l = self.segments(pts, active).sum(-1)
+        if self.has_wrapping:
+            l = l.index_copy(-1, self.wrap_muscles, self._wrapped_lengths(pts, active, obj_R, obj_p))
+        return l
+
     def lengths(self, q: torch.Tensor, R: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
-        """Musculotendon lengths ``(..., n_muscles)`` (metres)."""
+        """Musculotendon lengths ``(..., n_muscles)`` (metres), wrapping included."""
         pts, active = self.points(q, R, p)
-        return self.segments(pts, active).sum(-1)
+        frames = self.wrap_frames(R, p) if self.has_wrapping else (None, None)
+        return self._lengths(pts, active, *frames)
 
     def length_gradients(self, kin, create_graph: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
         """Lengths ``(..., M)`` and their partial derivatives dl/dq ``(..., M, n_q)`` with respect
@@ -158,15 +217,35 @@ class MusclePaths(nn.Module):
         q = kin.q
         local = self.point_locations(q)
         pts, active = self.points(q, kin.R, kin.p, local)
-        x = pts if create_graph else pts.detach().requires_grad_(True)
+        leaves = [pts]
+        if self.has_wrapping:
+            leaves += list(self.wrap_frames(kin.R, kin.p))
+        if not create_graph:
+            leaves = [x.detach().requires_grad_(True) for x in leaves]
         with torch.enable_grad():
-            l = self.segments(x, active).sum(-1)
-            g, = torch.autograd.grad(l.sum(), x, create_graph=create_graph)
+            l = self._lengths(leaves[0], active, *leaves[1:])
+            grads = torch.autograd.grad(l.sum(), leaves, create_graph=create_graph, allow_unused=True)
         if not create_graph:
             l = l.detach()
+            grads = [None if x is None else x.detach() for x in grads]
+            leaves = [x.detach() for x in leaves]
+        g = grads[0]
         o = self._layout(kin.p.index_select(-2, self.point_body))             # body origins
         a = torch.einsum("...mpc,mpb->...mbc", g, self.point_onehot)
         b = torch.einsum("...mpc,mpb->...mbc", torch.cross(pts - o, g, dim=-1), self.point_onehot)
+        if self.has_wrapping:
+            # wrap objects move with their bodies: dl = G_p·dp + tr(G_Rᵀ dR), dR = [ω]× R
+            obj_R, obj_p = leaves[1], leaves[2]
+            G_R = grads[1] if grads[1] is not None else torch.zeros_like(obj_R)
+            G_p = grads[2] if grads[2] is not None else torch.zeros_like(obj_p)
+            A = obj_R @ G_R.transpose(-1, -2)
+            axial = torch.stack([A[..., 1, 2] - A[..., 2, 1], A[..., 2, 0] - A[..., 0, 2],
+                                 A[..., 0, 1] - A[..., 1, 0]], -1)
+            r = obj_p - kin.p.index_select(-2, self.wrap_slot_body)
+            wa = G_p.unflatten(-2, self.wrap_onehot.shape[:2])
+            wb = (torch.cross(r, G_p, dim=-1) + axial).unflatten(-2, self.wrap_onehot.shape[:2])
+            a = a.index_add(-3, self.wrap_muscles, torch.einsum("...mwc,mwb->...mbc", wa, self.wrap_onehot))
+            b = b.index_add(-3, self.wrap_muscles, torch.einsum("...mwc,mwb->...mbc", wb, self.wrap_onehot))
         dl = (torch.einsum("...mbc,...bcq->...mq", a, kin.Jv)
               + torch.einsum("...mbc,...bcq->...mq", b, kin.Jw))
         if len(self.moving_rows):
