@@ -20,26 +20,35 @@ the working batch):
 2. Cold start: a primal–dual interior-point method (Mehrotra predictor–corrector) on the unit
    box. Its Newton system ``(ÂᵀÂ + D) dξ = rhs`` (n_m × n_m, D > 0 diagonal) is solved through the
    Woodbury identity with one Cholesky factorisation of ``I + Â D⁻¹ Âᵀ`` (n_q × n_q, eigenvalues
-   ≥ 1), so the wide, rank-deficient ``ÂᵀÂ`` needs no regularisation. It stops at a small
-   duality gap (``≈ √tol``), which is enough to read off the active bounds.
-3. Polish / warm start: a primal active-set method (BVLS-like, Stark & Parker 1995). Each
-   iteration solves the least squares on the free muscles exactly, in the row space: with the
-   free columns scaled to unit norm, ``B_F``, it takes the minimum-norm step
-   ``d = −B_Fᵀ (B_F B_Fᵀ)⁺ r`` through one eigen-decomposition of the n_q × n_q matrix
-   ``B_F B_Fᵀ`` (eigenvalues below ``10 n_q ε λ_max`` count as zero). A step that would leave the
-   box is shortened to the first bound it meets, which joins the active set; after a full step
-   the bound with the most wrongly signed multiplier is released. The objective never increases
-   and each iteration changes the active set by one element, so it terminates; from the
-   interior-point estimate it usually needs one or two iterations, from a warm start ``x0`` of a
-   neighbouring problem a few. Warm-started frames that do not finish within ``max_iter`` are
-   restarted cold (step 2), so a bad ``x0`` costs time, never accuracy.
+   ≥ 1), so the wide, rank-deficient ``ÂᵀÂ`` needs no regularisation. A frame stops once its
+   duality gap is below ``tol`` relative to its objective (about 10–20 iterations); bounds whose
+   dual exceeds the slack, or whose slack is below ``√tol / 2``, are then taken as active.
+3. Polish / warm start: a primal active-set method (BVLS, Stark & Parker 1995). Each iteration
+   solves the least squares on the free muscles exactly, in the row space: with the free columns
+   scaled to unit norm, ``B_F``, it takes the minimum-norm step ``d = −B_F⁺ r``, from one
+   eigen-decomposition of the n_q × n_q matrix ``B_F B_Fᵀ`` (frames whose free columns are so
+   nearly dependent that this loses accuracy switch to an SVD of ``B_F``). A step that would leave
+   the box is shortened to the first bound it meets, which joins the active set (or, where
+   projecting the full step onto the box gives a lower objective, every muscle it pushes out
+   joins); after a full step the bound with the most wrongly signed multiplier is released. The
+   objective never increases. From the interior-point
+   estimate one or two iterations suffice; from a warm start ``x0`` of a neighbouring problem
+   usually one to three. Warm-started frames not done within ``max_warm_iter`` iterations (a
+   crawl of one bound per iteration, typical when many redundant muscles are free) are restarted
+   cold, so ``x0`` can cost a few iterations, never accuracy.
 
-Stopping rule: a frame has converged when the last active-set step was a full step (the free
-muscles solve their least squares exactly) and every active bound's multiplier has the right
-sign up to ``tol`` (relative: ``a_jᵀ r / (‖a_j‖ s) ≥ −tol`` at a lower bound, ``≤ tol`` at an upper
-one). Frames that are not converged after ``max_iter`` iterations keep their best feasible
-iterate, are flagged in ``converged``, counted in a :class:`BoxLSQConvergenceWarning` (unless
-``on_fail="ignore"``), and their ``kkt_violation`` says how far off they are.
+Stopping rule: a frame has converged when its last active-set step was a full step (the free
+muscles solve their least squares), the free muscles' gradients ``|a_jᵀ r| / (‖a_j‖ s)`` are
+below ``tol`` (or the SVD solve has been used), and every active bound's multiplier has the
+right sign up to ``tol`` (``a_jᵀ r / (‖a_j‖ s) ≥ −tol`` at a lower bound, ``≤ tol`` at an upper
+one; ``s`` is the frame's scale). Frames not converged within the iteration limits keep their
+last feasible iterate, are flagged in ``converged``, counted in a
+:class:`BoxLSQConvergenceWarning` (unless ``on_fail="ignore"``), and their ``kkt_violation``
+says how far off they are.
+
+Precision: float64 reaches scipy's BVLS optimum to ~1e-14 relative. A float32 solve is good to
+about ``1e-5 ‖τ − A f_min‖²`` (round-off in the eigen/SVD solves); ``solve_dtype=torch.float64``
+solves float32 inputs in float64 and returns float32.
 
 Non-unique minimisers. ``A`` is wide (n_q < n_m), so ``f*`` is often not unique; the residual
 ``τ_ext`` and the value are. Cold, the tie is broken by the interior-point limit (a point
@@ -132,6 +141,8 @@ def solve_box_lsq(
     max_iter: int | None = None,
     tol: float | None = None,
     max_ipm_iter: int = 60,
+    max_warm_iter: int = 10,
+    solve_dtype: torch.dtype | None = None,
     on_fail: Literal["warn", "ignore"] = "warn",
 ) -> BoxLSQResult:
     """Batched box-constrained least squares, the feasibility QP of Komura et al. (2001) §7.
@@ -146,9 +157,14 @@ def solve_box_lsq(
         upper: ``(..., n_m)`` upper force bounds f_max (eq. 7), finite, ``≥ lower``.
             Leading dims of all inputs broadcast against each other.
         x0: optional ``(..., n_m)`` warm start (e.g. the previous solution); clamped into the box.
-        max_iter: active-set iterations allowed per phase (default ``n_m + 20``).
-        tol: relative KKT tolerance (default ``ε^0.6``: 4e-10 in float64, 7e-5 in float32).
+        max_iter: active-set iterations allowed after the interior point (default ``n_m + 20``).
+        tol: relative KKT tolerance (default ``ε^0.7`` of the solve dtype: 1e-11 in float64,
+            1.4e-5 in float32).
         max_ipm_iter: interior-point iterations allowed (cold start).
+        max_warm_iter: active-set iterations allowed from ``x0`` before a frame restarts cold.
+        solve_dtype: dtype of the (detached) solve; default the inputs' (at least float32).
+            ``torch.float64`` solves float32 problems to float64 accuracy (outputs stay float32):
+            in float32 the value is only good to about ``1e-5 ‖τ − A lower‖²``.
         on_fail: ``"warn"`` emits a :class:`BoxLSQConvergenceWarning` naming how many frames did
             not converge; ``"ignore"`` leaves it to ``result.converged``.
 
@@ -160,21 +176,26 @@ def solve_box_lsq(
         raise ConfigError(f"solve_box_lsq: on_fail={on_fail!r}; expected 'warn' or 'ignore'")
     A, tau, lower, upper, x0, batch = _broadcast_inputs(A, tau, lower, upper, x0)
     n_q, n_m = A.shape[-2:]
-    work_dtype = torch.promote_types(A.dtype, torch.float32)
+    work_dtype = torch.promote_types(A.dtype, torch.float32) if solve_dtype is None else solve_dtype
+    if not work_dtype.is_floating_point or torch.finfo(work_dtype).bits < 32:
+        raise ConfigError(f"solve_box_lsq: solve_dtype={solve_dtype}; expected torch.float32 or "
+                          "torch.float64")
     eps = torch.finfo(work_dtype).eps
-    tol = eps**0.6 if tol is None else float(tol)
+    tol = eps**0.7 if tol is None else float(tol)
     max_iter = n_m + 20 if max_iter is None else int(max_iter)
-    if tol <= 0 or max_iter < 1 or max_ipm_iter < 0:
+    if not (tol > 0 and max_iter >= 1 and max_ipm_iter >= 0 and max_warm_iter >= 1):
         raise ConfigError(
-            f"solve_box_lsq: tol={tol}, max_iter={max_iter}, max_ipm_iter={max_ipm_iter}; "
-            "expected tol > 0, max_iter ≥ 1, max_ipm_iter ≥ 0"
+            f"solve_box_lsq: tol={tol}, max_iter={max_iter}, max_ipm_iter={max_ipm_iter}, "
+            f"max_warm_iter={max_warm_iter}; expected tol > 0, max_iter ≥ 1, max_ipm_iter ≥ 0, "
+            "max_warm_iter ≥ 1"
         )
 
     with torch.no_grad():
         flat = [t.detach().reshape(-1, *t.shape[len(batch):]).to(work_dtype)
                 for t in (A, tau, lower, upper)]
         x0_flat = None if x0 is None else x0.detach().reshape(-1, n_m).to(work_dtype)
-        sol = _solve_flat(*flat, x0_flat, max_iter=max_iter, tol=tol, max_ipm_iter=max_ipm_iter)
+        sol = _solve_flat(*flat, x0_flat, max_iter=max_iter, tol=tol, max_ipm_iter=max_ipm_iter,
+                          max_warm_iter=max_warm_iter)
         x_flat, at_lower, at_upper, iterations, converged, kkt = sol
 
     unconverged = int((~converged).sum())
@@ -189,13 +210,13 @@ def solve_box_lsq(
         )
 
     def unflat(t: Tensor) -> Tensor:
-        return t.reshape(*batch, *t.shape[1:])
+        return t.reshape(tuple(batch) + tuple(t.shape[1:]))
 
     x_star = unflat(x_flat).to(A.dtype)
     at_lower, at_upper = unflat(at_lower), unflat(at_upper)
     x, residual, value = _BoxLSQFunction.apply(A, tau, lower, upper, x_star, at_lower, at_upper)
     with torch.no_grad():
-        grad_x = 2.0 * (A.mT @ residual.unsqueeze(-1)).squeeze(-1)
+        grad_x = 2.0 * _rmatvec(A, residual)
         lower_attr, upper_attr = _attribute_bounds(at_lower, at_upper, grad_x)
         mult_lower = torch.where(lower_attr, grad_x, 0.0)
         mult_upper = torch.where(upper_attr, -grad_x, 0.0)
@@ -270,7 +291,7 @@ def _broadcast_inputs(A, tau, lower, upper, x0):
 # the solver on flattened, detached tensors
 
 
-def _solve_flat(A, tau, lower, upper, x0, *, max_iter, tol, max_ipm_iter):
+def _solve_flat(A, tau, lower, upper, x0, *, max_iter, tol, max_ipm_iter, max_warm_iter):
     """Solves frames ``(B, n_q, n_m)``; returns x, at_lower, at_upper, iterations, converged, kkt."""
     n_batch, n_q, n_m = A.shape
     width = upper - lower
@@ -289,7 +310,7 @@ def _solve_flat(A, tau, lower, upper, x0, *, max_iter, tol, max_ipm_iter):
         xi0 = xi0.clamp(0.0, 1.0)
         xi, at_lo, at_up, it, converged = _active_set(
             A_hat, tau_hat, colnorm, dead, xi0, (xi0 <= 0) & ~dead, (xi0 >= 1) & ~dead,
-            tol=tol, max_iter=max_iter)
+            tol=tol, max_iter=max_warm_iter)
         iterations += it
 
     cold = (~converged).nonzero().squeeze(-1)
@@ -317,19 +338,23 @@ def _unit_box_problem(A, tau, lower, width):
     ``‖τ̂‖ ≤ 1`` and every column norm ``≤ 1``, so all tolerances are relative.
     """
     A_hat = A * width.unsqueeze(-2)
-    tau_hat = tau - (A @ lower.unsqueeze(-1)).squeeze(-1)
+    tau_hat = tau - _matvec(A, lower)
     colnorm = torch.linalg.vector_norm(A_hat, dim=-2)
     scale = torch.maximum(torch.linalg.vector_norm(tau_hat, dim=-1), colnorm.amax(dim=-1))
     scale = scale.clamp_min(torch.finfo(A.dtype).tiny)
     return A_hat / scale[:, None, None], tau_hat / scale[:, None], colnorm / scale[:, None]
 
 
+# Batched matrix–vector products as row vector × matrix: about twice as fast on CPU as the
+# column form (A @ v[..., None]) for these small, many matrices.
 def _matvec(A: Tensor, v: Tensor) -> Tensor:
-    return (A @ v.unsqueeze(-1)).squeeze(-1)
+    """``A v`` for ``A (..., m, n)``, ``v (..., n)``."""
+    return (v.unsqueeze(-2) @ A.mT).squeeze(-2)
 
 
 def _rmatvec(A: Tensor, v: Tensor) -> Tensor:
-    return (A.mT @ v.unsqueeze(-1)).squeeze(-1)
+    """``Aᵀ v`` for ``A (..., m, n)``, ``v (..., m)``."""
+    return (v.unsqueeze(-2) @ A).squeeze(-2)
 
 
 # --------------------------------------------------------------------------------------------
@@ -340,12 +365,13 @@ def _interior_point(A, tau, dead, *, tol, max_iter):
     """Mehrotra predictor–corrector for ``min ½‖A ξ − τ‖²``, ``0 ≤ ξ ≤ 1`` (batch ``(B, ...)``).
 
     Duals ``z`` (for ξ ≥ 0) and ``w`` (for ξ ≤ 1). Stops a frame once its duality gap
-    ``ξᵀz + (1−ξ)ᵀw`` is below ``tol`` (the scaled objective is O(1)), close enough for the
-    active-set estimate (``z > ξ``, ``w > 1 − ξ``) to need one polishing step in most frames;
-    returns ξ, that estimate, and the iterations per frame.
+    ``ξᵀz + (1−ξ)ᵀw`` is below ``tol · max(objective, tol)``: relative to the objective, because
+    nearly feasible frames (small V*, the common case late in a spacetime optimisation) need
+    the gap well below V* before the bounds can be read off. Returns ξ with the bounds taken as
+    active (dual above slack, or slack below ``√tol / 2``) snapped onto them, those masks, and
+    the iterations per frame.
     """
     n_batch, n_q, n_m = A.shape
-    gap_tol = tol
     xi = torch.full((n_batch, n_m), 0.5, dtype=A.dtype, device=A.device)
     grad = _rmatvec(A, _matvec(A, xi) - tau)
     zeta = grad.abs().mean(-1, keepdim=True).clamp_min(1e-2)
@@ -360,27 +386,35 @@ def _interior_point(A, tau, dead, *, tol, max_iter):
     for _ in range(max_iter):
         if work.numel() == 0:
             break
-        xi, z, w = _ipm_step(A_w, tau_w, xi, z, w, eye)
+        xi, z, w, stalled = _ipm_step(A_w, tau_w, xi, z, w, eye)
         iterations[work] += 1
         gap = (xi * z + (1 - xi) * w).sum(-1)
-        done = (gap <= gap_tol) | ~torch.isfinite(gap)
+        done = (gap <= tol * _objective(A_w, tau_w, xi).clamp_min(tol)) | stalled
         out_xi[work], out_z[work], out_w[work] = xi, z, w
         if bool(done.any()):
             keep = ~done
             work, xi, z, w, A_w, tau_w = (t[keep] for t in (work, xi, z, w, A_w, tau_w))
 
-    at_lo = (out_z > out_xi) & (out_xi < 0.5) & ~dead
-    at_up = (out_w > 1 - out_xi) & (out_xi >= 0.5) & ~dead
+    near = math.sqrt(tol) / 2
+    at_lo = ((out_z > out_xi) | (out_xi <= near)) & (out_xi < 0.5) & ~dead
+    at_up = ((out_w > 1 - out_xi) | (1 - out_xi <= near)) & (out_xi >= 0.5) & ~dead
     out_xi = torch.where(at_lo, 0.0, torch.where(at_up, 1.0, out_xi))
     return out_xi, at_lo, at_up, iterations
 
 
 def _ipm_step(A, tau, xi, z, w, eye):
-    """One predictor–corrector step; the Newton system goes through Woodbury + n_q×n_q Cholesky."""
+    """One predictor–corrector step; returns ξ, z, w and which frames stalled (kept unchanged).
+
+    The Newton system ``(AᵀA + D) dξ = rhs`` goes through Woodbury and an n_q × n_q Cholesky
+    factorisation of ``I + A D⁻¹ Aᵀ``. ``D`` is floored at ``100 ε`` (a proximal term on the
+    free muscles, whose ``D → 0``): it keeps that matrix numerically positive definite in
+    float32 and costs only accuracy that the active-set polish restores. Frames that cannot
+    progress (failed factorisation, tiny step, non-finite values) stay where they were.
+    """
     s_lo, s_up = xi, 1 - xi
     n = 2 * xi.shape[-1]
     dual_res = _rmatvec(A, _matvec(A, xi) - tau) - z + w
-    d_inv = 1.0 / (z / s_lo + w / s_up)
+    d_inv = 1.0 / (z / s_lo + w / s_up + 100 * torch.finfo(xi.dtype).eps)
     chol, info = torch.linalg.cholesky_ex(eye + (A * d_inv.unsqueeze(-2)) @ A.mT)
 
     def newton(rhs):
@@ -404,21 +438,21 @@ def _ipm_step(A, tau, xi, z, w, eye):
     dz = (r_lo - z * dx) / s_lo
     dw = (r_up + w * dx) / s_up
     alpha = (0.99 * _step_to_boundary(s_lo, s_up, z, w, dx, dz, dw)).clamp_max(1.0)
-    # a failed factorisation (not expected: the matrix is I + PSD) leaves the frame where it was
-    alpha = torch.where(info.unsqueeze(-1) == 0, alpha, 0.0)
-    return xi + alpha * dx, z + alpha * dz, w + alpha * dw
+    new = (xi + alpha * dx, z + alpha * dz, w + alpha * dw)
+    ok = (info == 0) & (alpha.squeeze(-1) > 1e-8)
+    ok = ok & torch.isfinite(new[0].sum(-1) + new[1].sum(-1) + new[2].sum(-1))
+    ok = ok & (new[0] > 0).all(dim=-1) & (new[0] < 1).all(dim=-1)
+    keep = ok.unsqueeze(-1)
+    xi, z, w = (torch.where(keep, a, b) for a, b in zip(new, (xi, z, w)))
+    return xi, z, w, ~ok
 
 
 def _step_to_boundary(s_lo, s_up, z, w, dx, dz, dw):
     """Largest α (per frame, shape ``(b, 1)``) keeping ξ+αdξ ∈ [0,1] and z+αdz, w+αdw ≥ 0."""
     inf = torch.tensor(torch.inf, dtype=dx.dtype, device=dx.device)
-    ratios = torch.stack([
-        torch.where(dx < 0, -s_lo / dx, inf),
-        torch.where(dx > 0, s_up / dx, inf),
-        torch.where(dz < 0, -z / dz, inf),
-        torch.where(dw < 0, -w / dw, inf),
-    ])
-    return ratios.amin(dim=(0, 2)).unsqueeze(-1)
+    primal = torch.where(dx < 0, -s_lo / dx, torch.where(dx > 0, s_up / dx, inf))
+    dual = torch.minimum(torch.where(dz < 0, -z / dz, inf), torch.where(dw < 0, -w / dw, inf))
+    return torch.minimum(primal, dual).amin(dim=-1, keepdim=True)
 
 
 # --------------------------------------------------------------------------------------------
@@ -468,28 +502,37 @@ def _active_set_step(A, tau, inv_norm, dead, xi, at_lo, at_up, precise, tol):
     residual = _matvec(A, xi) - tau
     step = -scale_free * _min_norm_solve(B_free, residual, precise)
 
-    # ratio test: shorten the step at the first bound it meets
+    # ratio test: shorten the step at the first bound it meets, which joins the active set ...
     inf = torch.tensor(torch.inf, dtype=xi.dtype, device=xi.device)
     to_bound = torch.where(step < 0, -xi / step, torch.where(step > 0, (1 - xi) / step, inf))
     to_bound = torch.where(free, to_bound, inf)
     alpha, blocking = to_bound.min(dim=-1)
     blocked = alpha < 1
-    xi = (xi + alpha.clamp_max(1.0).unsqueeze(-1) * step).clamp(0.0, 1.0)
+    xi_ratio = (xi + alpha.clamp_max(1.0).unsqueeze(-1) * step).clamp(0.0, 1.0)
     hit = torch.zeros_like(free).scatter_(-1, blocking.unsqueeze(-1), blocked.unsqueeze(-1))
     hit_lo, hit_up = hit & (step < 0), hit & (step > 0)
-    at_lo, at_up = at_lo | hit_lo, at_up | hit_up
-    xi = torch.where(hit_lo, 0.0, torch.where(hit_up, 1.0, xi))
+    xi_ratio = torch.where(hit_lo, 0.0, torch.where(hit_up, 1.0, xi_ratio))
+    # ... unless the full step projected onto the box does better: then every muscle it pushed
+    # out joins at once (projected Newton); either way the objective decreases monotonically
+    xi_proj = (xi + step).clamp(0.0, 1.0)
+    use_proj = blocked & (_objective(A, tau, xi_proj) < _objective(A, tau, xi_ratio))
+    proj = use_proj.unsqueeze(-1)
+    xi = torch.where(proj, xi_proj, xi_ratio)
+    at_lo = at_lo | torch.where(proj, free & (xi_proj <= 0), hit_lo)
+    at_up = at_up | torch.where(proj, free & (xi_proj >= 1), hit_up)
 
-    # after a full step: stationarity of the free muscles, then the multipliers' signs
+    # after a full step: stationarity of the free muscles (a failure reveals a lossy eigen
+    # solve), then the multipliers' signs
+    solved = ~blocked
     grad = _rmatvec(A, _matvec(A, xi) - tau) * inv_norm
     free_ok = torch.where(free, grad.abs(), 0.0).amax(dim=-1) <= tol
-    go_precise = ~blocked & ~free_ok & ~precise
+    go_precise = solved & ~free_ok & ~precise
     wrong = torch.where(at_lo, -grad, 0.0) + torch.where(at_up, grad, 0.0)
     worst, release = wrong.max(dim=-1)
-    do_release = ~blocked & ~go_precise & (worst > tol)
+    do_release = solved & ~go_precise & (worst > tol)
     rel = torch.zeros_like(free).scatter_(-1, release.unsqueeze(-1), do_release.unsqueeze(-1))
     at_lo, at_up = at_lo & ~rel, at_up & ~rel
-    done = ~blocked & ~go_precise & ~do_release
+    done = solved & ~go_precise & ~do_release
     return xi, at_lo, at_up, done, precise | go_precise
 
 
@@ -506,10 +549,24 @@ def _min_norm_solve(B: Tensor, r: Tensor, precise: Tensor) -> Tensor:
     out = _rmatvec(B, _matvec(U, lam_inv * _rmatvec(U, r)))
     idx = precise.nonzero().squeeze(-1)
     if idx.numel():
-        U, S, Vh = torch.linalg.svd(B[idx], full_matrices=False)
+        U, S, V = _svd_wide(B[idx])
         s_inv = torch.where(S > n_m * eps * S[..., :1], 1.0 / S, 0.0)
-        out[idx] = _rmatvec(Vh, s_inv * _rmatvec(U, r[idx]))
+        out[idx] = _matvec(V, s_inv * _rmatvec(U, r[idx]))
     return out
+
+
+def _svd_wide(B: Tensor):
+    """Thin SVD ``B = U diag(S) Vᵀ`` of ``B (..., n_q, n_m)`` via QR of ``Bᵀ`` and an SVD of the small
+    factor: as accurate as a direct SVD (no squaring), and batched on every device (direct
+    batched SVD of wide matrices falls back to a loop on some GPU back ends)."""
+    Q, R = torch.linalg.qr(B.mT)
+    U, S, Wh = torch.linalg.svd(R.mT, full_matrices=False)
+    return U, S, Q @ Wh.mT
+
+
+def _objective(A: Tensor, tau: Tensor, xi: Tensor) -> Tensor:
+    r = _matvec(A, xi) - tau
+    return (r * r).sum(-1)
 
 
 def _kkt_violation(A, tau, colnorm, dead, xi, at_lo, at_up):
@@ -600,21 +657,21 @@ def _face_operators(A: Tensor, free: Tensor):
     independent, the case where x* is differentiable. One SVD of ``B_F`` (not of ``B_F B_Fᵀ``,
     whose squared condition number would lose nearly dependent columns).
     """
-    n_q, n_m = A.shape[-2:]
+    n_m = A.shape[-1]
     norm = torch.linalg.vector_norm(A, dim=-2)
     inv_norm = torch.where(free & (norm > 0), 1.0 / norm.clamp_min(torch.finfo(A.dtype).tiny), 0.0)
     B = A * inv_norm.unsqueeze(-2)
-    U, S, Vh = torch.linalg.svd(B, full_matrices=False)
+    U, S, V = _svd_wide(B)
     rank = S > n_m * torch.finfo(A.dtype).eps * S[..., :1]
     s_inv = torch.where(rank, 1.0 / S, 0.0)
     U_rank = U * rank.to(A.dtype).unsqueeze(-2)
     proj = U_rank @ U_rank.mT
 
     def pinv_T(v):  # A_F⁺ᵀ v = U S⁺ Vᵀ N⁻¹ v
-        return _matvec(U, s_inv * _matvec(Vh, inv_norm * v))
+        return _matvec(U, s_inv * _rmatvec(V, inv_norm * v))
 
     def pinv(w):  # A_F⁺ w = N⁻¹ V S⁺ Uᵀ w
-        return inv_norm * _rmatvec(Vh, s_inv * _rmatvec(U, w))
+        return inv_norm * _matvec(V, s_inv * _rmatvec(U, w))
 
     return proj, pinv_T, pinv
 
