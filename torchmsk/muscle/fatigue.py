@@ -25,7 +25,7 @@ against the state's.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from types import MappingProxyType
 
 import torch
@@ -50,34 +50,55 @@ TABLE_1: Mapping[str, float] = MappingProxyType({
     "d5": 1136.0, "d6": -0.0097, "d7": 6.0934,
 })
 
+_GOLDEN_SECTION = (3.0 - math.sqrt(5.0)) / 2.0   # 0.381966...: see _FatigueModel.integrate
 _ADAPTIVE_METHODS = frozenset({"dopri8", "dopri5", "bosh3", "fehlberg2", "adaptive_heun"})
 
 
 # ---- shared machinery ---------------------------------------------------------------------------
-class _LinearInterpolant:
-    """Piecewise-linear interpolation of a sampled history, held constant outside ``times``.
+class _SampledActivation:
+    """A sampled activation history: its linear interpolant and its exact threshold crossings.
 
-    ``times`` (T,) strictly increasing, ``values`` (..., T, n). Calling it with a scalar time gives
-    ``(..., n)``; the backward pass reaches ``values`` through ``index_select``.
+    ``times`` (T,) strictly increasing, ``values`` (..., T, n). Calling it at a scalar time gives
+    the interpolated activation ``(..., n)`` (held constant outside ``times``) and whether it is
+    above ``threshold``. That predicate is decided by comparing the time with the crossing time
+    of each sample interval, not the interpolated value with the threshold, so the ODE solver,
+    which evaluates just before and just after each crossing (``jump_t``), always sees the side it
+    asks for. ``jumps`` holds the crossing times, sorted and unique; they are differentiable
+    functions of the samples, which is how the gradient of an exact switch reaches them.
     """
 
-    def __init__(self, times: Tensor, values: Tensor):
+    def __init__(self, times: Tensor, values: Tensor, threshold: float):
         self.times = times
-        self.values = values
-        self.steps = times.diff()                                  # (T-1,)
-        self.slopes = values.diff(dim=-2) / self.steps.unsqueeze(-1)  # (..., T-1, n)
+        self.steps = times.diff()                                        # (T-1,)
+        start, end = values[..., :-1, :], values[..., 1:, :]
+        slope = (end - start) / self.steps.unsqueeze(-1)
+        above_start, above_end = start > threshold, end > threshold
+        flips = above_start != above_end
+        rise = torch.where(flips, end - start, torch.ones_like(start))
+        fraction = ((threshold - start) / rise).clamp(0.0, 1.0)
+        crossing = times[:-1].unsqueeze(-1) + fraction * self.steps.unsqueeze(-1)
+        switch_time = torch.where(flips, crossing, torch.full_like(crossing, math.inf))
+        # One tensor per interval, (..., T-1, 5, n), so that each evaluation gathers once.
+        self.table = torch.stack((start, slope, switch_time, above_start.to(start.dtype),
+                                  above_end.to(start.dtype)), dim=-2)
+        jumps = torch.sort(crossing[flips]).values
+        if jumps.numel() > 1:  # torch.unique has no backward; drop repeats by mask instead
+            jumps = jumps[torch.cat((jumps.new_ones(1, dtype=torch.bool), jumps[1:] > jumps[:-1]))]
+        self.jumps = jumps
 
-    def __call__(self, t: Tensor) -> Tensor:
+    def __call__(self, t: Tensor) -> tuple[Tensor, Tensor]:
         t = t.to(self.times.dtype).reshape(1)
         k = (torch.searchsorted(self.times, t, right=True) - 1).clamp(0, self.times.shape[0] - 2)
         # Clamping the offset holds the end values when a solver probes past the last sample.
         s = torch.minimum((t - self.times[k]).clamp(min=0.0), self.steps[k])
-        return (self.values.index_select(-2, k) + self.slopes.index_select(-2, k) * s.unsqueeze(-1)).squeeze(-2)
+        start, slope, switch_time, above_start, above_end = self.table.index_select(-3, k).squeeze(-3).unbind(-2)
+        above = torch.where(t < switch_time, above_start, above_end) > 0.5
+        return start + slope * s, above
 
 
 def _default_tolerance(dtype: torch.dtype) -> float:
-    """rtol = atol for the adaptive solver: 1e-10 in float64, a few hundred ulps above eps otherwise."""
-    return max(1e-10, 64.0 * torch.finfo(dtype).eps)
+    """rtol = atol for the adaptive solver: 1e-10 in float64, ``4·eps`` in lower precision."""
+    return max(1e-10, 4.0 * torch.finfo(dtype).eps)
 
 
 def _positive_int(value, what: str) -> int:
@@ -89,8 +110,18 @@ def _positive_int(value, what: str) -> int:
 class _FatigueModel(nn.Module):
     """Interface and ODE integration common to the fatigue models.
 
-    Subclasses define ``state_event_shape`` (the state's trailing shape), ``rate`` and ``rest``.
+    Subclasses define ``state_event_shape`` (the state's trailing shape), ``switch_threshold``
+    (the activation level whose crossing switches the phase), ``_rate_in_phase``, ``rest`` and
+    ``force_scale``. ``_rate_jumps``: the rate is discontinuous where the activation crosses the
+    threshold. ``_rate_follows_activation``: the rate depends on the activation's value, not
+    only on its side of the threshold. ``_state_offset`` is subtracted from the state while it is
+    integrated, so that its significant digits are not spent on a constant (pH ≈ 7).
     """
+
+    switch_threshold: float
+    _rate_jumps: bool = True
+    _rate_follows_activation: bool = True
+    _state_offset: float = 0.0
 
     def __init__(self, n_muscles: int):
         super().__init__()
@@ -100,8 +131,16 @@ class _FatigueModel(nn.Module):
     def state_event_shape(self) -> tuple[int, ...]:
         raise NotImplementedError
 
-    def rate(self, state: Tensor, activation: Tensor) -> Tensor:
+    def _rate_in_phase(self, state: Tensor, activation: Tensor, above: Tensor) -> Tensor:
         raise NotImplementedError
+
+    def _rate_function(self, like: Tensor):
+        """``_rate_in_phase``, with any parameters cast once to ``like``'s dtype and device."""
+        return self._rate_in_phase
+
+    def rate(self, state: Tensor, activation: Tensor) -> Tensor:
+        """Time derivative of the state at the given activation ``(..., n_muscles)``."""
+        return self._rate_in_phase(state, activation, activation > self.switch_threshold)
 
     def _check_history(self, state0: Tensor, times: Tensor, activation: Tensor):
         event = self.state_event_shape
@@ -122,7 +161,7 @@ class _FatigueModel(nn.Module):
             dtype = torch.get_default_dtype()
         batch = torch.broadcast_shapes(state0.shape[:state0.dim() - len(event)], activation.shape[:-2])
         state0 = state0.to(dtype).expand(*batch, *event).contiguous()
-        return state0, times.to(device=state0.device, dtype=dtype), activation.to(dtype)
+        return state0, times.to(device=state0.device, dtype=dtype), activation.to(device=state0.device, dtype=dtype)
 
     def integrate(self, state0: Tensor, times: Tensor, activation: Tensor, *, method: str = "dopri5",
                   rtol: float | None = None, atol: float | None = None,
@@ -134,38 +173,65 @@ class _FatigueModel(nn.Module):
             times: sample times (T,), strictly increasing, in seconds.
             activation: activation history ``(..., T, n_muscles)``, linearly interpolated in time
                 inside the ODE function (held constant outside ``times``).
-            method: a ``torchdiffeq.odeint`` method. The default ``dopri5`` (5th-order adaptive
-                Dormand–Prince) with ``step_t=times``: steps land on every sample, so the kinks of
-                the linear interpolant are step boundaries and no short activation pulse can hide
-                inside a step; inside an interval the phase switch (a jump in the rate when the
-                activation crosses the threshold) is resolved by the step-size control, which
-                rejects and shrinks the straddling step until its error estimate meets the
-                tolerance. Fixed-step methods (``rk4``) run on the sample grid unless ``options``
-                give ``step_size``; they are cheaper but make an O(step × rate jump) error at each
-                switch that falls inside a step.
-            rtol, atol: solver tolerances; default 1e-10 in float64 and ``64·eps`` in lower
-                precision (7.6e-6 in float32).
-            options: extra solver options, merged over the defaults above.
+            method: a ``torchdiffeq.odeint`` method. Default ``dopri5`` (5th-order adaptive
+                Dormand–Prince). Two things would defeat its error control, and both are placed
+                on step boundaries instead:
+                * where the rate jumps as the interpolated activation crosses
+                  ``switch_threshold`` (Giat's exact switch, 3CC-r's rest), the crossing times,
+                  computed exactly from the samples, go to the solver as ``jump_t``: it ends a
+                  step on each and restarts just after it. Giat's exact switch is then
+                  reproduced to round-off (1e-13 in pH against the piecewise closed form over 10
+                  kicks), with long steps wherever the phase does not change;
+                * where the rate also follows the activation's value (Giat's smooth switch,
+                  3CC-r), the kinks of the linear interpolant at the samples: ``step_t`` holds
+                  every sample time and one interior point per interval, so no step straddles a
+                  sample and no activation feature can fall between the stages (measured: 6e-11
+                  against scipy's DOP853, against ~1e-7 with steps that straddle the kinks).
+                  The interior points work around torchdiffeq 0.2.5, which stops honouring
+                  ``step_t`` for the rest of the run after a step lands exactly on the next grid
+                  point without being clipped to it. On a uniform grid that is frequent, since
+                  the step-size factor is often exactly 1 and a repeated step adds up to the
+                  grid spacing. Splitting each interval at the golden section (0.382 : 0.618)
+                  makes every gap an irrational multiple of its neighbours, so repeated steps
+                  never add up to one. This costs two steps per sample.
+                Fixed-step methods (``rk4``) run on the sample grid unless ``options`` give
+                ``step_size``; they ignore the crossings and make an O(step × rate jump) error
+                at each switch inside a step.
+            rtol, atol: solver tolerances; default 1e-10 in float64 and ``4·eps`` in lower
+                precision (4.8e-7 in float32; the state is integrated relative to
+                ``_state_offset``, so for pH this is ~1e-7 absolute per step). Measured float32
+                accuracy: ~1e-5 in pH and ~4e-6 in the 3CC-r fractions.
+            options: solver options merged over the defaults above (``jump_t``, ``step_t``).
 
         Returns:
             ``(..., T, *state_event_shape)``: the state at each sample time (the first is
             ``state0``); its last sample is the state to carry into the next repetition.
 
-        Cost grows with the number of samples (at least one step each); integrate long rests
-        without samples with :meth:`rest`.
+        Gradients reach ``activation`` through the rate and, where the rate jumps, through the
+        crossing times (the derivative of the exact switch).
         """
         state0, times, activation = self._check_history(state0, times, activation)
         event_dims = len(self.state_event_shape)
         if times.shape[0] == 1:
             return state0.unsqueeze(-event_dims - 1)
-        history = _LinearInterpolant(times, activation)
-        tol = _default_tolerance(state0.dtype)
-        solver_options = {"step_t": times} if method in _ADAPTIVE_METHODS else {}
+        history = _SampledActivation(times, activation, self.switch_threshold)
+        solver_options = {}
+        if method in _ADAPTIVE_METHODS:
+            jumps = history.jumps if self._rate_jumps else history.jumps[:0]
+            if jumps.numel():
+                solver_options["jump_t"] = jumps
+            if self._rate_follows_activation:
+                grid = torch.cat((times, times[:-1] + _GOLDEN_SECTION * history.steps))
+                # torchdiffeq refuses a time that is both a step and a jump point
+                solver_options["step_t"] = grid[~torch.isin(grid, jumps.detach())] if jumps.numel() else grid
         solver_options.update(options or {})
-        states = odeint(lambda t, y: self.rate(y, history(t)), state0, times, method=method,
-                        rtol=tol if rtol is None else rtol, atol=tol if atol is None else atol,
+        tol = _default_tolerance(state0.dtype)
+        offset = self._state_offset
+        rate = self._rate_function(state0)
+        states = odeint(lambda t, y: rate(y + offset, *history(t)), state0 - offset, times,
+                        method=method, rtol=tol if rtol is None else rtol, atol=tol if atol is None else atol,
                         options=solver_options)
-        return states.movedim(0, -event_dims - 1)
+        return states.movedim(0, -event_dims - 1) + offset
 
     def forward(self, state0: Tensor, times: Tensor, activation: Tensor, **solver) -> Tensor:
         """Same as :meth:`integrate`."""
@@ -238,17 +304,20 @@ class GiatFatigue(_FatigueModel):
         give a zero or undefined rate.
       * v is clamped to [tanh(−d3 d4), 1]. At v = 1 (pH at the recovery asymptote d1 + d2) the rate
         is 0, so recovery never raises pH above d1 + d2, and a pH already above it stays put.
-        With Table 1, d1 + d2 = 7.052 is below the fresh pH 7.1205: a muscle that has worked
+        With Table 1, d1 + d2 = 7.052 is below the fresh pH 7.1212: a muscle that has worked
         recovers at most to f^N ≈ 0.933 — a property of the published constants. A pH below the
         recovery curve's start pH^R(0) = d1 + d2 tanh(−d3 d4) (6.1256, only reachable from a user
         supplied state) rises linearly at the curve's initial rate until it meets the curve.
       Hence pH stays in [min(pH0, c1 − c2), max(pH0, d1 + d2)].
 
-    **Switch.** ``switch_width`` w > 0 (default 0.02, in activation units) blends the two rates
-    with weight σ((a − threshold)/w) on fatigue: 12 %–88 % for |a − threshold| < 2w, within
-    1.4e-11 of the exact phase at a = 0 and a = 1 for w = 0.02, and differentiable in the
-    activation. ``switch_width=0`` is the paper's exact switch (fatigue iff a > threshold); the
-    gradient w.r.t. activation is then zero. Either way the state is continuous in time.
+    **Switch.** By default (``switch_width=0``) the switch is the paper's exact one: fatigue
+    iff a > threshold. The rate then jumps at a crossing but pH, the integral of the rate, is
+    continuous; :meth:`integrate` stops the solver at each crossing, so the piecewise closed form
+    is reproduced to round-off, and the gradient w.r.t. the activation samples is that of the
+    crossing times (the rate itself does not depend on how far above the threshold a is).
+    ``switch_width`` w > 0 blends the two rates with weight σ((a − threshold)/w) on fatigue
+    (12 %–88 % for |a − threshold| < 2w; at w = 0.02 within 1.4e-11 of the exact phase at a = 0
+    and a = 1), which makes the rate itself differentiable in the activation.
 
     **Force.** :meth:`force_scale` is eq. 19, f^N_pH = f_pH(pH)/f_pH(pH(t0)) with f_pH of eq. 18,
     normalised at the fresh pH pH(t0) = pH^F(0) (t0 = 0, the start of the fatigue curve).
@@ -257,7 +326,7 @@ class GiatFatigue(_FatigueModel):
         n_muscles: number of muscles (the state's last dim).
         constants: overrides of Table 1 (keys c1–c4, d1–d7); missing keys keep Table 1's values.
         threshold: activation above which a muscle is in the fatigue phase.
-        switch_width: sigmoid width of the phase switch; 0 for the exact switch.
+        switch_width: sigmoid width of the phase switch; 0 (default) for the exact switch.
         min_force_scale: floor of :meth:`force_scale` so it stays in (0, 1] for a pH at or below
             d7, where eq. 18 is ≤ 0 (only reachable from a user-supplied state).
 
@@ -267,7 +336,7 @@ class GiatFatigue(_FatigueModel):
     """
 
     def __init__(self, n_muscles: int, constants: Mapping[str, float] | None = None, *,
-                 threshold: float = 0.5, switch_width: float = 0.02, min_force_scale: float = 1e-6):
+                 threshold: float = 0.5, switch_width: float = 0.0, min_force_scale: float = 1e-6):
         super().__init__(n_muscles)
         self.constants = MappingProxyType(_check_giat_constants(constants))
         if not (math.isfinite(threshold) and 0.0 <= threshold <= 1.0):
@@ -276,10 +345,15 @@ class GiatFatigue(_FatigueModel):
             raise ConfigError(f"GiatFatigue: switch_width must be >= 0 (0 = exact switch); got {switch_width!r}.")
         if not (0.0 < min_force_scale < 1.0):
             raise ConfigError(f"GiatFatigue: min_force_scale must be in (0, 1); got {min_force_scale!r}.")
-        self.threshold = float(threshold)
+        self.threshold = self.switch_threshold = float(threshold)
         self.switch_width = float(switch_width)
+        # The smooth switch makes the rate continuous in time: no jump_t (passing the crossings
+        # would also let the gradient see where the solver's steps happen to break).
+        self._rate_jumps = self.switch_width == 0.0
+        self._rate_follows_activation = self.switch_width > 0.0
         self.min_force_scale = float(min_force_scale)
         k = self.constants
+        self._state_offset = k["c1"]
         self._u_start = math.tanh(-k["c3"] * k["c4"])   # u = tanh[c3 (t - c4)] at t = 0
         self._v_start = math.tanh(-k["d3"] * k["d4"])   # v = tanh[d3 (t - d4)] at t = 0
         self.pH_fresh = k["c1"] - k["c2"] * self._u_start   # pH^F(0) = pH(t0) of eq. 19
@@ -345,16 +419,24 @@ class GiatFatigue(_FatigueModel):
         v = ((pH - k["d1"]) / k["d2"]).clamp(self._v_start, 1.0)
         return k["d2"] * k["d3"] * (1.0 - v * v)
 
-    def phase_weight(self, activation: Tensor) -> Tensor:
-        """Weight of the fatigue phase in [0, 1]: σ((a − threshold)/width), or 1[a > threshold] if width = 0."""
+    def phase_weight(self, activation: Tensor, above: Tensor | None = None) -> Tensor:
+        """Weight of the fatigue phase in [0, 1]: 1[a > threshold], or σ((a − threshold)/width).
+
+        ``above`` (bool, same shape) overrides the comparison for the exact switch; the ODE
+        function passes the side of the crossing it is integrating.
+        """
         if self.switch_width == 0.0:
-            return (activation > self.threshold).to(activation.dtype)
+            above = activation > self.threshold if above is None else above
+            return above.to(activation.dtype)
         return torch.sigmoid((activation - self.threshold) / self.switch_width)
+
+    def _rate_in_phase(self, pH: Tensor, activation: Tensor, above: Tensor) -> Tensor:
+        w = self.phase_weight(activation, above)
+        return w * self.fatigue_rate(pH) + (1.0 - w) * self.recovery_rate(pH)
 
     def rate(self, pH: Tensor, activation: Tensor) -> Tensor:
         """dpH/dt, ``(..., n_muscles)`` from pH and activation ``(..., n_muscles)`` (broadcast)."""
-        w = self.phase_weight(activation)
-        return w * self.fatigue_rate(pH) + (1.0 - w) * self.recovery_rate(pH)
+        return self._rate_in_phase(pH, activation, activation > self.threshold)
 
     def rest(self, pH: Tensor, duration) -> Tensor:
         """pH after ``duration`` seconds of rest (recovery phase), in closed form.
@@ -363,7 +445,7 @@ class GiatFatigue(_FatigueModel):
         v(Δ) = (v + b)/(1 + v b) (tanh addition, no artanh, exact at the asymptote). A pH below
         pH^R(0) first rises linearly at the curve's initial rate (the rate's clamp); a pH at or
         above d1 + d2 is unchanged. ``pH`` ``(..., n_muscles)``, ``duration`` ≥ 0 broadcastable.
-        Equals :meth:`integrate` with zero activation up to the smooth switch's weight at a = 0.
+        Equals :meth:`integrate` with zero activation (with a smooth switch, up to its weight at 0).
         """
         k = self.constants
         duration = _duration_tensor(duration, pH, "GiatFatigue")
@@ -392,6 +474,12 @@ ACTIVE, FATIGUED, RESTING = 0, 1, 2
 #: CumulativeFatigue; LD = LR = 10 s^-1 as in Xia & Frey Law (2008).
 THREE_COMPARTMENT_DEFAULTS: Mapping[str, float] = MappingProxyType(
     {"F": 0.0146, "R": 0.0022, "r": 15.0, "LD": 10.0, "LR": 10.0})
+
+
+def _controller(active: Tensor, resting: Tensor, target: Tensor, LD: Tensor, LR: Tensor) -> Tensor:
+    """Xia & Frey Law's C(t): recruit LD·min(TL − M_A, M_R) below the target, relax LR·(TL − M_A) above."""
+    deficit = target - active
+    return torch.where(deficit > 0, LD * torch.minimum(deficit, resting), LR * deficit)
 
 
 class ThreeCompartmentFatigue(_FatigueModel):
@@ -436,7 +524,7 @@ class ThreeCompartmentFatigue(_FatigueModel):
             self.register_buffer(name, self._parameter(name, value), persistent=False)
         if not (math.isfinite(rest_threshold) and 0.0 <= rest_threshold < 1.0):
             raise ConfigError(f"ThreeCompartmentFatigue: rest_threshold must be in [0, 1); got {rest_threshold!r}.")
-        self.rest_threshold = float(rest_threshold)
+        self.rest_threshold = self.switch_threshold = float(rest_threshold)
 
     def _parameter(self, name: str, value) -> Tensor:
         try:
@@ -471,18 +559,27 @@ class ThreeCompartmentFatigue(_FatigueModel):
     def controller(self, state: Tensor, target: Tensor) -> Tensor:
         """C(t), the flow M_R → M_A, ``(..., n_muscles)`` from state ``(..., 3, n)`` and target ``(..., n)``."""
         _, _, _, LD, LR = self._params(state)
-        active, resting = state[..., ACTIVE, :], state[..., RESTING, :]
-        deficit = target - active
-        return torch.where(deficit > 0, LD * torch.minimum(deficit, resting), LR * deficit)
+        return _controller(state[..., ACTIVE, :], state[..., RESTING, :], target, LD, LR)
+
+    def _rate_function(self, like: Tensor):
+        F, R, r, LD, LR = self._params(like)
+        R_rest = r * R
+
+        def rate(state: Tensor, activation: Tensor, above: Tensor) -> Tensor:
+            active, fatigued, resting = state.unbind(-2)
+            C = _controller(active, resting, activation, LD, LR)
+            recovery = torch.where(above, R, R_rest) * fatigued    # rest (not above): r R
+            fatigue = F * active
+            return torch.stack((C - fatigue, fatigue - recovery, recovery - C), dim=-2)
+
+        return rate
+
+    def _rate_in_phase(self, state: Tensor, activation: Tensor, above: Tensor) -> Tensor:
+        return self._rate_function(state)(state, activation, above)
 
     def rate(self, state: Tensor, activation: Tensor) -> Tensor:
         """d(M_A, M_F, M_R)/dt, ``(..., 3, n_muscles)``; ``activation`` ``(..., n_muscles)`` is the target load."""
-        F, R, r, _, _ = self._params(state)
-        active, fatigued = state[..., ACTIVE, :], state[..., FATIGUED, :]
-        C = self.controller(state, activation)
-        recovery = torch.where(activation <= self.rest_threshold, r * R, R) * fatigued
-        fatigue = F * active
-        return torch.stack((C - fatigue, fatigue - recovery, recovery - C), dim=-2)
+        return self._rate_in_phase(state, activation, activation > self.rest_threshold)
 
     def rest(self, state: Tensor, duration) -> Tensor:
         """State after ``duration`` seconds at zero target, in closed form.
