@@ -1,0 +1,2 @@
+# render=none (the default): a run renders nothing at its end.
+enabled: false
