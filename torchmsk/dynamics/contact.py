@@ -174,6 +174,7 @@ class Balance:
     force_residual: torch.Tensor   # (..., 3) force the ground cannot give (pulling, flight)
     loads: BodyLoads               # the ground reactions, split between the feet
     weights: torch.Tensor          # (..., 2) right/left share of the ground wrench
+    s_margin: torch.Tensor         # (..., 3) τ+ for the support polygon shrunk by the margin
 
 
 class GroundContact(nn.Module):
@@ -189,6 +190,8 @@ class GroundContact(nn.Module):
         ground_velocity: velocity (3,) of the ground surface, e.g. a treadmill belt (m/s); None
             estimates it from the motion (the median velocity of the points near the ground; the
             subject01 walk, for one, is on a treadmill moving at ~1.15 m/s).
+        margin: the support polygon shrunk by this (m) for ``Balance.s_margin``: an optimiser that
+            drives it to zero keeps the ZMP at least this far inside the real polygon.
         split: how double support shares the ground wrench: ``"com"`` — the paper's rule, in
             proportion to the inverse distance of each foot from the centre of mass projected on
             the ground; ``"zmp"`` — the same with the distance from the zero-moment point, which
@@ -197,7 +200,7 @@ class GroundContact(nn.Module):
 
     def __init__(self, model, points: list[ContactPoint] | None = None, plane: GroundPlane | None = None,
                  height_threshold: float = 0.04, speed_threshold: float = 0.6,
-                 ground_velocity=None, split: str = "zmp"):
+                 ground_velocity=None, split: str = "zmp", margin: float = 0.0):
         super().__init__()
         points = default_contact_points(model) if points is None else list(points)
         for c in points:
@@ -222,6 +225,9 @@ class GroundContact(nn.Module):
         if split not in ("com", "zmp"):
             raise ConfigError(f"split must be 'com' (the paper) or 'zmp', got {split!r}")
         self.split = split
+        if margin < 0:
+            raise ConfigError(f"margin must be >= 0, got {margin}")
+        self.margin = float(margin)
 
     def positions(self, kin) -> torch.Tensor:
         """Contact points in ground ``(..., K, 3)``."""
@@ -292,13 +298,25 @@ class GroundContact(nn.Module):
         cop = plane.from_plane(cop_uv)
         inside = inside & any_contact
         fn = force @ n
-        pushing = any_contact & (fn > 0)
         # tangential moment about the nearest support point (exactly 0 at the ZMP itself)
         m_cop = moment - torch.linalg.cross(cop, force)
         m_tan = m_cop - (m_cop @ n)[..., None] * n
         com_g = plane.project_along(com, gravity)
         m_com = moment - torch.linalg.cross(com_g, force)
-        s = torch.where(pushing[..., None], m_tan, torch.where(any_contact[..., None], m_tan, m_com))
+        s = torch.where(any_contact[..., None], m_tan, m_com)
+        s_margin = s
+        if self.margin > 0:  # the same violation about the nearest point of the shrunk polygon
+            shrunk = uv.clone()
+            for f in (0, 1):
+                m = (contact & (self.foot == f)).to(uv.dtype)
+                c = (uv * m[..., None]).sum(-2) / m.sum(-1).clamp(min=1)[..., None]
+                d = uv - c[..., None, :]
+                n_d = d.norm(dim=-1, keepdim=True)
+                fac = (1.0 - self.margin / n_d.clamp(min=1e-9)).clamp(min=0.0)
+                shrunk = torch.where((self.foot == f)[:, None], c[..., None, :] + d * fac, shrunk)
+            cop_m = plane.from_plane(closest_point_in_hull(plane.to_plane(zmp), shrunk, hull_mask)[0])
+            mm = moment - torch.linalg.cross(cop_m, force)
+            s_margin = torch.where(any_contact[..., None], mm - (mm @ n)[..., None] * n, m_com)
         # the ground cannot pull; in flight it gives nothing
         f_bad = torch.where(any_contact[..., None], torch.clamp(-fn, min=0.0)[..., None] * -n, force)
         # inverse-distance split between the feet (§6.1): foot i takes the share w_i of the force
@@ -336,4 +354,4 @@ class GroundContact(nn.Module):
         bodies = [self.body[(self.foot == f).nonzero()[0, 0]] for f in feet]
         loads = BodyLoads(torch.stack(bodies), torch.stack(forces, -2), torch.stack(points, -2),
                           torch.stack(torques, -2))
-        return Balance(contact, x, zmp, cop, inside, s, f_bad, loads, W)
+        return Balance(contact, x, zmp, cop, inside, s, f_bad, loads, W, s_margin)

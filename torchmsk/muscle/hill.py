@@ -33,6 +33,9 @@ from .curves import make_curves
 __all__ = ["HillMuscles", "select_muscles"]
 
 _EPS_COS = 1e-6
+# Tendon strains beyond this are non-physical (tendons rupture near 10%); clamping keeps the
+# exponential tendon curves finite for wildly wrong poses an optimiser may try.
+MAX_TENDON_STRAIN = 0.5
 
 
 def select_muscles(names: Sequence[str], muscles=None, pattern: str | None = None,
@@ -141,23 +144,26 @@ class HillMuscles(nn.Module):
         return self.curves.normalized_fiber_velocity(v_M, self.optimal_fiber_length)
 
     # ---- equilibrium (eqs. 1–6) ----------------------------------------------------------------------
-    def _residual(self, lt: Tensor, l_MT, a, v_norm, l_prev, dt):
-        """Normalised force imbalance f̃_T − (f̃_ce + f̃_pe) cos α and its derivative in l̃."""
+    def _residual(self, lt: Tensor, l_MT, a, fv, l_prev, dt):
+        """Normalised force imbalance f̃_T − (f̃_ce + f̃_pe) cos α and its derivative in l̃.
+
+        ``fv``: the force–velocity factor (fixed when the fibre velocity comes from v_MT); with
+        ``l_prev`` it is computed from the finite-difference fibre velocity instead (eq. 6)."""
         l0, lts, h = self.optimal_fiber_length, self.tendon_slack_length, self.fiber_height
         l_M = lt * l0
         cos = self._cos_alpha(l_M)
         dcos = (h * h / (l_M ** 3 * cos)) * l0
-        eps = (l_MT - l_M * cos - lts) / lts
+        eps = ((l_MT - l_M * cos - lts) / lts).clamp(max=MAX_TENDON_STRAIN)
         deps = -(l0 * cos + l_M * dcos) / lts
+        fl, dfl = self.curves.active_force_length(lt), self.curves.active_force_length_derivative(lt)
         if l_prev is not None:
             v_norm = self.normalized_velocity((l_M - l_prev) / dt)
-            dv = 1.0 / (dt * self.curves.max_contraction_velocity * l0) * l0
-        fl, dfl = self.curves.active_force_length(lt), self.curves.active_force_length_derivative(lt)
-        fv = self.curves.force_velocity(v_norm, a).clamp(min=0.0)   # no pushing beyond v_max
-        act = a * self.strength * fl * fv
-        dact = a * self.strength * dfl * fv
-        if l_prev is not None:
-            dact = dact + a * self.strength * fl * self.curves.force_velocity_derivative(v_norm, a) * dv
+            fv = self.curves.force_velocity(v_norm, a).clamp(min=0.0)
+            dfv = self.curves.force_velocity_derivative(v_norm, a) / (dt * self.curves.max_contraction_velocity)
+            dfv = torch.where(fv > 0, dfv, torch.zeros_like(dfv))
+        sa = a * self.strength
+        act = sa * fl * fv
+        dact = sa * dfl * fv if l_prev is None else sa * (dfl * fv + fl * dfv)
         fpe = self.curves.passive_force_length(lt) if self.passive else torch.zeros_like(lt)
         dfpe = self.curves.passive_force_length_derivative(lt) if self.passive else torch.zeros_like(lt)
         ft = self.curves.tendon_force(eps)
@@ -167,7 +173,8 @@ class HillMuscles(nn.Module):
         return g, dg
 
     def fiber_length(self, l_MT: Tensor, activation: Tensor | float, v_MT: Tensor | None = None, *,
-                     l_prev: Tensor | None = None, dt: float | None = None) -> Tensor:
+                     l_prev: Tensor | None = None, dt: float | None = None,
+                     guess: Tensor | None = None, tol: float = 1e-10) -> Tensor:
         """Equilibrium fibre length ``(..., n_muscles)``.
 
         Args:
@@ -175,6 +182,8 @@ class HillMuscles(nn.Module):
             activation: scalar or ``(..., n_muscles)``.
             l_prev, dt: the previous frame's fibre length and the time step, for the paper's
                 finite-difference fibre velocity (eq. 6) instead of v_MT.
+            guess: a starting fibre length (e.g. the last solution of a nearby problem).
+            tol: stop once every residual is below ``tol`` newtons.
         """
         a = torch.as_tensor(activation, dtype=l_MT.dtype, device=l_MT.device).expand_as(l_MT)
         l0 = self.optimal_fiber_length
@@ -184,6 +193,7 @@ class HillMuscles(nn.Module):
         v_norm = self.normalized_velocity(v_MT * self._cos_alpha(rigid))
         if self.tendon == "rigid":
             return rigid
+        fv = self.curves.force_velocity(v_norm, a).clamp(min=0.0)   # no pushing beyond v_max
         with torch.no_grad():
             # Bracket: at hi the tendon is slack (f_T = 0 <= fibre force); at lo the tendon is
             # stretched to a force no fibre can match (its strain from the inverse tendon curve),
@@ -197,18 +207,23 @@ class HillMuscles(nn.Module):
             lo = torch.sqrt(along * along + self.fiber_height ** 2) / l0
             lo = torch.maximum(lo, torch.full_like(lo, 1e-3))
             x = 0.5 * (lo + hi)
-            args = (l_MT.detach(), a.detach(), v_norm.detach(),
+            if guess is not None and guess.shape == x.shape:
+                x = torch.where((guess / l0 > lo) & (guess / l0 < hi), guess / l0, x)
+            args = (l_MT.detach(), a.detach(), fv.detach(),
                     None if l_prev is None else l_prev.detach(), dt)
             # slack: even with a slack tendon the fibre pushes (g >= 0 at hi) -> f_T = 0 at hi
             slack = self._residual(hi, *args)[0] >= 0
-            for _ in range(self.iterations):
+            F0 = self.max_isometric_force
+            for it in range(self.iterations):
                 g, dg = self._residual(x, *args)
+                if it % 3 == 2 and bool((((g * F0).abs() <= tol) | slack).all()):
+                    break
                 lo = torch.where(g > 0, x, lo)                           # g decreases with l̃
                 hi = torch.where(g > 0, hi, x)
                 newton = x - g / torch.where(dg < 0, dg, -torch.ones_like(dg))
                 ok = (newton > lo) & (newton < hi) & (dg < 0)
                 x = torch.where(ok, newton, 0.5 * (lo + hi))
-            for _ in range(3):  # Newton polish: accept a step only where it reduces |g|
+            for _ in range(2):  # Newton polish: accept a step only where it reduces |g|
                 g, dg = self._residual(x, *args)
                 trial = (x - g / torch.where(dg < 0, dg, -torch.ones_like(dg))).clamp(min=1e-3)
                 x = torch.where(self._residual(trial, *args)[0].abs() < g.abs(), trial, x)
@@ -216,7 +231,7 @@ class HillMuscles(nn.Module):
             _, dg = self._residual(x, *args)
         # implicit-function gradient dl/dθ = -g_θ / g_l: the Newton correction's derivative,
         # added with zero value so the converged root is returned exactly
-        g, _ = self._residual(x, l_MT, a, v_norm, l_prev, dt)
+        g, _ = self._residual(x, l_MT, a, fv, l_prev, dt)
         step = -g / torch.where(dg.abs() > 1e-12, dg, -torch.ones_like(dg)).detach()
         lt = x + (step - step.detach())
         lt = torch.where(slack, rigid / l0, lt)
@@ -231,7 +246,7 @@ class HillMuscles(nn.Module):
         F0 = self.max_isometric_force
         if self.tendon == "elastic":
             cos = self._cos_alpha(l_M)
-            eps = (l_MT - l_M * cos - self.tendon_slack_length) / self.tendon_slack_length
+            eps = ((l_MT - l_M * cos - self.tendon_slack_length) / self.tendon_slack_length).clamp(max=MAX_TENDON_STRAIN)
             return F0 * self.curves.tendon_force(eps)
         return F0 * self._fiber_force(l_M, a, v_MT)
 
@@ -248,8 +263,26 @@ class HillMuscles(nn.Module):
 
     def bounds(self, l_MT: Tensor, v_MT: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """f_min (a = 0) and f_max (a = 1), eq. 7, each ``(..., n_muscles)`` in newtons."""
-        zero, one = torch.zeros_like(l_MT), torch.ones_like(l_MT)
-        return self.tendon_force(l_MT, zero, v_MT), self.tendon_force(l_MT, one, v_MT)
+        f_min, f_max, _ = self.bounds_and_fibers(l_MT, v_MT)
+        return f_min, f_max
+
+    def bounds_and_fibers(self, l_MT: Tensor, v_MT: Tensor | None = None, *,
+                          guess: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
+        """f_min, f_max and their fibre lengths ``(2, ..., n_muscles)``, solved in one batch;
+        ``guess``: fibre lengths of the same shape to start the equilibrium from (e.g. the last
+        call's, inside an optimisation loop)."""
+        a = torch.stack([torch.zeros_like(l_MT), torch.ones_like(l_MT)])
+        both = torch.stack([l_MT, l_MT])
+        v = None if v_MT is None else torch.stack([v_MT, v_MT])
+        l_M = self.fiber_length(both, a, v, guess=guess)
+        F0 = self.max_isometric_force
+        if self.tendon == "elastic":
+            eps = ((both - l_M * self._cos_alpha(l_M) - self.tendon_slack_length)
+                   / self.tendon_slack_length).clamp(max=MAX_TENDON_STRAIN)
+            f = F0 * self.curves.tendon_force(eps)
+        else:
+            f = F0 * self._fiber_force(l_M, a, v)
+        return f[0], f[1], l_M
 
     def active_force_per_activation(self, l_MT: Tensor, v_MT: Tensor | None = None) -> Tensor:
         """Rigid-tendon active force per unit activation along the tendon,
