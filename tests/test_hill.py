@@ -38,7 +38,8 @@ def test_equilibrium_residual_below_1e8_newton(walk, family, frames):
         A = torch.full_like(l, a)
         l_M = h.fiber_length(l, A, v)
         v_norm = h.normalized_velocity(v * h._cos_alpha(h.rigid_fiber_length(l)))
-        g, _ = h._residual(l_M / h.optimal_fiber_length, l, A, v_norm, None, None)
+        fv = h.curves.force_velocity(v_norm, A).clamp(min=0.0)
+        g, _ = h._residual(l_M / h.optimal_fiber_length, l, A, fv, None, None)
         slack = l_M >= h.rigid_fiber_length(l) - 1e-12      # tendon slack: f_T = 0, no balance to meet
         assert (g * h.max_isometric_force)[~slack].abs().max() < 1e-8
         f_T = h.tendon_force(l, A, v)
