@@ -1,0 +1,32 @@
+# BVH -> OpenSim virtual-marker map: CMU motions in the cgspeed layout (root `Hips`, e.g.
+# cmu-mocap/cmu_131_01_start_walk_stop.bvh), onto gait2392. Format: see cmu_poser_to_gait2392.yaml.
+# The cgspeed files keep CMU's ASF length unit (1/0.45 inch = 0.0564 m: thigh 7.3 units = 0.41 m);
+# `units: auto` finds it from the segments.
+skeleton: cmu-cgspeed
+root: Hips
+model: gait2392
+units: auto
+up: y
+segments:
+  - [RightHip, RightKnee]
+  - [RightKnee, RightAnkle]
+  - [LeftHip, LeftKnee]
+  - [LeftKnee, LeftAnkle]
+markers:
+  Hips:       {body: pelvis,  location: [-0.111, 0.027, 0.0],  weight: 5}
+  RightHip:      {body: femur_r, location: [0, 0, 0],             weight: 10}
+  LeftHip:       {body: femur_l, location: [0, 0, 0],             weight: 10}
+  RightKnee:     {body: tibia_r, location: [0, 0, 0],             weight: 10}
+  LeftKnee:      {body: tibia_l, location: [0, 0, 0],             weight: 10}
+  RightAnkle:    {body: talus_r, location: [0, 0, 0],             weight: 10}
+  LeftAnkle:     {body: talus_l, location: [0, 0, 0],             weight: 10}
+  RightToe:      {body: toes_r,  location: [0, 0, 0],             weight: 5}
+  LeftToe:       {body: toes_l,  location: [0, 0, 0],             weight: 5}
+  RightToe/End:  {body: toes_r,  location: [0.06, 0.0, 0.0],      weight: 2}
+  LeftToe/End:   {body: toes_l,  location: [0.06, 0.0, 0.0],      weight: 2}
+  Chest:      {body: torso,   location: [-0.010, 0.057, 0.0],  weight: 1}
+  Chest2:     {body: torso,   location: [-0.010, 0.170, 0.0],  weight: 1}
+  Neck:       {body: torso,   location: [-0.004, 0.261, 0.0],  weight: 1}
+  Head:       {body: torso,   location: [-0.003, 0.351, 0.0],  weight: 0.5}
+  RightShoulder:  {body: torso,   location: [-0.011, 0.253, 0.172],  weight: 1}
+  LeftShoulder:  {body: torso,   location: [-0.011, 0.253, -0.172], weight: 1}

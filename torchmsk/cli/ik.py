@@ -1,0 +1,154 @@
+"""``torchmsk ik``: inverse kinematics — model coordinates from captured markers or a BVH motion,
+written as an OpenSim ``.mot`` (degrees) that ``torchmsk id``, ``so`` and ``convert`` read.
+
+Markers (``--markers FILE.trc|.c3d``): OpenSim's IK objective, solved for all frames at once. With
+``--setup IK_SETUP.xml`` the OpenSim setup's ``IKTaskSet`` (marker and coordinate weights) and
+``time_range`` are used, and its ``model_file`` / ``marker_file`` unless given here; without one
+every marker the model and the file share has weight 1. OpenSim's rules: markers missing in a
+frame are skipped in that frame; clamped coordinates keep to their ranges; locked ones stay put.
+
+BVH (``--bvh FILE.bvh --map MAP``): virtual markers at the BVH joint centres tied to model points
+by a map (a path, or a name under ``configs/bvh_maps/`` such as ``cmu_poser_to_gait2392``); the
+BVH units are checked against the model's segment lengths; every joint range is respected.
+
+Examples::
+
+    torchmsk ik --model subject01_simbody.osim --markers subject01_walk1.trc \\
+        --setup subject01_Setup_IK.xml --out walk_ik.mot
+    torchmsk ik --model gait2392_thelen2003muscle.osim --bvh cmu_10_01_soccer_kick_poserskel.bvh \\
+        --map cmu_poser_to_gait2392 --out kick.mot
+    torchmsk ik --model Rajagopal2016.osim --scale-set Scale/scaleSet_applied_walk.xml \\
+        --marker-set Scale/subject_scaled_walk_markerset.xml --setup IK/ik_setup_walk.xml --out walk.mot
+"""
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+from ..errors import ConfigError
+
+__all__ = ["add_parser", "run"]
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("ik", help="inverse kinematics from markers (.trc/.c3d) or BVH",
+                       description=__doc__)
+    p.add_argument("--model", default=None,
+                   help="OpenSim .osim model (path or data key); default: the setup's model_file")
+    p.add_argument("--skip", action="append", default=[], metavar="TAG",
+                   help="leave out model elements with this tag instead of failing (repeatable)")
+    src = p.add_mutually_exclusive_group()
+    src.add_argument("--markers", default=None, help="marker trajectories: .trc or .c3d")
+    src.add_argument("--bvh", default=None, help="a BVH motion (needs --map)")
+    p.add_argument("--setup", default=None, help="OpenSim InverseKinematicsTool setup XML")
+    p.add_argument("--scale-set", default=None,
+                   help="scale the model first by this OpenSim ScaleSet XML (ScaleTool's output)")
+    p.add_argument("--marker-set", default=None,
+                   help="replace / add the model's markers with this OpenSim MarkerSet XML (e.g. "
+                        "ScaleTool's placed markers)")
+    p.add_argument("--map", default=None, help="BVH map: a YAML path or a name in configs/bvh_maps/")
+    p.add_argument("--out", required=True, help="output .mot")
+    p.add_argument("--time-range", default=None, metavar="START,END",
+                   help="seconds (default: the setup's time_range, else all frames)")
+    p.add_argument("--units", default=None,
+                   help="marker units when the file's header lacks them or is wrong (m, cm, mm)")
+    p.add_argument("--up", default=None,
+                   help="vertical axis of the marker file: y, z, x (or -y ...), or 'auto' to detect "
+                        "it (default: y for .trc as OpenSim writes them, auto for .c3d)")
+    p.add_argument("--bounds", choices=("clamped", "all", "none"), default=None,
+                   help="coordinate ranges to respect (default: clamped for markers, all for BVH)")
+    p.add_argument("--smoothness", type=float, default=0.0,
+                   help="weight of the temporal smoothness term 1/2 w |q_t - q_(t-1)|^2")
+    p.add_argument("--iterations", type=int, default=40, help="Levenberg-Marquardt iterations")
+    p.add_argument("--errors", default=None,
+                   help="also write per-frame marker errors (RMS, max; m) to this .sto")
+    p.add_argument("--device", default=None, help="torch device, e.g. cuda")
+    p.set_defaults(run=run)
+
+
+def _time_range(args, setup):
+    if args.time_range:
+        from .common import float_list
+        return tuple(float_list(args.time_range, "--time-range", 2))
+    if setup is not None and np.all(np.isfinite(setup.time_range)):
+        return setup.time_range
+    return None
+
+
+def _read_markers(path: str, args):
+    c3d = path.lower().endswith(".c3d")
+    up = args.up if args.up not in (None, "auto") else (None if (c3d or args.up == "auto") else "y")
+    if c3d:
+        from ..io.c3d import read_c3d
+        return read_c3d(path, units=args.units, up=up)
+    from ..io.trc import read_trc
+    return read_trc(path, units=args.units, up=up)
+
+
+def run(args) -> int:
+    from ..io.motion import write_motion
+    from ..io.storage import write_storage
+    from ..model.model import load_model
+    setup = None
+    if args.setup:
+        from ..io.ik_setup import read_ik_setup
+        setup = read_ik_setup(args.setup)
+    model_file = args.model or (setup.model_file if setup else None)
+    if not model_file:
+        raise ConfigError("torchmsk ik: give --model (or a --setup whose model_file names one)")
+    model = load_model(model_file, skip=args.skip, device=args.device)
+    if args.scale_set or args.marker_set:
+        from ..io.ik_setup import read_marker_set, read_scale_set
+        from ..optim.scale import scale_model
+        markers = read_marker_set(args.marker_set, model.body_names) if args.marker_set else None
+        factors = read_scale_set(args.scale_set) if args.scale_set else {}
+        model = scale_model(model, factors, markers=markers)
+    options = {"smoothness": args.smoothness, "max_iterations": args.iterations}
+    if args.bvh:
+        if not args.map:
+            raise ConfigError("torchmsk ik --bvh needs --map (a YAML file or a name in "
+                              "configs/bvh_maps/, e.g. cmu_poser_to_gait2392)")
+        from ..io.bvh import read_bvh, read_bvh_map
+        from ..optim.ik import run_bvh_ik
+        bvh = read_bvh(args.bvh)
+        tr = _time_range(args, setup)
+        if tr is not None:
+            keep = (bvh.time >= tr[0] - 1e-9) & (bvh.time <= tr[1] + 1e-9)
+            first = int(np.argmax(keep))
+            bvh.motion = bvh.motion[keep]
+            start = first * bvh.frame_time
+        else:
+            start = 0.0
+        result = run_bvh_ik(model, bvh, read_bvh_map(args.map), bounds=args.bounds or "all",
+                            **options)
+        result.time = result.time + start
+    else:
+        marker_file = args.markers or (setup.marker_file if setup else None)
+        if not marker_file:
+            raise ConfigError("torchmsk ik: give --markers FILE.trc|.c3d or --bvh FILE.bvh (or a "
+                              "--setup whose marker_file names one)")
+        from ..io.ik_setup import check_against_model
+        from ..optim.ik import run_ik
+        data = _read_markers(marker_file, args)
+        weights, tasks, coords = None, [], None
+        if setup is not None:
+            check_against_model(setup, model)
+            weights, tasks = setup.marker_weights, setup.coordinate_tasks
+            if setup.coordinate_file:
+                from ..io.motion import read_motion
+                coords = read_motion(setup.coordinate_file)
+        result = run_ik(model, data, weights, tasks, coordinate_data=coords,
+                        time_range=_time_range(args, setup), bounds=args.bounds or "clamped",
+                        **options)
+    write_motion(args.out, model, result.time, result.q, in_degrees=True,
+                 name=os.path.splitext(os.path.basename(args.out))[0])
+    if args.errors:
+        write_storage(args.errors, result.time, ["marker_error_RMS", "marker_error_max"],
+                      np.stack([result.rms.cpu().numpy(), result.max.cpu().numpy()], 1),
+                      name="Model Marker Errors from IK")
+    rms = 1000 * float(result.rms.mean())
+    print(f"wrote {len(result.time)} frames to {args.out} (marker error RMS {rms:.1f} mm mean, "
+          f"max {1000 * float(result.max.max()):.1f} mm; "
+          f"{int(result.converged.sum())}/{len(result.time)} frames converged)")
+    return 0
