@@ -76,3 +76,14 @@ def test_muscle_lengths_and_moment_arms(data_root, name):
             # OpenSim reports no moment arms about locked coordinates (ours are geometric)
             others = [k for k in range(model.n_q) if k not in cols and not model.locked[k]]
             assert not others or row[others].abs().max() < 1e-9, (pose["name"], m["name"])
+
+
+@pytest.mark.parametrize("name", MODELS)
+def test_coordinates_match_opensim(data_root, name):
+    """Motion types (OpenSim's rule: a LinearFunction of slope ±1 on a rotation / translation axis),
+    defaults, ranges, locked and clamped flags as OpenSim 4.6 reports them."""
+    model, ref = _load(data_root, name)
+    for c, r in zip(model.spec.coordinates, ref["coordinates"]):
+        assert c.motion_type == r["motion_type"], c.name
+        assert c.locked == r["locked"] and c.clamped == r["clamped"], c.name
+        assert c.default_value == pytest.approx(r["default"]) and tuple(c.range) == pytest.approx(tuple(r["range"]))

@@ -34,7 +34,24 @@ ENV_DATA = "TORCHMSK_DATA"
 ENV_CACHE = "TORCHMSK_CACHE"
 ENV_DOWNLOAD = "TORCHMSK_DOWNLOAD"
 
-__all__ = ["resolve", "data_root", "cache_root", "ENV_DATA"]
+__all__ = ["resolve", "data_root", "cache_root", "config_dir", "ENV_DATA"]
+
+ENV_CONFIGS = "TORCHMSK_CONFIGS"
+
+
+def config_dir() -> Path:
+    """torchmsk's configs (Hydra experiment configs, BVH maps): ``$TORCHMSK_CONFIGS``, else the
+    repository's ``configs/`` beside the package (source or editable install), else the copy
+    installed as ``torchmsk/configs``."""
+    value = os.environ.get(ENV_CONFIGS)
+    if value:
+        return Path(value).expanduser()
+    here = Path(__file__).resolve().parent
+    for candidate in (here.parent / "configs", here / "configs"):
+        if (candidate / "convert.yaml").is_file():
+            return candidate
+    raise DataNotFoundError(f"torchmsk's configs (convert.yaml) are not beside {here}; reinstall "
+                            f"torchmsk or set {ENV_CONFIGS} to its configs/ folder")
 
 
 @functools.lru_cache(maxsize=1)

@@ -5,9 +5,9 @@ import argparse
 import sys
 
 from ..errors import TorchmskError
-from . import inspect_model, inverse_dynamics, muscles, render, static_optimization
+from . import convert, ik, inspect_model, inverse_dynamics, muscles, render, static_optimization
 
-TOOLS = [inspect_model, muscles, inverse_dynamics, static_optimization, render]
+TOOLS = [convert, inspect_model, muscles, ik, inverse_dynamics, static_optimization, render]
 
 
 def parser() -> argparse.ArgumentParser:

@@ -355,9 +355,9 @@ class _Reader:
     @staticmethod
     def motion_type(coord: str, axes: list[TransformAxis]) -> str:
         """OpenSim's rule: a coordinate that drives a rotation (translation) axis through a
-        LinearFunction of slope 1 is rotational (translational); otherwise coupled."""
+        LinearFunction of slope ±1 is rotational (translational); otherwise coupled."""
         for i, a in enumerate(axes):
-            if a.coordinate == coord and isinstance(a.function, Linear) and a.function.slope == 1.0:
+            if a.coordinate == coord and isinstance(a.function, Linear) and abs(a.function.slope) == 1.0:
                 return "rotational" if i < 3 else "translational"
         return "coupled"
 

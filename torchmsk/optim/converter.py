@@ -69,20 +69,20 @@ def feasibility_metrics(terms: FeasibilityTerms, contact: torch.Tensor, times: t
                         inside_tolerance: float = 1e-3) -> dict:
     """The report's numbers: J (eq. 11), τ_ext RMS / max (N·m), balance RMS (N·m), ZMP inside
     fraction (frames with contact), infeasible (pulling / flight) force RMS (N)."""
-    dt = (times[-1] - times[0]) / max(len(times) - 1, 1)
-    f = terms.integrand()
+    dt = float((times[-1] - times[0]).detach()) / max(len(times) - 1, 1)
+    f = terms.integrand().detach()
     J = float(((f.sum() - 0.5 * (f[0] + f[-1])) * dt).detach())
     b = terms.balance
-    dist = (b.zmp - b.cop).norm(dim=-1)
+    dist = (b.zmp - b.cop).detach().norm(dim=-1)
     has_contact = contact.any(-1)
     inside = (dist <= inside_tolerance) & has_contact
     return {
         "J": J,
-        "tau_ext_rms": float(terms.tau_ext.pow(2).mean().sqrt()),
-        "tau_ext_max": float(terms.tau_ext.abs().max()),
-        "balance_rms": float(b.s.norm(dim=-1).pow(2).mean().sqrt()),
+        "tau_ext_rms": float(terms.tau_ext.detach().pow(2).mean().sqrt()),
+        "tau_ext_max": float(terms.tau_ext.detach().abs().max()),
+        "balance_rms": float(b.s.detach().norm(dim=-1).pow(2).mean().sqrt()),
         "zmp_inside_fraction": float(inside.sum() / has_contact.sum().clamp(min=1)),
-        "force_residual_rms": float(b.force_residual.norm(dim=-1).pow(2).mean().sqrt()),
+        "force_residual_rms": float(b.force_residual.detach().norm(dim=-1).pow(2).mean().sqrt()),
     }
 
 

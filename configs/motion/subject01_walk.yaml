@@ -1,0 +1,7 @@
+# the subject01 treadmill walk, IK coordinates (60 Hz)
+file: opensim-models/Pipelines/Gait2392_Simbody/subject01_walk1_ik.mot
+bvh: null                 # or a BVH file brought onto the model through `map` (see kick_10)
+map: null
+start: 0.5                # s
+end: 2.5                  # s
+fps: null                 # resample to this rate (null: keep the file's)
