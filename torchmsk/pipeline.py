@@ -92,8 +92,6 @@ def load_motion(model, motion_cfg: Mapping) -> tuple[np.ndarray, torch.Tensor]:
         raise ConfigError("motion: give exactly one of motion.file (.mot/.sto) or motion.bvh")
     if file:
         mot = read_motion(file)
-        if motion_cfg.get("start") is not None or motion_cfg.get("end") is not None:
-            mot = mot.window(motion_cfg.get("start"), motion_cfg.get("end"))
         times, q = mot.time, mot.to_model(model).cpu().numpy()
     else:  # the captured-motion path: BVH joint centres as virtual markers, inverse kinematics
         from .io.bvh import read_bvh, read_bvh_map
@@ -116,6 +114,17 @@ def load_motion(model, motion_cfg: Mapping) -> tuple[np.ndarray, torch.Tensor]:
         times = t[first] + np.arange(data.n_frames) * data.frame_time
         q = result.q.detach().cpu().numpy()
     times, q = _uniform(np.asarray(times, float), np.asarray(q, float), motion_cfg.get("fps"))
+    if motion_cfg.get("lowpass"):  # captured coordinates are noisy: OpenSim's zero-lag filter,
+        from .dynamics.filtering import lowpass_opensim  # on the whole take, before windowing
+        q = lowpass_opensim(times, q, float(motion_cfg["lowpass"]))
+    if file and (motion_cfg.get("start") is not None or motion_cfg.get("end") is not None):
+        lo = -np.inf if motion_cfg.get("start") is None else float(motion_cfg["start"]) - 1e-9
+        hi = np.inf if motion_cfg.get("end") is None else float(motion_cfg["end"]) + 1e-9
+        keep = (times >= lo) & (times <= hi)
+        if not keep.any():
+            raise MotionError(f"{file}: no frames in [{motion_cfg.get('start')}, {motion_cfg.get('end')}] "
+                              f"(the motion covers {times[0]:g}..{times[-1]:g} s)")
+        times, q = times[keep], q[keep]
     return times, model.enforce_couplers(torch.as_tensor(q, dtype=model.dtype, device=model.device))
 
 
@@ -272,6 +281,9 @@ def write_conversion(folder: Path, problem: Problem, conv: Conversion, *, name: 
     write_ground_reactions(folder / "grf.mot", folder / "grf.xml", times, model,
                            conv.terms.balance.loads, ["right", "left"])
     write_ground_json(folder / "ground.json", times, _ground_frames(problem, conv))
+    from .cli.inverse_dynamics import coordinate_force_labels
+    write_storage(folder / "torques.sto", times, coordinate_force_labels(model),
+                  conv.terms.tau.detach().cpu().numpy(), name="Inverse Dynamics Generalized Forces")
     act = actuated_coordinates(model)
     cols = [model.coordinate_names[i] for i in act] + ["balance_x", "balance_y", "balance_z"]
     write_storage(folder / "residuals.sto", times, cols,
@@ -284,6 +296,13 @@ def write_conversion(folder: Path, problem: Problem, conv: Conversion, *, name: 
     return activations
 
 
+def _summary(conv: Conversion) -> str:
+    m = conv.metrics
+    return (f"J {conv.J_initial:.4g} -> {conv.J_final:.4g}, tau_ext RMS {m['tau_ext_rms']:.3g} N m, "
+            f"balance RMS {m['balance_rms']:.3g} N m, ZMP inside {100 * m['zmp_inside_fraction']:.1f}%, "
+            f"{conv.iterations} iterations, {conv.wall_s:.1f} s")
+
+
 def _report(conv: Conversion) -> dict:
     m = conv.metrics
     return {"J_initial": conv.J_initial, "J_final": conv.J_final,
@@ -291,7 +310,7 @@ def _report(conv: Conversion) -> dict:
             "tau_ext_rms": m["tau_ext_rms"], "tau_ext_max": m["tau_ext_max"],
             "balance_rms": m["balance_rms"], "zmp_inside_fraction": m["zmp_inside_fraction"],
             "force_residual_rms": m["force_residual_rms"], "iterations": conv.iterations,
-            "wall_s": conv.wall_s, "end_time": float(conv.trajectory.tf)}
+            "wall_s": conv.wall_s, "end_time": float(conv.trajectory.tf.detach())}
 
 
 # ---- checkpoint -------------------------------------------------------------------------------------
@@ -386,10 +405,14 @@ def run(cfg, run_dir: str | os.PathLike) -> dict:
 
     # (1) retarget the captured motion
     done = ckpt.get("retarget")
+    log.info("%s: %d frames, %.2f s; %d contact points; effects: %s", problem.model_key,
+             len(problem.times), problem.times[-1] - problem.times[0], problem.phases.shape[1],
+             ", ".join(e["name"] for e in effects) or "none")
     if done is None:
         retarget = _convert(problem, problem.muscles, base_world, settings, problem.q, problem.q,
                             problem.footprints, knot_spacing, label="retarget")
         ckpt.put("retarget", _trajectory_state(retarget))
+        log.info("retarget: %s", _summary(retarget))
     else:
         like = BSplineTrajectory.fit(problem.times, problem.q, knot_spacing=knot_spacing)
         retarget = _evaluate(problem, problem.muscles, base_world, settings,
@@ -422,6 +445,7 @@ def run(cfg, run_dir: str | os.PathLike) -> dict:
                 final = _convert(problem, muscles, world, s, q_ref, q_ref, foot, knot_spacing,
                                  trajectory=copy.deepcopy(retarget.trajectory), label="effect")
                 ckpt.put("effect", _trajectory_state(final))
+                log.info("effect: %s", _summary(final))
             else:
                 final = _evaluate(problem, muscles, world, s, _restore_trajectory(done, retarget.trajectory))
         report["effect"] = _report(final)
@@ -450,6 +474,7 @@ def run(cfg, run_dir: str | os.PathLike) -> dict:
     report.setdefault("effect_metrics", {})
     report["wall_s"] = time.perf_counter() - t_start
     atomic_write_text(run_dir / "report.json", json.dumps(report, indent=2, default=float) + "\n")
+    log.info("done in %.1f s: %s", report["wall_s"], run_dir)
     rcfg = cfg.get("render") or {}
     if rcfg.get("enabled"):
         from .render.video import render_from_config
@@ -510,6 +535,9 @@ def _fatigue(problem, muscles, world, optim, settings, retarget, effect, ckpt, r
         muscles.strength.copy_(base_strength * scale)
         ckpt.put(f"rep_{rep:03d}", {**_trajectory_state(conv), "fatigue_state": state, "rows": rows,
                                     "strength": muscles.strength.clone()})
+        log.info("repetition %d: %s; kick height %.3f m, trunk sway %.2f deg, mean force scale %.3f",
+                 rep, _summary(conv), row["kick_height_m"], row.get("trunk_sway_deg", float("nan")),
+                 row["mean_force_scale"])
         keys = [k for k in row if k not in ("repetition", "fatigue")]
         lines = ["repetition," + ",".join(keys)]
         lines += [f"{r['repetition']}," + ",".join(str(r[k]) for k in keys) for r in rows]

@@ -5,3 +5,4 @@ map: cmu_poser_to_gait2392
 start: null               # s (null: the whole clip); the kick itself is found by scripts/paper_kick.py
 end: null
 fps: 60
+lowpass: 12.0             # Hz: a kick is faster than a walk

@@ -5,3 +5,4 @@ map: null
 start: 0.5                # s
 end: 2.5                  # s
 fps: null                 # resample to this rate (null: keep the file's)
+lowpass: 6.0              # Hz: OpenSim's zero-lag low-pass of the captured coordinates (null: none)

@@ -6,6 +6,7 @@ lbfgs_steps: 0
 lbfgs_history: 20
 footprint_weight: 1.0e5   # (N m)^2 per m^2 of stance-foot drift, per contact point
 tracking_weight: 10.0     # (N m)^2 per rad^2 away from the reference motion
+acceleration_weight: 1.0e-3  # (N m)^2 per (rad/s^2)^2 of acceleration away from the reference
 limit_weight: 1.0e5       # (N m)^2 per rad^2 beyond a coordinate's range
 time_weight: 1.0e4        # (N m)^2 per relative change^2 of the duration
 free_end_time: true

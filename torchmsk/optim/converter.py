@@ -35,6 +35,7 @@ class ConvertSettings:
     lbfgs_history: int = 20
     footprint_weight: float = 1e5       # (N·m)² per m² of footprint drift, per contact point
     tracking_weight: float = 10.0       # (N·m)² per rad² (or m²) away from the reference
+    acceleration_weight: float = 1e-3   # (N·m)² per (rad/s²)² of acceleration away from the reference
     limit_weight: float = 1e5           # (N·m)² per rad² beyond a coordinate's range
     time_weight: float = 1e4            # (N·m)² per relative change² of the duration
     free_end_time: bool = True
@@ -106,7 +107,7 @@ class MotionConverter:
         self._rot = torch.tensor([c.motion_type == "rotational" for c in m.spec.coordinates],
                                  device=m.device)
 
-    def objective(self, traj: BSplineTrajectory, q_ref, contact, footprints, tf_ref):
+    def objective(self, traj: BSplineTrajectory, q_ref, contact, footprints, tf_ref, qdd_ref=None):
         """J and the regularisers for the trajectory; returns (total, J, terms, q, qd, qdd, times)."""
         s = self.settings
         q, qd, qdd = traj()
@@ -123,6 +124,8 @@ class MotionConverter:
         over = torch.relu(q - self._hi) + torch.relu(self._lo - q)
         reg = reg + s.limit_weight * (over[:, self._free] ** 2).sum() * dt
         reg = reg + s.tracking_weight * ((q - q_ref)[:, self._free] ** 2).sum() * dt
+        if s.acceleration_weight and qdd_ref is not None:  # keeps the motion as smooth as its reference
+            reg = reg + s.acceleration_weight * ((qdd - qdd_ref)[:, self._free] ** 2).sum() * dt
         if traj.log_duration.requires_grad:
             reg = reg + s.time_weight * ((traj.tf - tf_ref) / (tf_ref - traj.t0)) ** 2
         return J_opt + reg, J, terms, q, qd, qdd, times
@@ -149,10 +152,12 @@ class MotionConverter:
             traj.log_duration.requires_grad_(False)
         tf_ref = float(times[-1])
         contact = contact.bool()
+        with torch.no_grad():  # the reference's accelerations, from its own spline fit
+            qdd_ref = BSplineTrajectory.fit(times, q_ref, knot_spacing=knot_spacing)()[2]
         params = [p for p in traj.parameters() if p.requires_grad]
         history: list[dict] = []
         with torch.no_grad():
-            total0, J0, terms0, *_ = self.objective(traj, q_ref, contact, footprints, tf_ref)
+            total0, J0, terms0, *_ = self.objective(traj, q_ref, contact, footprints, tf_ref, qdd_ref)
         bar = None
         if s.progress:
             from tqdm import tqdm
@@ -172,30 +177,38 @@ class MotionConverter:
                     and m["zmp_inside_fraction"] >= s.target_inside and m["J"] <= 0.01 * float(J0))
 
         stop = False
+        best_value, best = float(total0), [p.detach().clone() for p in params]
+
+        def keep_best(value):
+            nonlocal best_value, best
+            if math.isfinite(value) and value < best_value:
+                best_value, best = value, [p.detach().clone() for p in params]
         if params and s.adam_steps:
             opt = torch.optim.Adam(params, lr=s.adam_lr)
-            sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=s.adam_lr, total_steps=s.adam_steps,
-                                                        pct_start=0.1, final_div_factor=20.0)
+            # a short warm-up, then a cosine decay: large early steps would jolt the accelerations
+            sched = (torch.optim.lr_scheduler.OneCycleLR(
+                opt, max_lr=s.adam_lr, total_steps=s.adam_steps, pct_start=max(0.1, 2.5 / s.adam_steps),
+                final_div_factor=20.0) if s.adam_steps >= 5 else None)
             for _ in range(s.adam_steps):
                 opt.zero_grad()
-                total, J, terms, *_rest, times_ = self.objective(traj, q_ref, contact, footprints, tf_ref)
+                total, J, terms, *_rest, times_ = self.objective(traj, q_ref, contact, footprints, tf_ref, qdd_ref)
+                keep_best(float(total.detach()))  # the parameters that gave this value
                 total.backward()
                 opt.step()
-                sched.step()
+                if sched is not None:
+                    sched.step()
                 if done(record(total.detach(), J.detach(), terms, times_, "adam")):
                     stop = True
                     break
         if params and s.lbfgs_steps and not stop:
             opt = torch.optim.LBFGS(params, lr=1.0, max_iter=1, history_size=s.lbfgs_history,
                                     line_search_fn="strong_wolfe")
-            best = [p.detach().clone() for p in params]
-            best_value = math.inf
             for _ in range(s.lbfgs_steps):
                 state = {}
 
                 def closure():
                     opt.zero_grad()
-                    total, J, terms, *_rest, times_ = self.objective(traj, q_ref, contact, footprints, tf_ref)
+                    total, J, terms, *_rest, times_ = self.objective(traj, q_ref, contact, footprints, tf_ref, qdd_ref)
                     total.backward()
                     for p in params:  # L-BFGS flattens gradients with view()
                         p.grad = p.grad.contiguous()
@@ -208,19 +221,17 @@ class MotionConverter:
                 value = float(state["total"])
                 if not math.isfinite(value):
                     break
-                if value < best_value:
-                    best_value = value
-                    best = [p.detach().clone() for p in params]
+                keep_best(value)
                 m = record(state["total"], state["J"], state["terms"], state["times"], "lbfgs")
                 if done(m):
                     break
-            with torch.no_grad():        # L-BFGS may end on a worse trial point
-                for p, b in zip(params, best):
-                    p.copy_(b)
+        with torch.no_grad():            # the best parameters seen (optimisers may end worse)
+            for p, b in zip(params, best):
+                p.copy_(b)
         if bar is not None:
             bar.close()
         with torch.no_grad():
-            total, J, terms, q, qd, qdd, times_ = self.objective(traj, q_ref, contact, footprints, tf_ref)
+            total, J, terms, q, qd, qdd, times_ = self.objective(traj, q_ref, contact, footprints, tf_ref, qdd_ref)
         metrics = feasibility_metrics(terms, contact, times_, s.inside_tolerance)
         return Conversion(traj, times_, q, qd, qdd, terms, float(J0), float(J), float(total0),
                           float(total), len(history), time.perf_counter() - t0, history, metrics)

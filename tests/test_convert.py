@@ -1,0 +1,181 @@
+"""The converter and the ``torchmsk convert`` experiment runner: outputs that OpenSim's formats
+and torchmsk's own tools read back, replay through inverse dynamics, effects, resuming an
+interrupted fatigue run, and bad input. Short motions and few steps keep it fast; the full-length
+acceptance runs are scripts/bench_convert.py and scripts/paper_experiments.py."""
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+import torchmsk
+from torchmsk import pipeline
+from torchmsk.cli.main import main
+from torchmsk.effects import World, apply_effects, effect_list, slope_gravity
+from torchmsk.errors import ConfigError, MotionError
+from torchmsk.io.external_loads import read_external_loads
+from torchmsk.io.storage import read_storage
+from torchmsk.optim.trajectory import BSplineTrajectory
+
+SHORT = ["motion.start=0.9", "motion.end=1.4", "optim.progress=false"]
+
+
+def _convert(tmp_path, *overrides, name="run"):
+    out = tmp_path / name
+    rc = main(["convert", f"hydra.run.dir={out}", *SHORT, *overrides])
+    return rc, out
+
+
+@pytest.fixture(scope="module")
+def short_run(data_root, tmp_path_factory):
+    import os
+    os.environ["TORCHMSK_DATA"] = str(data_root)
+    rc, out = _convert(tmp_path_factory.mktemp("convert"), "optim.adam_steps=40")
+    assert rc == 0
+    return out
+
+
+def test_outputs_are_complete_and_readable(short_run, data_root):
+    out = short_run
+    report = json.loads((out / "report.json").read_text())
+    for key in ("J_initial", "J_final", "tau_ext_rms", "tau_ext_max", "balance_rms",
+                "zmp_inside_fraction", "iterations", "wall_s", "effect_metrics"):
+        assert key in report
+    assert report["J_final"] < report["J_initial"]
+    model = torchmsk.load_model(data_root / report["model"])
+    q = torchmsk.read_motion(out / "motion_converted.mot").to_model(model)
+    assert q.shape == (31, model.n_q) and torch.isfinite(q).all()
+    act = read_storage(out / "activations.sto")
+    assert act.labels[:92] == model.muscle_names
+    a = act.data[:, :92]
+    assert (a >= -1e-9).all() and (a <= 1 + 1e-9).all()
+    loads = read_external_loads(out / "grf.xml")
+    assert [f.body for f in loads.forces] == ["calcn_r", "calcn_l"]
+    run = json.loads((out / "run.json").read_text())
+    assert run["model"] == report["model"] and len(run["gravity"]) == 3
+    ground = json.loads((out / "ground.json").read_text())
+    assert len(ground["frames"]) == 31
+
+
+def test_replay_through_inverse_dynamics_gives_the_runs_torques(short_run, data_root, tmp_path):
+    """The written motion and ground reactions, through `torchmsk id` (quintic-spline derivatives
+    of the samples, as OpenSim's tool): the run's own torques within 2% of each peak away from the
+    first and last three frames, where the spline's natural end conditions differ from the
+    B-spline's."""
+    out = short_run
+    report = json.loads((out / "report.json").read_text())
+    replay = tmp_path / "replay.sto"
+    assert main(["id", "--model", str(data_root / report["model"]), "--motion", str(out / "motion_converted.mot"),
+                 "--external-loads", str(out / "grf.xml"), "--out", str(replay)]) == 0
+    a, b = read_storage(out / "torques.sto"), read_storage(replay)
+    assert a.labels == b.labels and np.abs(a.time - b.time).max() < 1e-9
+    for j, label in enumerate(a.labels):
+        peak = np.abs(a.data[:, j]).max()
+        if peak > 5.0:
+            d = (a.data[3:-3, j] - b.data[3:-3, j])
+            assert np.sqrt((d ** 2).mean()) <= 0.02 * peak, label
+
+
+def test_converter_reduces_J_on_the_walk(data_root):
+    """A short window of the walk: the conversion lowers J (eq. 11) by at least 10x."""
+    cfg = _config(data_root, optim={"adam_steps": 60, "progress": False})
+    problem = pipeline.load_problem(cfg)
+    conv = pipeline._convert(problem, problem.muscles, World(problem.model.gravity.clone()),
+                             pipeline._settings(cfg["optim"]), problem.q, problem.q, problem.footprints, 0.05)
+    assert conv.J_final < 0.1 * conv.J_initial
+    assert conv.metrics["zmp_inside_fraction"] > 0.8
+
+
+def _config(data_root, **over):
+    from hydra import compose, initialize_config_dir
+    from torchmsk.data import config_dir
+    with initialize_config_dir(version_base="1.3", config_dir=str(config_dir())):
+        cfg = compose("convert", overrides=SHORT)
+    cfg = pipeline._plain(cfg)
+    for k, v in over.items():
+        cfg[k].update(v)
+    return cfg
+
+
+def test_effects_change_the_world_and_body(data_root):
+    """Slope: gravity keeps its magnitude and tilts by the angle, backwards along the walking
+    direction (analytic); injury: the named side's strength; spring: anchored below the point."""
+    g = torch.tensor([0.0, -9.80665, 0.0], dtype=torch.float64)
+    g2 = slope_gravity(g, 30.0, [1.0, 0.0, 0.0])
+    assert torch.allclose(g2.norm(), g.norm())
+    assert math.isclose(math.degrees(math.acos(float(g2 @ g) / float(g.norm()) ** 2)), 30.0, abs_tol=1e-9)
+    assert g2[0] < 0
+    cfg = _config(data_root)
+    problem = pipeline.load_problem(cfg)
+    world = World(problem.model.gravity.clone())
+    muscles = problem.muscles
+    apply_effects(effect_list({"name": "injury", "strength": 0.2, "side": "right", "with": [
+        {"name": "spring", "body": "talus_r", "anchor": "below_start", "stiffness": 100.0}]}),
+        problem.model, muscles, world, kin0=problem.model.kinematics(problem.q[:1]), plane=problem.contact.plane)
+    right = [i for i, n in enumerate(muscles.names) if n.endswith("_r")]
+    assert torch.allclose(muscles.strength[right], torch.full((len(right),), 0.2, dtype=torch.float64))
+    assert abs(float(problem.contact.plane.height(world.loads[0].anchor))) < 1e-12
+
+
+def test_bad_effect_and_config_errors(data_root, tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("TORCHMSK_DATA", str(data_root))
+    with pytest.raises(ConfigError, match="no muscle named"):
+        apply_effects(effect_list({"name": "injury", "muscles": ["soleus_x"], "side": None}),
+                      *_problem_parts(data_root))
+    with pytest.raises(ConfigError, match="strenght"):
+        effect_list({"name": "injury", "strenght": 0.2})
+    rc, out = _convert(tmp_path, "effect=injury", "effect.muscles=[soleus_x]", "effect.side=null", name="bad")
+    assert rc == 1 and not (out / "report.json").exists()      # no finished-looking output
+    with pytest.raises(SystemExit):                               # Hydra's own message for a typo
+        main(["convert", f"hydra.run.dir={tmp_path / 'typo'}", *SHORT, "effect=injury", "effect.strenght=0.2"])
+    assert "strenght" in capsys.readouterr().err
+    with pytest.raises(SystemExit):                               # and for an unknown group option
+        main(["convert", f"hydra.run.dir={tmp_path / 'typo'}", *SHORT, "effect=limpp"])
+    assert "limpp" in capsys.readouterr().err
+
+
+def _problem_parts(data_root):
+    cfg = _config(data_root)
+    p = pipeline.load_problem(cfg)
+    return p.model, p.muscles, World(p.model.gravity.clone())
+
+
+def test_motion_shorter_than_a_spline_span(data_root):
+    q = torch.zeros(3, 23, dtype=torch.float64)
+    with pytest.raises(MotionError, match="spline span"):
+        BSplineTrajectory.fit(np.array([0.0, 1 / 60, 2 / 60]), q)
+
+
+def test_fatigue_run_resumes_where_it_stopped(data_root, tmp_path, monkeypatch):
+    """Kill a fatigue run after its second repetition and run it again into the same directory:
+    it continues from the checkpoint and ends with the same motion as an uninterrupted run."""
+    monkeypatch.setenv("TORCHMSK_DATA", str(data_root))
+    args = ["effect=fatigue", "effect.repetitions=3", "effect.save=[3]", "optim.adam_steps=15",
+            "optim.repetition_steps=4"]
+    rc, full = _convert(tmp_path, *args, name="full")
+    assert rc == 0
+    calls = {"n": 0}
+    original = pipeline.Checkpoint.put
+
+    def put_then_die(self, key, value):
+        original(self, key, value)
+        if key == "rep_002":
+            raise KeyboardInterrupt("killed half-way")
+    monkeypatch.setattr(pipeline.Checkpoint, "put", put_then_die)
+    with pytest.raises(KeyboardInterrupt):
+        _convert(tmp_path, *args, name="resumed")
+    assert not (tmp_path / "resumed" / "report.json").exists()
+    monkeypatch.setattr(pipeline.Checkpoint, "put", original)
+    rc, resumed = _convert(tmp_path, *args, name="resumed")
+    assert rc == 0
+    a = torchmsk.read_motion(full / "motion_converted.mot")
+    b = torchmsk.read_motion(resumed / "motion_converted.mot")
+    assert np.abs(a.values - b.values).max() < 1e-9
+    ra = json.loads((full / "report.json").read_text())["fatigue"]
+    rb = json.loads((resumed / "report.json").read_text())["fatigue"]
+    assert [r["repetition"] for r in rb] == [1, 2, 3]
+    assert ra[-1]["mean_force_scale"] == pytest.approx(rb[-1]["mean_force_scale"], rel=1e-12)
+    assert ra[-1]["mean_force_scale"] < 1.0                          # the muscles did tire
