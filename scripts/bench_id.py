@@ -24,8 +24,9 @@ PIPE = "opensim-models/Pipelines/Gait2392_Simbody/"
 def opensim_id(model: str, motion: str, loads: str, setup: str, repeats: int = 3) -> dict:
     import opensim as osim
     osim.Logger.setLevelString("error")
-    walls = []
+    walls, solves = [], []
     out = tempfile.mkdtemp()
+    osim.Logger.setLevelString("info")
     for _ in range(repeats):
         tool = osim.InverseDynamicsTool(setup)
         m = osim.Model(model)           # keep a reference: the tool does not own it
@@ -40,11 +41,23 @@ def opensim_id(model: str, motion: str, loads: str, setup: str, repeats: int = 3
         ex = osim.ArrayStr()
         ex.append("muscles")
         tool.setExcludedForces(ex)
+        log = os.path.join(out, "log.txt")
+        osim.Logger.removeFileSink()        # the default opensim.log sink blocks a new one
+        osim.Logger.addFileSink(log)
         t0 = time.perf_counter()
-        assert tool.run()
-        walls.append(time.perf_counter() - t0)
+        try:
+            assert tool.run()
+        finally:
+            walls.append(time.perf_counter() - t0)
+            osim.Logger.removeFileSink()
+        # the tool's own timer around its per-frame solve loop
+        import re
+        hit = re.search(r"(\d+) time frames in (\d+) millisecond", open(log).read())
+        solves.append(int(hit.group(2)) / 1000.0 if hit else float("nan"))
+        os.remove(log)
     frames = osim.TimeSeriesTable(os.path.join(out, "id.sto")).getNumRows()
-    return {"frames": frames, "ms_per_frame": 1000 * min(walls) / frames, "version": osim.GetVersion()}
+    return {"frames": frames, "ms_per_frame": 1000 * min(walls) / frames,
+            "solve_ms_per_frame": 1000 * min(solves) / frames, "version": osim.GetVersion()}
 
 
 def main() -> int:
@@ -94,10 +107,10 @@ def main() -> int:
     if peer is None:
         print("OpenSim: not importable and no --opensim-python: not measured")
     else:
-        print(f"OpenSim {peer['version'].split('-')[0]} InverseDynamicsTool.run(): {peer['ms_per_frame']:.3f} ms/frame "
-              f"({peer['frames']} frames)")
-        print(f"ratio (whole tool vs whole tool): {peer['ms_per_frame'] / (1000 * whole / T):.0f}x; "
-              f"(solve vs whole tool): {peer['ms_per_frame'] / (1000 * solve / T):.0f}x")
+        print(f"OpenSim {peer['version'].split('-')[0]} InverseDynamicsTool.run(): {peer['ms_per_frame']:.3f} ms/frame, "
+              f"its solve loop (its own log) {peer['solve_ms_per_frame']:.3f} ms/frame ({peer['frames']} frames)")
+        print(f"ratio, whole tool vs whole tool: {peer['ms_per_frame'] / (1000 * whole / T):.0f}x; "
+              f"solve vs solve: {peer['solve_ms_per_frame'] / (1000 * solve / T):.0f}x")
     return 0
 
 

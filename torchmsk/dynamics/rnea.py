@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import torch
 
-from ..model.kinematics import axis_angle_matrix, compose, rotate, skew
+from ..model.kinematics import axis_angle_matrix, rotate, skew
 
 __all__ = ["inverse_dynamics", "Dynamics", "coupled_derivatives", "BodyLoads", "mass_matrix", "fold_generalized"]
 
@@ -143,85 +143,49 @@ def inverse_dynamics(model, q: torch.Tensor, qd: torch.Tensor, qdd: torch.Tensor
            + u2 * th_dd[..., 2:3] + torch.cross(w12, u2, dim=-1) * th_d[..., 2:3])
     tJ = (a[:, 3:] * th_d[..., 3:, None]).sum(-2)
     dtJ = (a[:, 3:] * th_dd[..., 3:, None]).sum(-2)
-    R_FC, p_FC = compose(R_FM, p_FM, model.child_R, model.child_p)
-    R_PC, p_PC = compose(model.parent_R, model.parent_p, R_FC, p_FC)
-
     lead = q.shape[:-1]
     nj = len(model.joint_names)
-    z1 = q.new_zeros(lead + (1, 3))
     g = g.unsqueeze(-2) if g.dim() > 1 else g
-    # per level: R, p, angular velocity w, origin velocity v, angular acc. al, origin acc. a
-    # (ground accelerates upward by -g: gravity enters as an inertial acceleration)
-    L = [dict(R=torch.eye(3, dtype=q.dtype, device=q.device).expand(lead + (1, 3, 3)), p=z1, w=z1,
-              v=z1, al=z1, a=z1 - g)]
-    joints = []
-    for level, lpar in model.levels:
-        P = L[-1]
-        Rp, pp, wp, vp, alp, ap = (P[k].index_select(-3 if k == "R" else -2, lpar)
-                                   for k in ("R", "p", "w", "v", "al", "a"))
-        sel = lambda x: x.index_select(-2, level)                              # noqa: E731
-        parent_R, parent_p = model.parent_R[level], model.parent_p[level]
-        R_WF = Rp @ parent_R
-        oM = pp + rotate(Rp, rotate(parent_R, sel(p_FM)) + parent_p)
-        wJ_g, tJ_g = rotate(R_WF, sel(wJ)), rotate(R_WF, sel(tJ))
-        wc = wp + wJ_g
-        alc = alp + torch.cross(wp, wJ_g, dim=-1) + rotate(R_WF, sel(dwJ))
-        rM = oM - pp
-        vM = vp + torch.cross(wp, rM, dim=-1) + tJ_g
-        aM = (ap + torch.cross(alp, rM, dim=-1) + torch.cross(wp, vM - vp, dim=-1)
-              + torch.cross(wp, tJ_g, dim=-1) + rotate(R_WF, sel(dtJ)))
-        Rc, pc = compose(Rp, pp, R_PC.index_select(-3, level), sel(p_PC))
-        rc = pc - oM
-        vc = vM + torch.cross(wc, rc, dim=-1)
-        ac = aM + torch.cross(alc, rc, dim=-1) + torch.cross(wc, torch.cross(wc, rc, dim=-1), dim=-1)
-        L.append(dict(R=Rc, p=pc, w=wc, v=vc, al=alc, a=ac))
-        axes_w = R_WF @ torch.stack([sel(u0), sel(u1), sel(u2)], -1)          # rotation axes in ground
-        axes_t = R_WF @ a[level, 3:].transpose(-1, -2)                       # translation axes
-        joints.append((oM, axes_w, axes_t))
-
-    # Newton–Euler wrench of each body about the ground origin, level by level
-    wrench = []
-    for d, (level, _) in enumerate(model.levels):
-        B = L[d + 1]
-        child = model.joint_child[level]
-        r = rotate(B["R"], model.body_com[child])
-        c = B["p"] + r
-        a_c = B["a"] + torch.cross(B["al"], r, dim=-1) + torch.cross(B["w"], torch.cross(B["w"], r, dim=-1), dim=-1)
-        f = model.body_mass[child, None] * a_c
-        I_w = B["R"] @ model.body_inertia[child] @ B["R"].transpose(-1, -2)
-        n = rotate(I_w, B["al"]) + torch.cross(B["w"], rotate(I_w, B["w"]), dim=-1) + torch.cross(c, f, dim=-1)
-        wrench.append([f, n])
+    R, p = model.compose_tree(R_FM, p_FM)
+    R_WF, oM = model.joint_frames(R, p, p_FM)                                # (..., nj, 3, 3), (..., nj, 3)
+    par, ch = model.joint_parent, model.joint_child
+    pp, pc = p.index_select(-2, par), p.index_select(-2, ch)
+    wJ_g, dwJ_g = rotate(R_WF, wJ), rotate(R_WF, dwJ)                         # joint rates in ground
+    tJ_g, dtJ_g = rotate(R_WF, tJ), rotate(R_WF, dtJ)
+    # Forward pass as sums along each body's path to ground (ancestry matrix products): every
+    # joint adds its own relative motion to its child; the parent's terms enter the increments.
+    w = model.along_paths(wJ_g)                                               # angular velocities
+    wp, wc = w.index_select(-2, par), w.index_select(-2, ch)
+    al = model.along_paths(torch.cross(wp, wJ_g, dim=-1) + dwJ_g)             # angular accelerations
+    alp, alc = al.index_select(-2, par), al.index_select(-2, ch)
+    rM, rc = oM - pp, pc - oM
+    vM_rel = torch.cross(wp, rM, dim=-1) + tJ_g                                # v_M − v_p
+    a_inc = (torch.cross(alp, rM, dim=-1) + torch.cross(wp, vM_rel, dim=-1) + torch.cross(wp, tJ_g, dim=-1)
+             + dtJ_g + torch.cross(alc, rc, dim=-1) + torch.cross(wc, torch.cross(wc, rc, dim=-1), dim=-1))
+    a_o = model.along_paths(a_inc) - g                   # origin accelerations; gravity as ground's
+    # Newton–Euler wrench of each body about the ground origin (ground's own row is zero)
+    r = rotate(R, model.body_com)
+    c = p + r
+    a_c = a_o + torch.cross(al, r, dim=-1) + torch.cross(w, torch.cross(w, r, dim=-1), dim=-1)
+    force = model.body_mass[:, None] * a_c
+    I_w = R @ model.body_inertia @ R.transpose(-1, -2)
+    moment = rotate(I_w, al) + torch.cross(w, rotate(I_w, w), dim=-1) + torch.cross(c, force, dim=-1)
     if loads is not None:  # external loads, subtracted from the bodies they act on
         if bool((loads.body == 0).any()):
             raise ValueError("external loads cannot act on ground")
         m_ext = torch.cross(loads.point, loads.force, dim=-1) + loads.torque
-        f_ext = torch.zeros(lead + (len(model.body_names), 3), dtype=q.dtype, device=q.device)
-        f_ext = f_ext.index_add(-2, loads.body, loads.force.expand(lead + loads.force.shape[-2:]))
-        n_ext = torch.zeros_like(f_ext).index_add(-2, loads.body, m_ext.expand(lead + m_ext.shape[-2:]))
-        for d, (level, _) in enumerate(model.levels):
-            child = model.joint_child[level]
-            wrench[d][0] = wrench[d][0] - f_ext.index_select(-2, child)
-            wrench[d][1] = wrench[d][1] - n_ext.index_select(-2, child)
-    # backward pass: each level's subtree wrench adds into its parents
-    total_f, total_n = q.new_zeros(lead + (3,)), q.new_zeros(lead + (3,))
-    for d in range(len(wrench) - 1, -1, -1):
-        f, n = wrench[d]
-        _, lpar = model.levels[d]
-        if d > 0:
-            wrench[d - 1][0] = wrench[d - 1][0].index_add(-2, lpar, f)
-            wrench[d - 1][1] = wrench[d - 1][1].index_add(-2, lpar, n)
-        else:
-            total_f, total_n = f.sum(-2), n.sum(-2)
+        force = force.index_add(-2, loads.body, -loads.force.expand(lead + loads.force.shape[-2:]))
+        moment = moment.index_add(-2, loads.body, -m_ext.expand(lead + m_ext.shape[-2:]))
+    # backward pass as sums over each joint's subtree
+    f_sub, n_sub = model.over_subtrees(force), model.over_subtrees(moment)
+    total_f, total_n = force.sum(-2), moment.sum(-2)
+    n_M = n_sub - torch.cross(oM, f_sub, dim=-1)                                # about o_M
+    axes_w = R_WF @ torch.stack([u0, u1, u2], -1)                               # rotation axes in ground
+    axes_t = R_WF @ a[:, 3:].transpose(-1, -2)
+    tau_r = (axes_w * n_M[..., :, None]).sum(-2) * d1[..., :3]
+    tau_t = (axes_t * f_sub[..., :, None]).sum(-2) * d1[..., 3:]
     out = q.new_zeros(lead + (nj * (nq + 1),))
-    for d, (level, _) in enumerate(model.levels):
-        f_sub, n_sub = wrench[d]
-        oM, axes_w, axes_t = joints[d]
-        n_M = n_sub - torch.cross(oM, f_sub, dim=-1)                                 # about o_M
-        tau_r = (axes_w * n_M[..., :, None]).sum(-2) * d1[..., :3].index_select(-2, level)
-        tau_t = (axes_t * f_sub[..., :, None]).sum(-2) * d1[..., 3:].index_select(-2, level)
-        cols_r = model._rot_column.view(nj, 3)[level].reshape(-1)
-        cols_t = model._lin_column.view(nj, 3)[level].reshape(-1)
-        out = out.index_add(-1, cols_r, tau_r.flatten(-2)).index_add(-1, cols_t, tau_t.flatten(-2))
+    out = out.index_add(-1, model._rot_column, tau_r.flatten(-2)).index_add(-1, model._lin_column, tau_t.flatten(-2))
     tau = out.unflatten(-1, (nj, nq + 1))[..., :nq].sum(-2)
     if fold:
         tau = fold_generalized(model, q, tau)

@@ -82,12 +82,12 @@ def run_inverse_dynamics(model, prepared: PreparedMotion, *, external_loads=None
     from .contact import GroundContact
     from .rnea import BodyLoads, inverse_dynamics
     g = model.gravity if gravity is None else torch.as_tensor(gravity, dtype=model.dtype, device=model.device)
-    kin = model.kinematics(prepared.q)
     if external_loads is not None:
-        measured = external_loads.body_loads(model, prepared.time, kin)
+        measured = external_loads.body_loads(model, prepared.time, q=prepared.q)
         loads = BodyLoads.cat([measured, extra_loads])
         tau = inverse_dynamics(model, prepared.q, prepared.qd, prepared.qdd, gravity=g, loads=loads)
         return InverseDynamicsResult(prepared.time, tau, None, measured)
+    kin = model.kinematics(prepared.q)
     need = inverse_dynamics(model, prepared.q, prepared.qd, prepared.qdd, gravity=g,
                             loads=extra_loads, full=True)
     if contact is None:

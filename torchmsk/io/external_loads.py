@@ -99,12 +99,22 @@ class ExternalLoads:
                     raise ModelError(f"{self.file}: ExternalForce {f.name!r} names body {frame!r}, "
                                      f"which model {model.spec.name!r} does not have")
 
-    def body_loads(self, model, times, kin=None, dtype=None, device=None):
+    def body_loads(self, model, times, kin=None, dtype=None, device=None, q=None):
         """The loads at ``times`` (T,) as :class:`torchmsk.dynamics.rnea.BodyLoads` in ground.
 
-        ``kin``: the model's :class:`~torchmsk.model.Kinematics` at those times, needed only when
-        a force or point is expressed in a body frame.
+        ``kin``: the model's :class:`~torchmsk.model.Kinematics` at those times — or ``q`` to
+        compute it — needed when a force or point is expressed in a body frame, and used to check
+        that loaded points lie near their bodies (units).
         """
+        if kin is None and q is not None:
+            in_bodies = any(f.force_frame != "ground" or f.point_frame != "ground" for f in self.forces)
+            # a tenth of the frames suffices for the unit check when everything is in ground
+            kin = model.kinematics(q) if in_bodies else None
+            if kin is None:
+                stride = max(1, len(times) // 12)
+                sub = self.body_loads(model, np.asarray(times, float)[::stride],
+                                      model.kinematics(q[::stride]), dtype, device)
+                del sub
         from ..dynamics.rnea import BodyLoads
         self.check_model(model)
         times = np.asarray(times, dtype=float)

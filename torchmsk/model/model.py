@@ -113,6 +113,18 @@ class Model(nn.Module):
         rank = {b: i for i, b in enumerate(order)}
         self.register_buffer("_body_order", torch.tensor([rank[b] for b in range(len(order))],
                                                          dtype=torch.long))
+        # ancestry: ancestry[b, j] = 1 when joint j lies on the path from ground to body b. Sums
+        # along paths (velocities, Jacobians) are then one product with it, and subtree sums
+        # (wrenches) one product with its transpose: no loop over the tree.
+        anc = np.zeros((len(self.body_names), nj))
+        joint_of = {c: j for j, c in enumerate(child_body)}
+        for b in range(1, len(self.body_names)):
+            x = b
+            while x != 0:
+                j = joint_of[x]
+                anc[b, j] = 1.0
+                x = parent_body[j]
+        self.register_buffer("ancestry", torch.tensor(anc, dtype=f64))
 
         # -- coupled coordinates -----------------------------------------------------------------
         order = self._coupler_order(spec)
@@ -303,36 +315,55 @@ class Model(nn.Module):
         if couplers:
             q = self.enforce_couplers(q)
         R_FM, p_FM, w, lin = self._joint_motion(q, jacobians)
-        R_FC, p_FC = compose(R_FM, p_FM, self.child_R, self.child_p)
-        R_PC, p_PC = compose(self.parent_R, self.parent_p, R_FC, p_FC)
-        lead = q.shape[:-1]
-        Rs = [torch.eye(3, dtype=q.dtype, device=q.device).expand(lead + (1, 3, 3))]
-        ps = [q.new_zeros(lead + (1, 3))]
-        if jacobians:
-            Wj, Lj = self._scatter_axes(w, self._rot_column), self._scatter_axes(lin, self._lin_column)
-            Jws = [q.new_zeros(lead + (1, 3, self.n_q))]
-            Jvs = [q.new_zeros(lead + (1, 3, self.n_q))]
-        for level, lpar in self.levels:
-            Rp, pp = Rs[-1].index_select(-3, lpar), ps[-1].index_select(-2, lpar)
-            Rc, pc = compose(Rp, pp, R_PC.index_select(-3, level), p_PC.index_select(-2, level))
-            if jacobians:
-                parent_R, parent_p = self.parent_R[level], self.parent_p[level]
-                R_WF = Rp @ parent_R
-                o_M = pp + rotate(Rp, rotate(parent_R, p_FM.index_select(-2, level)) + parent_p)
-                wj = R_WF @ Wj.index_select(-3, level)
-                Jw_p, Jv_p = Jws[-1].index_select(-3, lpar), Jvs[-1].index_select(-3, lpar)
-                Jws.append(Jw_p + wj)
-                Jvs.append(Jv_p - skew(pc - pp) @ Jw_p - skew(pc - o_M) @ wj
-                           + R_WF @ Lj.index_select(-3, level))
-            Rs.append(Rc)
-            ps.append(pc)
-        R, p = self.join_levels(Rs, -3), self.join_levels(ps, -2)
+        R, p = self.compose_tree(R_FM, p_FM)
         if not jacobians:
             return Kinematics(q, R, p)
-        Jw, Jv = self.join_levels(Jws, -3), self.join_levels(Jvs, -3)
+        # each joint's motion in ground, then summed along every body's path to ground:
+        # Jw_b = Σ_j w_j, Jv_b = Σ_j (w_j × (o_b − o_Mj) + t_j) over the joints j above body b
+        R_WF, o_M = self.joint_frames(R, p, p_FM)
+        Wg = R_WF @ self._scatter_axes(w, self._rot_column)                   # (..., nj, 3, n_q)
+        Lg = R_WF @ self._scatter_axes(lin, self._lin_column)
+        Jw = self.along_paths(Wg, 2)
+        Jv = self.along_paths(skew(o_M) @ Wg + Lg, 2) - skew(p) @ Jw
         if fold:
             Jw, Jv = self.fold_couplers(q, Jw), self.fold_couplers(q, Jv)
         return Kinematics(q, R, p, Jw, Jv)
+
+    def compose_tree(self, R_FM: torch.Tensor, p_FM: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Body poses in ground from every joint's transform F -> M ``(..., nj, 3, 3)``,
+        ``(..., nj, 3)``: one composition per tree depth level."""
+        R_FC, p_FC = compose(R_FM, p_FM, self.child_R, self.child_p)
+        R_PC, p_PC = compose(self.parent_R, self.parent_p, R_FC, p_FC)
+        lead = R_FM.shape[:-3]
+        Rs = [torch.eye(3, dtype=R_FM.dtype, device=R_FM.device).expand(lead + (1, 3, 3))]
+        ps = [p_FM.new_zeros(lead + (1, 3))]
+        for level, lpar in self.levels:
+            Rp, pp = Rs[-1].index_select(-3, lpar), ps[-1].index_select(-2, lpar)
+            Rc, pc = compose(Rp, pp, R_PC.index_select(-3, level), p_PC.index_select(-2, level))
+            Rs.append(Rc)
+            ps.append(pc)
+        return self.join_levels(Rs, -3), self.join_levels(ps, -2)
+
+    def joint_frames(self, R: torch.Tensor, p: torch.Tensor, p_FM: torch.Tensor
+                     ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Every joint's parent frame F orientation in ground ``(..., nj, 3, 3)`` and its child
+        frame M's origin ``(..., nj, 3)`` (where the joint's rotations are centred)."""
+        Rp = R.index_select(-3, self.joint_parent)
+        R_WF = Rp @ self.parent_R
+        o_M = p.index_select(-2, self.joint_parent) + rotate(Rp, rotate(self.parent_R, p_FM) + self.parent_p)
+        return R_WF, o_M
+
+    def along_paths(self, x: torch.Tensor, event_dims: int = 1) -> torch.Tensor:
+        """Per-joint quantities ``(..., n_joints, *E)`` (``E`` has ``event_dims`` dims) summed over
+        the joints above each body: ``(..., n_bodies, *E)`` (ground gets 0)."""
+        d = -1 - event_dims
+        return (x.movedim(d, -1) @ self.ancestry.T).movedim(-1, d)
+
+    def over_subtrees(self, x: torch.Tensor, event_dims: int = 1) -> torch.Tensor:
+        """Per-body quantities ``(..., n_bodies, *E)`` summed over the bodies each joint carries
+        (its child and everything below): ``(..., n_joints, *E)``."""
+        d = -1 - event_dims
+        return (x.movedim(d, -1) @ self.ancestry).movedim(-1, d)
 
     def fold_couplers(self, q: torch.Tensor, J: torch.Tensor) -> torch.Tensor:
         """Chain rule through CoordinateCouplerConstraints on the last dim of ``J`` (..., n_q):
