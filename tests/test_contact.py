@@ -106,9 +106,8 @@ def test_balance_violation_inside_outside_pull_and_flight(data_root):
     assert torch.allclose(fly.force_residual, f)
 
 
-def test_tilted_plane_rotation_invariance(data_root):
-    """A slope: rotating plane, wrench and points together rotates ZMP and s with them."""
-    model = torchmsk.load_model(data_root / SUBJECT)
+def test_tilted_plane_rotation_invariance():
+    """A slope: rotating plane and wrench together rotates the ZMP with them, on the plane."""
     R = torch.tensor(torchmsk.model.osim.body_fixed_xyz([0.0, 0.0, np.deg2rad(30)]), dtype=f64)
     f = torch.tensor([30.0, 650.0, -10.0], dtype=f64)
     m = torch.tensor([20.0, 5.0, 60.0], dtype=f64)

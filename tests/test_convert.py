@@ -157,7 +157,6 @@ def test_fatigue_run_resumes_where_it_stopped(data_root, tmp_path, monkeypatch):
             "optim.repetition_steps=4"]
     rc, full = _convert(tmp_path, *args, name="full")
     assert rc == 0
-    calls = {"n": 0}
     original = pipeline.Checkpoint.put
 
     def put_then_die(self, key, value):

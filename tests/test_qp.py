@@ -7,7 +7,6 @@ plain autograd through the face normal equations (``_box_lsq_naive``).
 from __future__ import annotations
 
 import warnings
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,10 +16,6 @@ from scipy.optimize import lsq_linear
 from torchmsk.errors import ConfigError, ModelError, MotionError
 from torchmsk.optim.qp import BoxLSQConvergenceWarning, _box_lsq_naive, solve_box_lsq
 
-DATA = Path(__file__).parent / "data"
-# Real instances from the gait2392 walk (hook for the lead): an .npz with arrays A (T, n_q, n_m),
-# tau (T, n_q), lower (T, n_m), upper (T, n_m), e.g. written by a scripts/make_qp_reference.py.
-GAIT2392_INSTANCES = DATA / "qp_gait2392_walk.npz"
 
 F64 = torch.float64
 
@@ -440,12 +435,28 @@ def test_not_converged_is_reported_not_silent():
 # real instances (hook)
 
 
-@pytest.mark.skipif(not GAIT2392_INSTANCES.is_file(),
-                    reason=f"{GAIT2392_INSTANCES.name} not generated yet (gait2392 walk instances)")
-def test_gait2392_walk_instances_match_scipy():
-    """Real gait2392 frames (moment arms, Hill bounds, inverse-dynamics torques) vs scipy BVLS."""
-    data = np.load(GAIT2392_INSTANCES)
-    A, tau, lower, upper = (torch.from_numpy(data[k]).to(F64)[:200] for k in ("A", "tau", "lower", "upper"))
-    res = solve_box_lsq(A, tau, lower, upper)
-    assert bool(res.converged.all())
-    assert_values_close(res.value, scipy_values(A, tau, lower, upper), tau)
+def test_gait2392_walk_instances_match_scipy(data_root):
+    """The 121 real frames of the subject01 walk (0.5–2.5 s): torchmsk's moment arms about the
+    17 muscle-actuated coordinates, the Hill model's f_min/f_max (eq. 7) and the inverse-dynamics
+    torques with the measured GRFs — vs scipy BVLS; the torques scaled by 1.5 as well, so that
+    many frames are infeasible and bounds are active."""
+    import torchmsk
+    from torchmsk.dynamics.tool import prepare_motion, run_inverse_dynamics
+    from torchmsk.io.external_loads import read_external_loads
+    from torchmsk.muscle.hill import HillMuscles
+    from torchmsk.optim.feasibility import actuated_coordinates
+    pipe = data_root / "opensim-models/Pipelines/Gait2392_Simbody"
+    model = torchmsk.load_model(pipe / "OutputReference/subject01_simbody.osim")
+    p = prepare_motion(model, torchmsk.read_motion(pipe / "subject01_walk1_ik.mot"), lowpass_hz=6.0,
+                       time_range=(0.5, 2.5))
+    tau = run_inverse_dynamics(model, p, external_loads=read_external_loads(pipe / "subject01_walk1_grf.xml")).tau
+    l, r = model.moment_arms(p.q)
+    lower, upper = HillMuscles(model.spec.muscles).bounds(l, -(r @ p.qd[..., None])[..., 0])
+    act = actuated_coordinates(model)
+    A = r[..., act].transpose(-1, -2)
+    assert A.shape == (121, 17, 92)
+    for scale in (1.0, 1.5):
+        t = scale * tau[:, act]
+        res = solve_box_lsq(A, t, lower, upper)
+        assert bool(res.converged.all())
+        assert_values_close(res.value, scipy_values(A, t, lower, upper), t)

@@ -3,7 +3,6 @@ reference), and the dual semismooth-Newton solver against scipy's SLSQP."""
 from __future__ import annotations
 
 import numpy as np
-import pytest
 import torch
 from scipy.optimize import minimize
 

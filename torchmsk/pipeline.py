@@ -27,8 +27,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .data import resolve
-from .dynamics.contact import GroundContact, GroundPlane
+from .dynamics.contact import GroundContact
 from .dynamics.tool import PreparedMotion
 from .effects import World, apply_effects, effect_list
 from .errors import ConfigError, MotionError
@@ -37,7 +36,7 @@ from .io.motion import read_motion, write_motion
 from .io.storage import atomic_write_text, write_storage
 from .model.model import load_model
 from .muscle.hill import HillMuscles
-from .optim.converter import Conversion, ConvertSettings, MotionConverter, feasibility_metrics
+from .optim.converter import Conversion, ConvertSettings, MotionConverter
 from .optim.feasibility import Feasibility, actuated_coordinates
 from .optim.trajectory import BSplineTrajectory
 

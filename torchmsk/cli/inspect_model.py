@@ -1,7 +1,6 @@
 """``torchmsk inspect MODEL``: what torchmsk read from a model file, and what it left out."""
 from __future__ import annotations
 
-import argparse
 import json
 import math
 

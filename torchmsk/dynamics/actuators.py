@@ -16,7 +16,6 @@ import torch
 
 from ..errors import ConfigError, ModelError
 from ..io.xmltree import parse_xml
-from ..model.spec import ActuatorSpec
 
 __all__ = ["Actuator", "read_actuators", "from_model", "default_reserves", "generalized_columns"]
 

@@ -110,11 +110,10 @@ class ExternalLoads:
             in_bodies = any(f.force_frame != "ground" or f.point_frame != "ground" for f in self.forces)
             # a tenth of the frames suffices for the unit check when everything is in ground
             kin = model.kinematics(q) if in_bodies else None
-            if kin is None:
+            if kin is None:  # the unit check runs inside the subsampled call
                 stride = max(1, len(times) // 12)
-                sub = self.body_loads(model, np.asarray(times, float)[::stride],
-                                      model.kinematics(q[::stride]), dtype, device)
-                del sub
+                self.body_loads(model, np.asarray(times, float)[::stride], model.kinematics(q[::stride]),
+                                dtype, device)
         from ..dynamics.rnea import BodyLoads
         self.check_model(model)
         times = np.asarray(times, dtype=float)

@@ -631,7 +631,6 @@ def wrap_ellipsoid(p: Tensor, s: Tensor, dimensions: Tensor, quadrant: Tensor,
     axis = quadrant.expand(*batch, 2)[..., 0].long()
     sign = quadrant.expand(*batch, 2)[..., 1].long()
     method = method.expand(batch).long()
-    constrained = axis >= 0
 
     # OpenSim works in coordinates scaled so that the radii average 1
     factor = 3.0 / dims.sum(-1)

@@ -17,9 +17,7 @@ import time
 from dataclasses import dataclass, field
 
 import torch
-from torch import nn
 
-from ..errors import ConfigError
 from .feasibility import Feasibility, FeasibilityTerms
 from .trajectory import BSplineTrajectory
 
