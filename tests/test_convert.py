@@ -33,7 +33,7 @@ def _convert(tmp_path, *overrides, name="run"):
 def short_run(data_root, tmp_path_factory):
     import os
     os.environ["TORCHMSK_DATA"] = str(data_root)
-    rc, out = _convert(tmp_path_factory.mktemp("convert"), "optim.adam_steps=40")
+    rc, out = _convert(tmp_path_factory.mktemp("convert"))
     assert rc == 0
     return out
 
@@ -178,3 +178,26 @@ def test_fatigue_run_resumes_where_it_stopped(data_root, tmp_path, monkeypatch):
     assert [r["repetition"] for r in rb] == [1, 2, 3]
     assert ra[-1]["mean_force_scale"] == pytest.approx(rb[-1]["mean_force_scale"], rel=1e-12)
     assert ra[-1]["mean_force_scale"] < 1.0                          # the muscles did tire
+
+
+def test_converted_motion_scores_near_zero_on_the_loss(short_run, data_root):
+    """PhysiologicalLoss on the run's converted walk, with the run's ground and contact labels and
+    the converter's elastic tendons: its torque and balance parts are those of a feasible motion
+    (RMS per actuated coordinate well under 1 N·m), far below the same motion with 5 mm noise."""
+    run = json.loads((short_run / "run.json").read_text())
+    ground = json.loads((short_run / "ground.json").read_text())
+    model = torchmsk.load_model(data_root / run["model"])
+    loss = torchmsk.PhysiologicalLoss(model, tendon="elastic", ground_height=run["ground_height"],
+                                      ground_velocity=run["ground_velocity"])
+    assert ground["contact_points"] == loss.contact.names
+    contact = torch.tensor(ground["contact"], dtype=torch.bool)[None]
+    motion = torchmsk.read_motion(short_run / "motion_converted.mot")
+    q = motion.to_model(model)[None]
+    with torch.no_grad():
+        value, parts = loss(q, fps=motion.fps, contact=contact, return_parts=True)
+        noisy = loss(q + 0.005 * torch.randn(q.shape, generator=torch.Generator().manual_seed(1),
+                                             dtype=q.dtype), fps=motion.fps, contact=contact)
+    n_act = len(model.coordinate_names) - 6
+    rms = float((parts.tau_ext + parts.balance).mean().sqrt()) * model.total_mass / math.sqrt(n_act)
+    assert rms < 0.5, rms
+    assert float(value) < 1e-3 * float(noisy)

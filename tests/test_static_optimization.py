@@ -11,7 +11,8 @@ from torchmsk.dynamics.actuators import read_actuators
 from torchmsk.dynamics.tool import prepare_motion, run_inverse_dynamics
 from torchmsk.io.external_loads import read_external_loads
 from torchmsk.io.storage import read_storage
-from torchmsk.optim.static_opt import solve_min_norm, static_optimization
+from torchmsk.optim.minnorm import regularized_feasibility, solve_min_norm
+from torchmsk.optim.static_opt import static_optimization
 
 PIPE = "opensim-models/Pipelines/Gait2392_Simbody/"
 
@@ -101,3 +102,30 @@ def test_so_cli(data_root, tmp_path, monkeypatch):
     force = read_storage(tmp_path / "walk_StaticOptimization_force.sto")
     assert act.labels[:2] == ["glut_med1_r", "glut_med2_r"] and "FX" in act.labels
     assert "reserve_hip_flexion_r" in force.labels and len(act.time) == len(force.time) > 5
+
+
+def test_regularized_feasibility_matches_scipy_and_gradcheck():
+    """The Tikhonov-regularised feasibility QP: its value against scipy's lsq_linear on the
+    augmented problem [A; √ε W], and gradcheck of its envelope gradients — including identical
+    muscle columns, where the unregularised QP has kinks."""
+    from scipy.optimize import lsq_linear
+    gen = torch.Generator().manual_seed(4)
+    F, nq, nm = 30, 5, 12
+    A = torch.randn(F, nq, nm, generator=gen, dtype=torch.float64) * 0.03
+    A[..., 1] = A[..., 0]                                      # two muscles with one moment arm
+    lo = torch.rand(F, nm, generator=gen, dtype=torch.float64) * 50
+    hi = lo + 200 + 800 * torch.rand(F, nm, generator=gen, dtype=torch.float64)
+    tau = torch.randn(F, nq, generator=gen, dtype=torch.float64) * 20
+    scale = 100 + 900 * torch.rand(nm, generator=gen, dtype=torch.float64)
+    eps = 1e-2
+    res = regularized_feasibility(A, tau, lo, hi, scale, eps)
+    assert bool(res.converged.all())
+    for f in range(F):
+        aug = np.vstack([A[f].numpy(), np.sqrt(eps) * np.diag(1 / scale.numpy())])
+        rhs = np.concatenate([tau[f].numpy(), np.zeros(nm)])
+        ref = lsq_linear(aug, rhs, bounds=(lo[f].numpy(), hi[f].numpy()), method="bvls", tol=1e-14)
+        assert abs(float(res.value[f]) - 0.5 * np.sum((aug @ ref.x - rhs) ** 2)) <= 1e-8 * (1 + ref.cost)
+    args = [A[:4].clone().requires_grad_(), tau[:4].clone().requires_grad_(), lo[:4].clone().requires_grad_(),
+            hi[:4].clone().requires_grad_()]
+    assert torch.autograd.gradcheck(lambda a, t, l, h: regularized_feasibility(a, t, l, h, scale, eps).value,
+                                    args, eps=1e-8, atol=1e-4, rtol=1e-4)

@@ -7,10 +7,12 @@ from __future__ import annotations
 
 from .data import resolve
 from .errors import ConfigError, DataNotFoundError, ModelError, MotionError, TorchmskError
-from .io import Motion, read_motion, write_motion
+from .io import Motion, read_motion, windows, write_motion
+from .loss import PhysiologicalLoss
 from .model import Model, load_model
 
 __version__ = "0.1.0"
 
-__all__ = ["load_model", "Model", "read_motion", "write_motion", "Motion", "resolve", "TorchmskError", "ModelError", "MotionError", "DataNotFoundError",
-           "ConfigError", "__version__"]
+__all__ = ["load_model", "Model", "read_motion", "write_motion", "Motion", "windows",
+           "PhysiologicalLoss", "resolve", "TorchmskError", "ModelError", "MotionError",
+           "DataNotFoundError", "ConfigError", "__version__"]

@@ -156,6 +156,12 @@ def load_problem(cfg: Mapping) -> Problem:
     return Problem(model, muscles, contact, times, q, phases, x.detach(), str(mcfg["file"]))
 
 
+def _ground_velocity(contact: GroundContact) -> list[float]:
+    """The ground surface's velocity the run used (given, or estimated: a treadmill's belt)."""
+    v = contact.ground_velocity if contact.ground_velocity is not None else contact.estimated_ground_velocity
+    return [0.0, 0.0, 0.0] if v is None else [float(x) for x in v]
+
+
 # ---- effect metrics ------------------------------------------------------------------------------
 def _side_stance_time(problem: Problem, conv: Conversion, side: int) -> float:
     c = problem.contact
@@ -279,7 +285,8 @@ def write_conversion(folder: Path, problem: Problem, conv: Conversion, *, name: 
                       torch.cat([so.force, so.actuator_force], -1).cpu().numpy(), name="Forces")
     write_ground_reactions(folder / "grf.mot", folder / "grf.xml", times, model,
                            conv.terms.balance.loads, ["right", "left"])
-    write_ground_json(folder / "ground.json", times, _ground_frames(problem, conv))
+    write_ground_json(folder / "ground.json", times, _ground_frames(problem, conv),
+                      contact_points=problem.contact.names, contact=conv.terms.balance.contact.cpu().numpy())
     from .cli.inverse_dynamics import coordinate_force_labels
     write_storage(folder / "torques.sto", times, coordinate_force_labels(model),
                   conv.terms.tau.detach().cpu().numpy(), name="Inverse Dynamics Generalized Forces")
@@ -465,6 +472,7 @@ def run(cfg, run_dir: str | os.PathLike) -> dict:
     write_run_json(run_dir, problem.model_key, effect=_plain(cfg.get("effect")) or {"name": "none"},
                    gravity=world.gravity.tolist(), gravity_original=g0, labels=labels,
                    ground_height=float(problem.contact.plane.point @ problem.contact.plane.normal),
+                   ground_velocity=_ground_velocity(problem.contact),
                    title=f"{Path(problem.model_key).stem}: {labels['converted']}")
     summary = _report(final)
     report.update({k: summary[k] for k in ("J_initial", "J_final", "tau_ext_rms", "tau_ext_max",

@@ -2,6 +2,9 @@
 
 >>> motion = torchmsk.read_motion("subject01_walk1_ik.mot")
 >>> q = motion.to_model(model)            # (T, n_q) tensor, model order, radians / metres
+
+For learning: ``motion.resample(60).lowpass(6).to_model(model)`` gives coordinates on a uniform
+grid, and :func:`windows` cuts them into a training batch ``(B, length, n_q)``.
 """
 from __future__ import annotations
 
@@ -14,7 +17,7 @@ import torch
 from ..errors import MotionError
 from .storage import Storage, read_storage, write_storage
 
-__all__ = ["Motion", "read_motion", "write_motion"]
+__all__ = ["Motion", "read_motion", "write_motion", "windows"]
 
 # OpenSim 4 state-variable column suffixes that are not coordinate values
 _STATE_SUFFIXES = ("/speed", "/activation", "/fiber_length", "/normalized_tendon_force",
@@ -122,10 +125,53 @@ class Motion:
         return Motion(self.time[keep], self.labels, self.values[keep], self.in_degrees, self.name,
                       self.file)
 
+    @property
+    def fps(self) -> float:
+        """Frames per second of a uniformly sampled motion (error if it is not uniform)."""
+        if self.n_frames < 2:
+            raise MotionError(f"{self._where()}: a rate needs at least 2 frames")
+        dt = np.diff(self.time)
+        if dt.min() <= 0 or dt.max() - dt.min() > 1e-6 * max(dt.mean(), 1e-12) + 1e-9:
+            raise MotionError(f"{self._where()}: frames are not uniformly spaced (steps "
+                              f"{dt.min():.6g}..{dt.max():.6g} s); resample(fps) first")
+        return float(1.0 / dt.mean())
+
+    def resample(self, fps: float) -> "Motion":
+        """The motion on a uniform grid from its first frame at ``fps``, evaluated on OpenSim's
+        GCV quintic spline of the samples (what InverseDynamicsTool interpolates)."""
+        from ..dynamics.filtering import spline_derivatives
+        if not fps > 0:
+            raise MotionError(f"fps must be positive, got {fps}")
+        n = int(np.floor((self.time[-1] - self.time[0]) * fps + 1e-9)) + 1
+        grid = self.time[0] + np.arange(n) / fps
+        (values,) = spline_derivatives(self.time, self.values.astype(float), orders=(0,), at=grid)
+        return Motion(grid, self.labels, values, self.in_degrees, self.name, self.file)
+
+    def lowpass(self, cutoff_hz: float) -> "Motion":
+        """The motion low-pass filtered as OpenSim's tools do (zero-lag Butterworth, see
+        :func:`torchmsk.dynamics.filtering.lowpass_opensim`)."""
+        from ..dynamics.filtering import lowpass_opensim
+        return Motion(self.time, self.labels, lowpass_opensim(self.time, self.values.astype(float), cutoff_hz),
+                      self.in_degrees, self.name, self.file)
+
     def nearest_frames(self, times) -> np.ndarray:
         """Indices of the frames nearest to ``times``."""
         times = np.asarray(times, dtype=float).reshape(-1)
         return np.abs(self.time[None, :] - times[:, None]).argmin(axis=1)
+
+
+def windows(q: torch.Tensor, length: int, stride: int | None = None) -> torch.Tensor:
+    """Overlapping windows of a motion: ``q (T, n)`` → ``(B, length, n)``, starting every
+    ``stride`` frames (default ``length // 2``); frames after the last whole window are dropped.
+    A view (no copy) of ``q``; stack windows of several motions with ``torch.cat``."""
+    if q.dim() != 2:
+        raise MotionError(f"windows: q must be (T, n_q), got shape {tuple(q.shape)}")
+    stride = max(1, length // 2) if stride is None else stride
+    if length < 1 or stride < 1:
+        raise MotionError(f"windows: length and stride must be positive (got {length}, {stride})")
+    if q.shape[0] < length:
+        raise MotionError(f"windows: the motion has {q.shape[0]} frames, fewer than one window of {length}")
+    return q.unfold(0, length, stride).transpose(-1, -2)
 
 
 def read_motion(path: str | os.PathLike) -> Motion:

@@ -217,6 +217,7 @@ class MusclePaths(nn.Module):
         q = kin.q
         local = self.point_locations(q)
         pts, active = self.points(q, kin.R, kin.p, local)
+        create_graph = create_graph and pts.requires_grad   # nothing to differentiate otherwise
         leaves = [pts]
         if self.has_wrapping:
             leaves += list(self.wrap_frames(kin.R, kin.p))

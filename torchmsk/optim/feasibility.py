@@ -10,6 +10,11 @@ For coordinates q, q̇, q̈ over T frames and the frames' ground contact:
 4. the Hill muscles give f_min, f_max (eq. 7) at the motion's musculotendon lengths and speeds, and
    the feasibility QP (§7) gives τ_ext = A f* − τ, the torque no muscle (or actuator) can make.
 
+With ``regularization`` ε > 0 the QP gains the term ½ ε Σ (f/F0)² (Tikhonov; see
+:func:`~torchmsk.optim.minnorm.regularized_feasibility`): its value is then continuously
+differentiable even where muscles share a moment arm (arm26's triceps heads), which a loss inside
+a learning loop wants; ``FeasibilityTerms.qp_value`` carries it and the integrand uses it.
+
 Everything is differentiable with respect to q, q̇, q̈ (moment arms with their second derivatives,
 implicit gradients through the muscle equilibrium, envelope gradients through the QP).
 """
@@ -23,6 +28,7 @@ from torch import nn
 from ..dynamics.contact import Balance, GroundContact
 from ..dynamics.rnea import BodyLoads, inverse_dynamics
 from ..muscle.hill import HillMuscles
+from .minnorm import regularized_feasibility
 from .qp import solve_box_lsq
 
 __all__ = ["Feasibility", "FeasibilityTerms", "actuated_coordinates", "PULL_LEVER"]
@@ -38,15 +44,18 @@ class FeasibilityTerms:
     muscle_force: torch.Tensor       # (T, M) the QP's muscle forces f*
     f_min: torch.Tensor              # (T, M)
     f_max: torch.Tensor              # (T, M)
-    balance: Balance                 # ZMP, s, force_residual, ground loads
+    balance: Balance | None          # ZMP, s, force_residual, ground loads (None: no ground model)
     extra_loads: BodyLoads | None    # springs and other external loads
+    qp_value: torch.Tensor | None = None   # (T,) ½‖τ_ext‖² + ½ε Σ (f/F0)² of the regularised QP
 
     def integrand(self, margin: bool = False) -> torch.Tensor:
         """Per-frame ‖τ_ext‖² + ‖s‖² + (lever·‖pulling force‖)² ``(T,)`` (eq. 11's integrand);
         with ``margin`` the balance violation is measured against the shrunk support polygon."""
+        out = (self.tau_ext ** 2).sum(-1) if self.qp_value is None else 2.0 * self.qp_value
+        if self.balance is None:
+            return out
         s = self.balance.s_margin if margin else self.balance.s
-        return ((self.tau_ext ** 2).sum(-1) + (s ** 2).sum(-1)
-                + (PULL_LEVER ** 2) * (self.balance.force_residual ** 2).sum(-1))
+        return out + (s ** 2).sum(-1) + (PULL_LEVER ** 2) * (self.balance.force_residual ** 2).sum(-1)
 
 
 def actuated_coordinates(model) -> list[int]:
@@ -65,17 +74,24 @@ class Feasibility(nn.Module):
         model: the :class:`torchmsk.Model`.
         muscles: :class:`~torchmsk.muscle.hill.HillMuscles` (their ``strength`` carries fatigue or
             injury).
-        contact: :class:`~torchmsk.dynamics.contact.GroundContact`.
+        contact: :class:`~torchmsk.dynamics.contact.GroundContact`, or None for a model held by
+            its root joint (e.g. an arm welded to ground): no ground model, no balance terms.
         gravity: ``(3,)`` gravity in ground (default the model's).
         loads: modules mapping :class:`~torchmsk.model.Kinematics` to :class:`BodyLoads`
             (e.g. :class:`~torchmsk.dynamics.loads.Spring`).
         actuators: the model's ideal coordinate actuators (name -> (coordinate index, min force,
             max force)) that share the QP with the muscles (e.g. torque-driven arms).
+        regularization: ε (N·m)² of the Tikhonov term on normalised forces; 0 (default) solves the
+            paper's QP exactly; with ε > 0 ``qp_value`` carries the objective V.
     """
 
-    def __init__(self, model, muscles: HillMuscles, contact: GroundContact, *, gravity=None,
-                 loads: list[nn.Module] | None = None, actuators: list | None = None):
+    def __init__(self, model, muscles: HillMuscles, contact: GroundContact | None, *, gravity=None,
+                 loads: list[nn.Module] | None = None, actuators: list | None = None,
+                 regularization: float = 0.0):
         super().__init__()
+        if not regularization >= 0:
+            raise ValueError(f"regularization must be >= 0, got {regularization}")
+        self.regularization = float(regularization)
         self.model, self.muscles, self.contact = model, muscles, contact
         g = model.gravity if gravity is None else torch.as_tensor(gravity, dtype=model.dtype,
                                                                      device=model.device)
@@ -109,11 +125,15 @@ class Feasibility(nn.Module):
         q = model.enforce_couplers(q)
         kin = model.kinematics(q)
         extra = self.external_loads(kin)
-        need = inverse_dynamics(model, q, qd, qdd, gravity=self.gravity, loads=extra, full=True)
-        balance = self.contact.balance(kin, need.force, need.moment, contact,
-                                       model.center_of_mass(q), self.gravity)
-        tau = inverse_dynamics(model, q, qd, qdd, gravity=self.gravity,
-                               loads=BodyLoads.cat([balance.loads, extra]), fold=True)
+        if self.contact is None:
+            balance = None
+            tau = inverse_dynamics(model, q, qd, qdd, gravity=self.gravity, loads=extra, fold=True)
+        else:
+            need = inverse_dynamics(model, q, qd, qdd, gravity=self.gravity, loads=extra, full=True)
+            balance = self.contact.balance(kin, need.force, need.moment, contact,
+                                           model.center_of_mass(q), self.gravity)
+            tau = inverse_dynamics(model, q, qd, qdd, gravity=self.gravity,
+                                   loads=BodyLoads.cat([balance.loads, extra]), fold=True)
         l_mt, r = model.moment_arms(q, create_graph=torch.is_grad_enabled())
         v_mt = -(r @ qd[..., None])[..., 0]
         guess = self._fibers if (warm_start and self._fibers is not None
@@ -129,8 +149,15 @@ class Feasibility(nn.Module):
             A = torch.cat([A, cols], -1)
             lo = torch.cat([lo, self.actuator_lo.expand(T, -1)], -1)
             hi = torch.cat([hi, self.actuator_hi.expand(T, -1)], -1)
-        x0 = self._x0 if (warm_start and self._x0 is not None and self._x0.shape == lo.shape) else None
-        sol = solve_box_lsq(A, tau.index_select(-1, self.actuated), lo, hi, x0=x0, on_fail="ignore")
-        self._x0 = sol.x.detach()
         M = f_min.shape[-1]
+        b = tau.index_select(-1, self.actuated)
+        if self.regularization > 0:
+            F0 = self.muscles.max_isometric_force
+            scale = torch.cat([F0, torch.maximum(self.actuator_hi.abs(), self.actuator_lo.abs())])
+            reg = regularized_feasibility(A, b, lo, hi, scale, self.regularization)
+            return FeasibilityTerms(kin, tau, reg.residual, reg.x[..., :M], f_min, f_max, balance, extra,
+                                    qp_value=reg.value)
+        x0 = self._x0 if (warm_start and self._x0 is not None and self._x0.shape == lo.shape) else None
+        sol = solve_box_lsq(A, b, lo, hi, x0=x0, on_fail="ignore")
+        self._x0 = sol.x.detach()
         return FeasibilityTerms(kin, tau, sol.residual, sol.x[..., :M], f_min, f_max, balance, extra)

@@ -537,21 +537,35 @@ def _active_set_step(A, tau, inv_norm, dead, xi, at_lo, at_up, precise, tol):
 
 
 def _min_norm_solve(B: Tensor, r: Tensor, precise: Tensor) -> Tensor:
-    """``B⁺ r`` for ``B (b, n_q, n_m)``, ``r (b, n_q)``: row-space eigen-decomposition, or SVD where ``precise``.
+    """``B⁺ r`` for ``B (b, n_q, n_m)``, ``r (b, n_q)``: eigen-decomposition of the smaller Gram
+    matrix (``B Bᵀ`` when wide, ``Bᵀ B`` when tall, e.g. a regularised problem's stacked rows), or
+    SVD where ``precise``.
 
-    Singular values below ``10 n_q ε`` (eigen) / ``n_m ε`` (SVD) times the largest count as zero,
-    so exactly dependent muscles (e.g. two crossing only the same joint) share the step.
+    Singular values below ``10 n ε`` (eigen, n the Gram's size) / ``max(n_q, n_m) ε`` (SVD) times
+    the largest count as zero, so exactly dependent muscles (e.g. two crossing only the same joint)
+    share the step.
     """
     n_q, n_m = B.shape[-2:]
+    tall = n_q > n_m
     eps = torch.finfo(B.dtype).eps
-    lam, U = torch.linalg.eigh(B @ B.mT)
-    lam_inv = torch.where(lam > 10 * n_q * eps * lam[..., -1:].clamp_min(0.0), 1.0 / lam, 0.0)
-    out = _rmatvec(B, _matvec(U, lam_inv * _rmatvec(U, r)))
+    if tall:
+        lam, V = torch.linalg.eigh(B.mT @ B)
+        lam_inv = torch.where(lam > 10 * n_m * eps * lam[..., -1:].clamp_min(0.0), 1.0 / lam, 0.0)
+        out = _matvec(V, lam_inv * _rmatvec(V, _rmatvec(B, r)))
+    else:
+        lam, U = torch.linalg.eigh(B @ B.mT)
+        lam_inv = torch.where(lam > 10 * n_q * eps * lam[..., -1:].clamp_min(0.0), 1.0 / lam, 0.0)
+        out = _rmatvec(B, _matvec(U, lam_inv * _rmatvec(U, r)))
     idx = precise.nonzero().squeeze(-1)
     if idx.numel():
-        U, S, V = _svd_wide(B[idx])
-        s_inv = torch.where(S > n_m * eps * S[..., :1], 1.0 / S, 0.0)
-        out[idx] = _matvec(V, s_inv * _rmatvec(U, r[idx]))
+        if tall:      # Bᵀ = U S Vᵀ (wide)  ⇒  B⁺ r = U S⁻¹ Vᵀ r
+            U, S, V = _svd_wide(B[idx].mT)
+            s_inv = torch.where(S > n_q * eps * S[..., :1], 1.0 / S, 0.0)
+            out[idx] = _matvec(U, s_inv * _rmatvec(V, r[idx]))
+        else:
+            U, S, V = _svd_wide(B[idx])
+            s_inv = torch.where(S > n_m * eps * S[..., :1], 1.0 / S, 0.0)
+            out[idx] = _matvec(V, s_inv * _rmatvec(U, r[idx]))
     return out
 
 

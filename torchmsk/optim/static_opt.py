@@ -11,11 +11,9 @@ equality constraints). Two criteria:
   forces with weights 1/PCSA² (PCSA ∝ F0: the objective is Σ (f/F0)²), bounded by the Hill model's
   f_min/f_max (eq. 7); activations then follow from the forces (Appendix 2).
 
-The QP is solved by a semismooth Newton method on its dual, batched over frames: for multipliers λ
-the minimiser over the box is x(λ) = clip(W⁻¹Bᵀλ, l, u), and Newton's method on B x(λ) = τ with
-the free variables' Jacobian B_F W_F⁻¹ B_Fᵀ converges in a handful of steps (a backtracking line
-search on the concave dual keeps it monotone). No gradient is propagated (the result is data for
-fatigue or reporting, not an optimisation variable).
+The QP is solved by :func:`torchmsk.optim.minnorm.solve_min_norm` (a semismooth Newton method on
+its dual, batched over frames). No gradient is propagated (the result is data for fatigue or
+reporting, not an optimisation variable).
 """
 from __future__ import annotations
 
@@ -24,78 +22,9 @@ from dataclasses import dataclass
 import torch
 
 from ..errors import ConfigError
+from .minnorm import solve_min_norm
 
-__all__ = ["MinNormResult", "solve_min_norm", "StaticOptimizationResult", "static_optimization"]
-
-
-@dataclass
-class MinNormResult:
-    x: torch.Tensor            # (..., n)
-    multipliers: torch.Tensor  # (..., n_q)
-    residual: torch.Tensor     # (..., n_q)  τ − B x
-    converged: torch.Tensor    # (...,) bool
-    iterations: int
-
-
-def _dual_from_z(z, B, tau, lam, w, lo, hi):
-    """D(λ) = min_x ½xᵀWx − λᵀ(Bx − τ), attained at x = clip(z / w) with z = Bᵀλ; for a stack of
-    trial multipliers along dim -2 (z (..., S, n), lam (..., S, n_q))."""
-    x = torch.maximum(torch.minimum(z / w, hi), lo)
-    Bx = (B @ x.transpose(-1, -2)).transpose(-1, -2)                  # (..., S, n_q)
-    return 0.5 * (w * x * x).sum(-1) - (lam * (Bx - tau)).sum(-1), x, Bx
-
-
-@torch.no_grad()
-def solve_min_norm(B: torch.Tensor, tau: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor,
-                   weights: torch.Tensor | None = None, *, max_iter: int = 400, tol: float = 1e-9,
-                   ridge: float = 1e-12) -> MinNormResult:
-    """Solve ``min ½ Σ w x²  s.t.  B x = τ, lower <= x <= upper`` for every frame.
-
-    Args:
-        B: ``(F, n_q, n)``; tau: ``(F, n_q)``; lower, upper: ``(F, n)``; weights ``(F, n)``
-            (positive; default 1). F frames (flatten any batch dims first).
-        tol: stop when ``|τ − B x|∞ <= tol · (1 + |τ|∞)``.
-    Returns:
-        :class:`MinNormResult`; ``converged`` False marks frames whose equality cannot be met in
-        the bounds (or that did not converge) — their residual says by how much.
-    """
-    w = torch.ones_like(lower) if weights is None else weights.expand_as(lower)
-    if bool((w <= 0).any()):
-        raise ConfigError("static optimisation weights must be positive")
-    F, n_q = tau.shape
-    lam = tau.new_zeros(tau.shape)
-    steps = tau.new_tensor([2.0 ** -k for k in range(24)])
-    scale = 1.0 + tau.abs().amax(-1)
-    eye = torch.eye(n_q, dtype=tau.dtype, device=tau.device)
-    active = torch.arange(F, device=tau.device)
-    it = 0
-    for it in range(1, max_iter + 1):
-        Ba, ta, la, wa, lo, hi = B[active], tau[active], lam[active], w[active], lower[active], upper[active]
-        z = (Ba.transpose(-1, -2) @ la[..., None])[..., 0]
-        value, x, Bx = _dual_from_z(z[:, None], Ba, ta[:, None], la[:, None], wa[:, None], lo[:, None], hi[:, None])
-        r = ta - Bx[:, 0]
-        done = r.abs().amax(-1) <= tol * scale[active]
-        if bool(done.all()):
-            active = active[:0]
-            break
-        free = ((z > lo * wa) & (z < hi * wa)).to(B.dtype) / wa
-        H = (Ba * free[:, None, :]) @ Ba.transpose(-1, -2)
-        H = H + (ridge * (1.0 + H.diagonal(dim1=-2, dim2=-1).amax(-1)))[:, None, None] * eye
-        d = torch.linalg.solve(H, r[..., None])[..., 0]
-        zd = (Ba.transpose(-1, -2) @ d[..., None])[..., 0]
-        trial_lam = la[:, None] + steps[:, None] * d[:, None]                  # (F, S, n_q)
-        trial_z = z[:, None] + steps[:, None] * zd[:, None]
-        vals = _dual_from_z(trial_z, Ba, ta[:, None], trial_lam, wa[:, None], lo[:, None], hi[:, None])[0]
-        ok = vals >= value - 1e-12 * value.abs()
-        last = torch.full(ok.shape[:-1], len(steps) - 1, dtype=torch.long, device=ok.device)
-        first = torch.where(ok.any(-1), ok.float().argmax(-1), last)
-        new = la + steps[first][:, None] * d
-        lam = lam.index_copy(0, active, torch.where(done[:, None], la, new))
-        active = active[~done]
-    z = (B.transpose(-1, -2) @ lam[..., None])[..., 0]
-    _, x, Bx = _dual_from_z(z[:, None], B, tau[:, None], lam[:, None], w[:, None], lower[:, None], upper[:, None])
-    x, r = x[:, 0], tau - Bx[:, 0]
-    return MinNormResult(x, lam, r, r.abs().amax(-1) <= tol * scale, it)
+__all__ = ["StaticOptimizationResult", "static_optimization"]
 
 
 @dataclass

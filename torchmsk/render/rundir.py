@@ -32,7 +32,8 @@ Contract (the converter writes it; every path is relative to the run directory):
      "gravity_original": [gx, gy, gz],  # optional; default: the model's gravity
      "title": "...",                    # optional, drawn on videos
      "labels": {"original": "...", "converted": "..."},   # optional panel labels
-     "ground_height": 0.0}              # optional: the ground plane is y = ground_height
+     "ground_height": 0.0,              # optional: the ground plane is y = ground_height
+     "ground_velocity": [vx, vy, vz]}   # optional: the ground surface's velocity (treadmill belt)
 
 ``ground.json`` (``version`` 1)::
 
@@ -43,7 +44,9 @@ Contract (the converter writes it; every path is relative to the run directory):
          "support_polygon": [[x, y, z], ...],                # convex, in order; [] in flight
          "zmp": [x, y, z] | null,                            # zero-moment point (m)
          "grf": [{"point": [x, y, z], "force": [fx, fy, fz]}, ...],   # N, applied at point
-         "balance_violation": 0.0}, ...]}                    # optional: |tau+| (N m)
+         "balance_violation": 0.0}, ...],                    # optional: |tau+| (N m)
+     "contact_points": ["calcn_r_heel", ...],                # optional: K contact point names
+     "contact": [[0, 1, ...], ...]}                          # optional: (T, K) contact labels
 
 All positions are in the model's ground frame (metres), as OpenSim writes them.
 """
@@ -137,8 +140,10 @@ def read_ground_json(path: str | os.PathLike) -> GroundTrack:
     return GroundTrack(time, frames)
 
 
-def write_ground_json(path: str | os.PathLike, time, frames: list[GroundFrame]) -> None:
-    """Write a ``ground.json`` (atomically) from ``time (T,)`` and T :class:`GroundFrame`."""
+def write_ground_json(path: str | os.PathLike, time, frames: list[GroundFrame], *,
+                      contact_points: list[str] | None = None, contact=None) -> None:
+    """Write a ``ground.json`` (atomically) from ``time (T,)`` and T :class:`GroundFrame`; with
+    ``contact_points`` (K names) and ``contact (T, K)`` bool, also the contact labels used."""
     def pts(a) -> list:
         return np.round(np.asarray(a, dtype=float).reshape(-1, 3), 6).tolist()
 
@@ -150,8 +155,11 @@ def write_ground_json(path: str | os.PathLike, time, frames: list[GroundFrame]) 
         if f.balance_violation is not None:
             entry["balance_violation"] = round(float(f.balance_violation), 6)
         out.append(entry)
-    atomic_write_text(path, json.dumps({"version": 1, "time": np.round(np.asarray(time, float), 6).tolist(),
-                                        "frames": out}) + "\n")
+    doc = {"version": 1, "time": np.round(np.asarray(time, float), 6).tolist(), "frames": out}
+    if contact_points is not None:
+        doc["contact_points"] = list(contact_points)
+        doc["contact"] = np.asarray(contact, dtype=bool).astype(int).tolist()
+    atomic_write_text(path, json.dumps(doc) + "\n")
 
 
 def write_run_json(run_dir: str | os.PathLike, model: str, *, effect: dict | None = None,

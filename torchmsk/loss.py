@@ -1,0 +1,219 @@
+"""PhysiologicalLoss: the paper's feasibility measure as a differentiable loss for motion models.
+
+For a batch of motions q ``(B, T, n_q)`` (model coordinates, radians / metres, sampled at ``fps``)
+it returns, per sample, the mean over frames of
+
+    w_tau ‖τ_ext‖² + w_balance ‖s‖² + w_pull ‖0.1 m · f_pull‖²          (paper eq. 11, per frame)
+  + w_limits ‖range violation‖² + w_skate ‖contact-point slip‖² + w_penetration ‖depth‖²
+
+with τ_ext the torque no muscle can make (Hill bounds, eq. 7, and the §7 QP), s the balance
+violation τ+ (eq. 8) from the zero-moment point and the support polygon, f_pull the ground force
+that would have to pull. Torques are divided by the body mass (N·m/kg) so that the weights are
+comparable across subjects; lengths are in metres and speeds in m/s.
+
+Derivatives: q̇ and q̈ by second-order finite differences on the frame grid (central inside,
+one-sided second-order at the first and last frame) — local, exact for quadratics, and what a
+per-frame network output implies. Noisy outputs make noisy accelerations: smooth them (or train
+with the loss, which penalises the torques they imply).
+
+Contact: per frame and contact point, either given (``contact`` (B, T, K) bool) or detected from
+the motion: height above the ground plane below ``height_threshold`` and speed below
+``speed_threshold`` (not differentiable: contact is a label, the forces are what is optimised).
+
+Everything is batched over B×T at once (frames are independent given q, q̇, q̈), runs on any
+device and dtype the model is moved to, and is differentiable end to end.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from .dynamics.contact import GroundContact, GroundPlane
+from .errors import ConfigError, MotionError
+from .muscle.hill import HillMuscles, select_muscles
+from .optim.feasibility import PULL_LEVER, Feasibility
+
+__all__ = ["PhysiologicalLoss", "LossParts", "finite_differences"]
+
+DEFAULT_WEIGHTS = {"tau_ext": 1.0, "balance": 1.0, "pull": 1.0, "limits": 100.0, "skate": 1.0,
+                   "penetration": 100.0}
+
+
+def finite_differences(q: torch.Tensor, dt: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """q̇, q̈ of ``q (..., T, n)`` on a uniform grid: second-order central differences inside,
+    second-order one-sided ones at both ends. T >= 3."""
+    T = q.shape[-2]
+    if T < 3:
+        raise MotionError(f"finite differences need at least 3 frames, got {T}")
+    d1 = torch.empty_like(q)
+    d1[..., 1:-1, :] = (q[..., 2:, :] - q[..., :-2, :]) / (2 * dt)
+    d1[..., 0, :] = (-3 * q[..., 0, :] + 4 * q[..., 1, :] - q[..., 2, :]) / (2 * dt)
+    d1[..., -1, :] = (3 * q[..., -1, :] - 4 * q[..., -2, :] + q[..., -3, :]) / (2 * dt)
+    d2 = torch.empty_like(q)
+    d2[..., 1:-1, :] = (q[..., 2:, :] - 2 * q[..., 1:-1, :] + q[..., :-2, :]) / (dt * dt)
+    if T >= 4:
+        d2[..., 0, :] = (2 * q[..., 0, :] - 5 * q[..., 1, :] + 4 * q[..., 2, :] - q[..., 3, :]) / (dt * dt)
+        d2[..., -1, :] = (2 * q[..., -1, :] - 5 * q[..., -2, :] + 4 * q[..., -3, :] - q[..., -4, :]) / (dt * dt)
+    else:
+        d2[..., 0, :] = d2[..., 1, :]
+        d2[..., -1, :] = d2[..., 1, :]
+    return d1, d2
+
+
+@dataclass
+class LossParts:
+    """Per-frame parts of the loss, each ``(B, T)`` (before weighting)."""
+    tau_ext: torch.Tensor        # ‖τ_ext‖² / m², (N·m/kg)² (with regularisation: 2V / m²)
+    balance: torch.Tensor        # ‖s‖² / m²
+    pull: torch.Tensor           # ‖0.1 m · pulling force‖² / m²
+    limits: torch.Tensor         # ‖coordinate range violation‖² (rad², m²)
+    skate: torch.Tensor          # Σ over contact points in contact of their slip speed² (m²/s²)
+    penetration: torch.Tensor    # Σ over contact points of (depth below ground)² (m²)
+    contact: torch.Tensor        # (B, T, K) bool: the contact used
+
+
+class PhysiologicalLoss(nn.Module):
+    """The paper's feasibility measure as a loss.
+
+    Args:
+        model: a :class:`torchmsk.Model` (move it with ``.to(device, dtype)`` first).
+        family: muscle curve family (``degroote2016``, ``thelen2003``, ``millard2012``).
+        tendon: ``"rigid"`` (default: fast, no equilibrium iterations) or ``"elastic"``.
+        weights: overrides of :data:`DEFAULT_WEIGHTS`.
+        gravity: ``(3,)`` (default the model's).
+        strength: per-muscle strength factors ``(n_muscles,)`` (fatigue, injury), or a mapping
+            ``{"side": "right", "strength": 0.2}`` / ``{"muscles": [...], "strength": ...}``.
+        ground_height: the ground plane's height (m along −gravity), or ``"auto"``: per sample, the
+            level of its lowest contact points (captured feet rarely touch the lab's exact zero).
+        ground_velocity: the ground surface's velocity (3,) (a treadmill belt), or ``"auto"``:
+            per sample, the median velocity of its contact points near the ground.
+        height_threshold, speed_threshold: contact detection (m, m/s).
+        split: double-support split of the ground wrench (``zmp`` or the paper's ``com``).
+        regularization: ε (N·m)² of the feasibility QP's Tikhonov term on normalised muscle forces
+            (see :class:`~torchmsk.optim.feasibility.Feasibility`). 0 (default) solves the paper's
+            QP exactly: where muscles share a moment arm (arm26's triceps heads) and the motion is
+            infeasible its minimiser is not unique and the loss has kinks, where the gradient
+            returned is one of its Clarke subgradients (as a ReLU's is). ε > 0 (e.g. 1e-4) makes
+            the loss continuously differentiable there, at about ten times the QP's cost.
+        ground: use the ground model (contact, balance, skate, penetration); ``"auto"``: when the
+            model has feet (Delp-style calcn/toes bodies) — an arm welded to ground has none.
+    """
+
+    def __init__(self, model, *, family: str = "degroote2016", tendon: str = "rigid",
+                 weights: dict | None = None, gravity=None, strength=None, ground_height=0.0,
+                 ground_velocity=(0.0, 0.0, 0.0), height_threshold: float = 0.04,
+                 speed_threshold: float = 0.6, split: str = "zmp", regularization: float = 0.0,
+                 ground="auto"):
+        super().__init__()
+        unknown = set(weights or {}) - set(DEFAULT_WEIGHTS)
+        if unknown:
+            raise ConfigError(f"unknown loss weights {sorted(unknown)}; the parts are {sorted(DEFAULT_WEIGHTS)}")
+        self.weights = {**DEFAULT_WEIGHTS, **(weights or {})}
+        self.model = model
+        muscles = HillMuscles(model.spec.muscles, family=family, tendon=tendon).to(model.dtype)
+        if strength is not None:
+            if isinstance(strength, dict):
+                idx = select_muscles(muscles.names, strength.get("muscles"), strength.get("pattern"),
+                                     strength.get("side"))
+                muscles.set_strength(float(strength.get("strength", 1.0)), idx)
+            else:
+                muscles.set_strength(torch.as_tensor(strength, dtype=model.dtype))
+        g = model.gravity if gravity is None else torch.as_tensor(gravity, dtype=model.dtype)
+        up = (-g / g.norm()).tolist()
+        if not (ground_height == "auto" or isinstance(ground_height, (int, float))):
+            raise ConfigError(f"ground_height must be a number or 'auto', got {ground_height!r}")
+        if not (ground_velocity == "auto" or len(ground_velocity) == 3):
+            raise ConfigError(f"ground_velocity must be 3 numbers or 'auto', got {ground_velocity!r}")
+        self.ground_height, self.ground_velocity = ground_height, ground_velocity
+        h0 = 0.0 if ground_height == "auto" else float(ground_height)
+        plane = GroundPlane(up, [h0 * u for u in up])
+        if ground == "auto":
+            ground = {"calcn_r", "calcn_l"} <= set(model.body_names)
+        contact = (GroundContact(model, plane=plane, split=split, height_threshold=height_threshold,
+                                 speed_threshold=speed_threshold).to(model.dtype) if ground else None)
+        self.feasibility = Feasibility(model, muscles, contact, gravity=g, regularization=regularization)
+        m = model
+        self._free = ~(m.locked | m.dependent)
+        self.mass = float(m.total_mass)
+
+    @property
+    def contact(self) -> GroundContact:
+        return self.feasibility.contact
+
+    def _check(self, q: torch.Tensor, fps: float):
+        if not isinstance(q, torch.Tensor) or q.dim() != 3:
+            raise MotionError("q must be a (B, T, n_q) tensor")
+        if q.shape[-1] != self.model.n_q:
+            raise MotionError(f"q has {q.shape[-1]} coordinates per frame; model "
+                              f"{self.model.spec.name!r} has {self.model.n_q} (in its coordinate order: "
+                              f"model.coordinate_names)")
+        if not (isinstance(fps, (int, float)) and fps > 0):
+            raise ConfigError(f"fps must be a positive number, got {fps!r}")
+        if not torch.isfinite(q).all():
+            b, t = (~torch.isfinite(q)).any(-1).nonzero()[0].tolist()
+            raise MotionError(f"q has NaN/inf values (first at sample {b}, frame {t})")
+
+    def forward(self, q: torch.Tensor, fps: float, contact: torch.Tensor | None = None,
+                return_parts: bool = False):
+        """Per-sample losses ``(B,)`` (and :class:`LossParts` with ``return_parts``)."""
+        self._check(q, fps)
+        B, T, n = q.shape
+        dt = 1.0 / float(fps)
+        q = self.model.enforce_couplers(q)
+        qd, qdd = finite_differences(q, dt)
+        flat = (B * T, n)
+        lo, hi = self.model.range_lo, self.model.range_hi
+        over = torch.relu(q - hi) + torch.relu(lo - q)
+        limits = (over[..., self._free] ** 2).sum(-1)
+        if self.contact is None:
+            terms = self.feasibility(q.reshape(flat), qd.reshape(flat), qdd.reshape(flat), None,
+                                     warm_start=False)
+            zero = torch.zeros_like(limits)
+            parts = LossParts(self._tau_ext(terms, B, T), zero, zero,
+                              limits, zero, zero, torch.zeros(B, T, 0, dtype=torch.bool, device=q.device))
+            return self._combine(parts, return_parts)
+        kin = self.model.kinematics(q.reshape(flat))
+        x = self.contact.positions(kin).reshape(B, T, -1, 3)
+        v = finite_differences(x.flatten(-2), dt)[0].reshape(x.shape)
+        h = self.contact.plane.height(x)                                     # (B, T, K)
+        if self.ground_height == "auto":   # each sample's own floor: its lowest contact points
+            h = h - torch.quantile(h.detach().flatten(-2), 0.02, dim=-1).reshape(B, 1, 1)
+        n_up = self.contact.plane.normal
+        belt = (v.new_tensor(self.ground_velocity) if self.ground_velocity != "auto" else None)
+        if belt is None:
+            with torch.no_grad():
+                low = h.detach() < self.contact.height_threshold
+                vv = torch.where(low[..., None], v.detach(), torch.full_like(v, float("nan")))
+                belt = vv.flatten(1, 2).nanmedian(dim=1).values.nan_to_num(0.0)[:, None, None, :]
+                belt = belt - (belt @ n_up)[..., None] * n_up
+        slip = v - belt
+        slip = slip - (slip @ n_up)[..., None] * n_up
+        if contact is None:
+            with torch.no_grad():
+                contact = (h < self.contact.height_threshold) & (slip.norm(dim=-1) < self.contact.speed_threshold)
+        elif contact.shape != x.shape[:-1] or contact.dtype != torch.bool:
+            raise MotionError(f"contact must be a bool tensor of shape {tuple(x.shape[:-1])} "
+                              f"(B, T, contact points {self.contact.names})")
+        terms = self.feasibility(q.reshape(flat), qd.reshape(flat), qdd.reshape(flat),
+                                 contact.reshape(B * T, -1), warm_start=False)
+        m2 = self.mass ** 2
+        parts = LossParts(
+            tau_ext=self._tau_ext(terms, B, T),
+            balance=(terms.balance.s ** 2).sum(-1).reshape(B, T) / m2,
+            pull=(PULL_LEVER ** 2) * (terms.balance.force_residual ** 2).sum(-1).reshape(B, T) / m2,
+            limits=limits,
+            skate=((slip ** 2).sum(-1) * contact.to(q.dtype)).sum(-1),
+            penetration=(torch.relu(-h) ** 2).sum(-1),
+            contact=contact)
+        return self._combine(parts, return_parts)
+
+    def _tau_ext(self, terms, B: int, T: int) -> torch.Tensor:
+        sq = (terms.tau_ext ** 2).sum(-1) if terms.qp_value is None else 2.0 * terms.qp_value
+        return sq.reshape(B, T) / self.mass ** 2
+
+    def _combine(self, parts: LossParts, return_parts: bool):
+        w = self.weights
+        loss = sum(w[k] * getattr(parts, k) for k in DEFAULT_WEIGHTS).mean(-1)
+        return (loss, parts) if return_parts else loss
