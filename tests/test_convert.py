@@ -81,12 +81,57 @@ def test_replay_through_inverse_dynamics_gives_the_runs_torques(short_run, data_
 
 def test_converter_reduces_J_on_the_walk(data_root):
     """A short window of the walk: the conversion lowers J (eq. 11) by at least 10x."""
-    cfg = _config(data_root, optim={"adam_steps": 60, "progress": False})
+    cfg = _config(data_root, optim={"lm_steps": 8, "progress": False})
     problem = pipeline.load_problem(cfg)
     conv = pipeline._convert(problem, problem.muscles, World(problem.model.gravity.clone()),
                              pipeline._settings(cfg["optim"]), problem.q, problem.q, problem.footprints, 0.05)
     assert conv.J_final < 0.1 * conv.J_initial
     assert conv.metrics["zmp_inside_fraction"] > 0.8
+
+
+def test_gauss_newton_system_against_autograd_and_finite_differences(data_root):
+    """The Levenberg–Marquardt stage's g = Jᵀr equals half the autograd gradient of the objective,
+    and its H = JᵀJ matches Jacobian-vector products of the residuals by central differences."""
+    from torchmsk.optim.converter import ConvertSettings, MotionConverter
+    from torchmsk.optim.feasibility import Feasibility
+    cfg = _config(data_root)
+    cfg["motion"].update(start=0.9, end=1.1)
+    problem = pipeline.load_problem(cfg)
+    conv = MotionConverter(Feasibility(problem.model, problem.muscles, problem.contact),
+                           ConvertSettings(progress=False))
+    traj = BSplineTrajectory.fit(problem.times, problem.q, knot_spacing=0.05)
+    with torch.no_grad():
+        qdd_ref = traj()[2]
+        traj.delta.add_(0.01 * torch.randn(traj.delta.shape, generator=torch.Generator().manual_seed(0),
+                                           dtype=traj.delta.dtype))
+    args = (problem.q, problem.phases, problem.footprints, float(problem.times[-1]), qdd_ref)
+    H, g = conv._gauss_newton_system(traj, *args)
+    total = conv.objective(traj, *args)[0]
+    grad = torch.cat([t.reshape(-1) for t in torch.autograd.grad(total, [traj.delta, traj.log_duration])])
+    assert torch.allclose(g, grad / 2, rtol=1e-9, atol=1e-9 * float(grad.abs().max()))
+
+    def residual_vector(theta):
+        with torch.no_grad():
+            n = traj.delta.numel()
+            traj.delta.copy_(theta[:n].reshape(traj.delta.shape))
+            traj.log_duration.copy_(theta[n])
+            q, qd, qdd = traj()
+            rho, _ = conv.residuals(q, qd, qdd, problem.q, problem.phases, problem.footprints, qdd_ref)
+            w = conv._frame_weights(traj.times()).sqrt()
+            return torch.cat([(w[:, None] * rho).reshape(-1), conv._time_residual(traj, args[3]).reshape(1)])
+    theta0 = torch.cat([traj.delta.detach().reshape(-1), traj.log_duration.detach().reshape(1)])
+    gen = torch.Generator().manual_seed(1)
+    h = 1e-6
+    Jv = []
+    for _ in range(3):
+        v = torch.randn(theta0.shape, generator=gen, dtype=theta0.dtype)
+        v /= v.norm()
+        Jv.append((residual_vector(theta0 + h * v) - residual_vector(theta0 - h * v)) / (2 * h))
+        Jv[-1] = (v, Jv[-1])
+    residual_vector(theta0)
+    for u, Ju in Jv:
+        for v, Jvv in Jv:
+            assert abs(float(u @ H @ v) - float(Ju @ Jvv)) <= 1e-4 * float(Ju.norm() * Jvv.norm())
 
 
 def _config(data_root, **over):
@@ -153,8 +198,8 @@ def test_fatigue_run_resumes_where_it_stopped(data_root, tmp_path, monkeypatch):
     """Kill a fatigue run after its second repetition and run it again into the same directory:
     it continues from the checkpoint and ends with the same motion as an uninterrupted run."""
     monkeypatch.setenv("TORCHMSK_DATA", str(data_root))
-    args = ["effect=fatigue", "effect.repetitions=3", "effect.save=[3]", "optim.adam_steps=15",
-            "optim.repetition_steps=4"]
+    args = ["effect=fatigue", "effect.repetitions=3", "effect.save=[3]", "optim.lm_steps=4",
+            "optim.repetition.lm_steps=2"]
     rc, full = _convert(tmp_path, *args, name="full")
     assert rc == 0
     original = pipeline.Checkpoint.put

@@ -44,7 +44,7 @@ __all__ = ["run", "Problem", "load_problem", "SETTINGS_KEYS"]
 
 log = logging.getLogger("torchmsk.convert")
 SETTINGS_KEYS = set(ConvertSettings.__dataclass_fields__)
-_PIPELINE_OPTIM = {"knot_spacing", "effect_steps", "repetition_steps"}
+_PIPELINE_OPTIM = {"knot_spacing", "effect", "repetition"}
 
 
 def _plain(cfg) -> dict:
@@ -163,15 +163,6 @@ def _ground_velocity(contact: GroundContact) -> list[float]:
 
 
 # ---- effect metrics ------------------------------------------------------------------------------
-def _side_stance_time(problem: Problem, conv: Conversion, side: int) -> float:
-    c = problem.contact
-    x = c.positions(conv.terms.kin)
-    phases = c.phases_from_motion(x, conv.times.detach().cpu().numpy())
-    on = phases[:, c.foot == side].any(-1)
-    dt = float(conv.times[1] - conv.times[0])
-    return float(on.sum()) * dt
-
-
 def _coordinate_range_deg(model, q, name) -> float:
     v = q[:, model.coordinate_index[name]]
     return float((v.max() - v.min()) * 180.0 / math.pi)
@@ -204,12 +195,12 @@ def effect_metrics(problem: Problem, effects: list[dict], base: Conversion, fina
     out: dict = {}
     names = {e["name"] for e in effects}
     knee = model.coordinate_index.get("knee_angle_r")
-    if "injury" in names:
+    if "injury" in names:   # the contact schedule is the captured one: the gait changes in its joints
         out["injury"] = {
-            "right_stance_time_s": {"base": _side_stance_time(problem, base, 0),
-                                    "effect": _side_stance_time(problem, final, 0)},
-            "left_stance_time_s": {"base": _side_stance_time(problem, base, 1),
-                                   "effect": _side_stance_time(problem, final, 1)}}
+            f"{n}_range_deg": {"base": _coordinate_range_deg(model, base.q, n),
+                               "effect": _coordinate_range_deg(model, final.q, n)}
+            for n in ("hip_flexion_r", "knee_angle_r", "ankle_angle_r", "hip_flexion_l", "knee_angle_l",
+                      "ankle_angle_l") if n in model.coordinate_index}
         if knee is not None:  # knee_angle is negative in flexion: a positive moment extends
             out["injury"]["peak_right_knee_extension_moment_Nm"] = {
                 "base": float(base.terms.tau[:, knee].max()), "effect": float(final.terms.tau[:, knee].max())}
@@ -363,14 +354,21 @@ def _restore_trajectory(state: dict, like: BSplineTrajectory) -> BSplineTrajecto
 
 
 # ---- the run ----------------------------------------------------------------------------------------
-def _settings(optim: Mapping, steps: int | None = None) -> ConvertSettings:
+def _settings(optim: Mapping, stage: str | None = None) -> ConvertSettings:
+    """The converter's settings from the ``optim`` group; ``stage`` (``effect`` or
+    ``repetition``) applies that sub-group's overrides (e.g. ``optim.repetition.lm_steps``)."""
     unknown = set(optim) - SETTINGS_KEYS - _PIPELINE_OPTIM
     if unknown:
         raise ConfigError(f"optim has unknown keys {sorted(unknown)}")
-    s = ConvertSettings(**{k: v for k, v in optim.items() if k in SETTINGS_KEYS})
-    if steps is not None:
-        s.adam_steps = int(steps)
-    return s
+    values = {k: v for k, v in optim.items() if k in SETTINGS_KEYS}
+    for name in ("effect", "repetition"):
+        bad = set(optim.get(name) or {}) - SETTINGS_KEYS
+        if bad:
+            raise ConfigError(f"optim.{name} has unknown keys {sorted(bad)}; it takes the optim settings "
+                              f"({', '.join(sorted(SETTINGS_KEYS))})")
+    if stage is not None:
+        values.update(optim.get(stage) or {})
+    return ConvertSettings(**values)
 
 
 def _convert(problem, muscles, world, settings, q_init, q_ref, footprints, knot_spacing,
@@ -385,7 +383,7 @@ def _convert(problem, muscles, world, settings, q_init, q_ref, footprints, knot_
 def _evaluate(problem, muscles, world, settings, trajectory) -> Conversion:
     """A finished stage restored from a checkpoint: its terms recomputed (no optimisation)."""
     s = copy.copy(settings)
-    s.adam_steps = s.lbfgs_steps = 0
+    s.adam_steps = s.lm_steps = s.lbfgs_steps = 0
     s.progress = False
     q = trajectory()[0].detach()
     return _convert(problem, muscles, world, s, q, q, problem.footprints, 0.05, trajectory=trajectory)
@@ -444,9 +442,8 @@ def run(cfg, run_dir: str | os.PathLike) -> dict:
             final, report["fatigue"] = _fatigue(problem, muscles, world, optim, settings, retarget,
                                                 fatigue[0], ckpt, run_dir, knot_spacing, foot)
         else:
-            steps = optim.get("effect_steps")
             done = ckpt.get("effect")
-            s = _settings(optim, steps)
+            s = _settings(optim, "effect")
             if done is None:
                 final = _convert(problem, muscles, world, s, q_ref, q_ref, foot, knot_spacing,
                                  trajectory=copy.deepcopy(retarget.trajectory), label="effect")
@@ -503,8 +500,7 @@ def _fatigue(problem, muscles, world, optim, settings, retarget, effect, ckpt, r
     save = set(int(s) for s in (effect.get("save") or [1, n]))
     fat = make_fatigue(effect.get("model", "giat"), muscles.n_muscles).to(model.dtype)
     base_strength = muscles.strength.clone()
-    steps = optim.get("repetition_steps", 40)
-    s = _settings(optim, steps)
+    s = _settings(optim, "repetition")
     rows, lines = [], []
     state = fat.initial_state(dtype=model.dtype)
     conv, start = retarget, 1

@@ -1,7 +1,10 @@
-# spacetime optimisation (paper §7): Adam, then L-BFGS, over B-spline coefficients and end time
+# spacetime optimisation (paper §7) over B-spline coefficients and end time: Adam, then
+# Levenberg–Marquardt (Gauss–Newton on the squared residuals), then L-BFGS; each stops once feasible
 knot_spacing: 0.05        # s between B-spline knots
-adam_steps: 150
+adam_steps: 0             # Adam steps first (robust far from a solution; LM alone converges on the shared trials)
 adam_lr: 0.002
+lm_steps: 60              # Levenberg–Marquardt iterations (each: one Jacobian, a few trial steps)
+lm_damping: 1.0e-3        # initial damping, relative to the Gauss–Newton diagonal
 lbfgs_steps: 0
 lbfgs_history: 20
 footprint_weight: 1.0e5   # (N m)^2 per m^2 of stance-foot drift, per contact point
@@ -16,5 +19,6 @@ target_balance_rms: 0.5
 target_inside: 0.995
 inside_tolerance: 0.001   # m
 progress: true
-effect_steps: null        # Adam steps for conversions after an effect (null: adam_steps)
-repetition_steps: 40      # Adam steps per fatigue repetition (each starts from the previous one)
+effect: {}                # overrides for the conversion after an effect, e.g. {lm_steps: 100}
+repetition:               # overrides for each fatigue repetition (each starts from the previous one)
+  lm_steps: 15

@@ -177,6 +177,27 @@ class Balance:
     s_margin: torch.Tensor         # (..., 3) τ+ for the support polygon shrunk by the margin
 
 
+def _fill_short_gaps(on: torch.Tensor, low: torch.Tensor, times: np.ndarray, min_gap: float) -> torch.Tensor:
+    """``on (T, K)`` with each run of False shorter than ``min_gap`` s, between two contacts and
+    with the point low throughout, set True."""
+    out = on.clone()
+    T = on.shape[0]
+    for k in range(on.shape[1]):
+        col, lk = on[:, k].tolist(), low[:, k].tolist()
+        t = 0
+        while t < T:
+            if col[t]:
+                t += 1
+                continue
+            end = t
+            while end < T and not col[end]:
+                end += 1
+            if 0 < t and end < T and times[end] - times[t - 1] <= min_gap + 1e-9 and all(lk[t:end]):
+                out[t:end, k] = True
+            t = end
+    return out
+
+
 class GroundContact(nn.Module):
     """Contact points on the feet, contact phases, and the paper's ground model.
 
@@ -233,17 +254,22 @@ class GroundContact(nn.Module):
         """Contact points in ground ``(..., K, 3)``."""
         return (kin.R.index_select(-3, self.body) @ self.local[..., None])[..., 0] + kin.p.index_select(-2, self.body)
 
-    def fit_plane_height(self, x: torch.Tensor, quantile: float = 0.02) -> None:
-        """Move the plane along its normal to the level of the lowest contact points of a
-        captured motion ``x (T, K, 3)`` (the ``quantile`` of each point's height, lowest point):
-        captured feet rarely sit exactly on the lab's floor."""
+    def fit_plane_height(self, x: torch.Tensor, quantile: float = 0.25) -> None:
+        """Move the plane along its normal to the level the feet of a captured motion
+        ``x (T, K, 3)`` rest on: the ``quantile`` over frames of each frame's lowest contact point
+        (in any frame with contact that point is on the ground; the quantile is robust to a few
+        frames where a foot sinks in, and holds while at least that fraction of frames has contact —
+        running's flight phases included). Captured feet rarely sit exactly on the lab's floor."""
         h = self.plane.height(x.detach()).reshape(-1, x.shape[-2])
-        level = torch.quantile(h, quantile, dim=0).min()
+        level = torch.quantile(h.min(-1).values, quantile)
         self.plane.point.add_(level * self.plane.normal)
 
-    def phases_from_motion(self, x: torch.Tensor, times) -> torch.Tensor:
+    def phases_from_motion(self, x: torch.Tensor, times, min_gap: float = 0.1) -> torch.Tensor:
         """Contact from height and speed of the points ``x (T, K, 3)`` over time ``(T,)``:
-        ``(T, K)`` bool. Speeds by central differences (not differentiable; phases are data)."""
+        ``(T, K)`` bool. Speeds by central differences (not differentiable; phases are data).
+
+        A point near the ground whose contact breaks for less than ``min_gap`` seconds (a speed
+        spike of noisy capture, e.g. a support foot's IK jitter) is kept in contact through it."""
         x = x.detach()
         h = self.plane.height(x)
         low = h < self.height_threshold
@@ -253,7 +279,8 @@ class GroundContact(nn.Module):
             belt = v[low].median(0).values if low.any() else v.new_zeros(3)
             belt = belt - (belt @ self.plane.normal) * self.plane.normal
             self.estimated_ground_velocity = belt
-        return low & ((v - belt).norm(dim=-1) < self.speed_threshold)
+        on = low & ((v - belt).norm(dim=-1) < self.speed_threshold)
+        return _fill_short_gaps(on, low, np.asarray(times, float), min_gap)
 
     @staticmethod
     def _velocity(x: torch.Tensor, times) -> torch.Tensor:

@@ -7,8 +7,14 @@ Minimise, over the B-spline coefficients and the end time (eq. 12),
 
 plus what keeps the answer the *same motion*: stance-foot contact points stay on their captured
 footprints, coordinates stay inside their ranges, and a weak pull toward the reference motion. A
-pulling or flight ground force counts in J as a moment with a 0.1 m lever. Adam first (robust to
-the kinks of contact and bounds), then L-BFGS through autograd.
+pulling or flight ground force counts in J as a moment with a 0.1 m lever.
+
+The objective is a sum of squared per-frame residuals (:meth:`MotionConverter.residuals`), so
+three optimisers apply, in this order: Adam (robust to the kinks of contact and bounds, and to a
+poor start), Levenberg–Marquardt on the Gauss–Newton model (fast near a solution and on the
+large posture changes an effect asks for: the Jacobian comes from one backward pass per
+residual column, since frames are independent given their q, q̇, q̈), and L-BFGS through autograd.
+Each stage stops once the motion is feasible (the ``target_*`` settings).
 """
 from __future__ import annotations
 
@@ -18,7 +24,7 @@ from dataclasses import dataclass, field
 
 import torch
 
-from .feasibility import Feasibility, FeasibilityTerms
+from .feasibility import PULL_LEVER, Feasibility, FeasibilityTerms
 from .trajectory import BSplineTrajectory
 
 __all__ = ["ConvertSettings", "Conversion", "MotionConverter", "feasibility_metrics"]
@@ -27,9 +33,11 @@ __all__ = ["ConvertSettings", "Conversion", "MotionConverter", "feasibility_metr
 @dataclass
 class ConvertSettings:
     """Optimisation settings (the ``optim`` config group)."""
-    adam_steps: int = 150
+    adam_steps: int = 0                 # Adam steps first
     adam_lr: float = 2e-3
-    lbfgs_steps: int = 60
+    lm_steps: int = 60                  # then Levenberg–Marquardt iterations
+    lm_damping: float = 1e-3            # its initial damping (relative to the Gauss–Newton diagonal)
+    lbfgs_steps: int = 0                # then L-BFGS
     lbfgs_history: int = 20
     footprint_weight: float = 1e5       # (N·m)² per m² of footprint drift, per contact point
     tracking_weight: float = 10.0       # (N·m)² per rad² (or m²) away from the reference
@@ -105,28 +113,127 @@ class MotionConverter:
         self._rot = torch.tensor([c.motion_type == "rotational" for c in m.spec.coordinates],
                                  device=m.device)
 
-    def objective(self, traj: BSplineTrajectory, q_ref, contact, footprints, tf_ref, qdd_ref=None):
-        """J and the regularisers for the trajectory; returns (total, J, terms, q, qd, qdd, times)."""
+    def residuals(self, q, qd, qdd, q_ref, contact, footprints, qdd_ref=None):
+        """Per-frame residuals ``ρ (T, R)`` whose weighted squares make the objective:
+        Σ_t w_t ‖ρ_t‖² with trapezoid weights w_t (s). Each frame's ρ_t depends on that frame's
+        q, q̇, q̈ only. Columns: τ_ext (N·m), s with the margin (N·m), lever × pulling force,
+        then √weight × footprint drift, range violation, distance to the reference and
+        acceleration change. Returns (ρ, terms)."""
+        blocks, terms = self.residual_blocks(q, qd, qdd, q_ref, contact, footprints, qdd_ref)
+        return torch.cat(blocks, -1), terms
+
+    def residual_blocks(self, q, qd, qdd, q_ref, contact, footprints, qdd_ref=None):
+        """:meth:`residuals` as separate blocks ``[(T, R_i)]`` (each with its own autograd graph:
+        the feasibility terms, the footprints, then the cheap kinematic ones)."""
         s = self.settings
-        q, qd, qdd = traj()
         terms = self.feasibility(q, qd, qdd, contact)
-        times = traj.times()
-        dt = (times[-1] - times[0]) / (len(times) - 1)
-        f = terms.integrand()
-        J = (f.sum() - 0.5 * (f[0] + f[-1])) * dt
-        g = terms.integrand(margin=True)          # what the optimiser drives to zero
-        J_opt = (g.sum() - 0.5 * (g[0] + g[-1])) * dt
+        b = terms.balance
+        cols = [terms.tau_ext, b.s_margin, PULL_LEVER * b.force_residual]
         x = self.feasibility.contact.positions(terms.kin)
-        drift = ((x - footprints) ** 2).sum(-1) * contact.to(x.dtype)
-        reg = s.footprint_weight * drift.sum() * dt
+        cols.append((math.sqrt(s.footprint_weight) * (x - footprints) * contact[..., None].to(x.dtype)).flatten(-2))
         over = torch.relu(q - self._hi) + torch.relu(self._lo - q)
-        reg = reg + s.limit_weight * (over[:, self._free] ** 2).sum() * dt
-        reg = reg + s.tracking_weight * ((q - q_ref)[:, self._free] ** 2).sum() * dt
+        cols.append(math.sqrt(s.limit_weight) * over[:, self._free])
+        cols.append(math.sqrt(s.tracking_weight) * (q - q_ref)[:, self._free])
         if s.acceleration_weight and qdd_ref is not None:  # keeps the motion as smooth as its reference
-            reg = reg + s.acceleration_weight * ((qdd - qdd_ref)[:, self._free] ** 2).sum() * dt
+            cols.append(math.sqrt(s.acceleration_weight) * (qdd - qdd_ref)[:, self._free])
+        return [torch.cat(cols[:3], -1)] + cols[3:], terms
+
+    @staticmethod
+    def _frame_weights(times: torch.Tensor) -> torch.Tensor:
+        """Trapezoid weights ``(T,)`` of a uniform grid (they follow the end time)."""
+        T = len(times)
+        dt = (times[-1] - times[0]) / (T - 1)
+        w = torch.ones(T, dtype=times.dtype, device=times.device)
+        w[0] = w[-1] = 0.5
+        return w * dt
+
+    def _time_residual(self, traj: BSplineTrajectory, tf_ref: float) -> torch.Tensor:
+        return math.sqrt(self.settings.time_weight) * (traj.tf - tf_ref) / (tf_ref - traj.t0)
+
+    def objective(self, traj: BSplineTrajectory, q_ref, contact, footprints, tf_ref, qdd_ref=None):
+        """The objective and J (eq. 11); returns (total, J, terms, q, qd, qdd, times)."""
+        q, qd, qdd = traj()
+        rho, terms = self.residuals(q, qd, qdd, q_ref, contact, footprints, qdd_ref)
+        times = traj.times()
+        w = self._frame_weights(times)
+        total = (w * (rho ** 2).sum(-1)).sum()
         if traj.log_duration.requires_grad:
-            reg = reg + s.time_weight * ((traj.tf - tf_ref) / (tf_ref - traj.t0)) ** 2
-        return J_opt + reg, J, terms, q, qd, qdd, times
+            total = total + self._time_residual(traj, tf_ref) ** 2
+        J = (w * terms.integrand()).sum()
+        return total, J, terms, q, qd, qdd, times
+
+    def _gauss_newton_system(self, traj: BSplineTrajectory, q_ref, contact, footprints, tf_ref, qdd_ref):
+        """The objective's Gauss–Newton matrix ``H = JᵀJ`` and gradient ``g = Jᵀr`` over the
+        trajectory's variables (``delta`` flattened, then ``log_duration`` if free).
+
+        Frames are independent given their q, q̇, q̈, so the Jacobian of every residual column
+        with respect to all frames' (q, q̇, q̈) comes from one backward pass of the column's sum;
+        the B-spline basis (four control points per frame) and the end time's scaling of q̇, q̈
+        chain it to the variables, and each frame adds its local 4·n_q (+1) block to H."""
+        with torch.no_grad():
+            q0, qd0, qdd0 = traj()
+        q, qd, qdd = (t.detach().clone().requires_grad_() for t in (q0, qd0, qdd0))
+        with torch.enable_grad():
+            blocks, _ = self.residual_blocks(q, qd, qdd, q_ref, contact, footprints, qdd_ref)
+            rho = torch.cat(blocks, -1).detach()
+            R = rho.shape[-1]
+            jac = torch.zeros(rho.shape[0], R, 3, q.shape[-1], dtype=q.dtype, device=q.device)
+            col = 0
+            for block in blocks:      # one backward pass per column, through its block's graph only
+                for i in range(block.shape[-1]):
+                    if block.requires_grad:
+                        grads = torch.autograd.grad(block[:, i].sum(), (q, qd, qdd), allow_unused=True,
+                                                    retain_graph=True)
+                        for k, g in enumerate(grads):
+                            if g is not None:
+                                jac[:, col, k] = g
+                    col += 1
+        with torch.no_grad():
+            T, n = q.shape
+            D = traj.log_duration.exp()
+            sw = self._frame_weights(traj.times()).sqrt()                   # (T,)
+            basis = torch.stack([traj.B0, traj.B1 / D, traj.B2 / (D * D)], 1)   # (T, 3, m)
+            m = basis.shape[-1]
+            support = (basis.abs().sum(1) > 0).to(torch.int64)
+            j0 = support.argmax(-1).clamp(max=m - 4)                           # first of 4 control points
+            local = torch.gather(basis, 2, (j0[:, None, None] + torch.arange(4, device=q.device)).expand(T, 3, 4))
+            # ∂r_t/∂delta[j0+a, i] = √w_t Σ_k jac[t, :, k, i] · basis_k[t, j0+a] · scale_i
+            Ld = torch.einsum("trki,tka->trai", jac, local) * traj.scale * sw[:, None, None, None]
+            Ld = Ld.reshape(T, R, 4 * n)
+            r = sw[:, None] * rho                                               # (T, R)
+            idx = ((j0[:, None] + torch.arange(4, device=q.device)[None]) * n)[:, :, None] + torch.arange(n, device=q.device)
+            idx = idx.reshape(T, 4 * n)
+            P = m * n
+            free_time = traj.log_duration.requires_grad
+            if free_time:   # ∂q̇/∂log D = −q̇, ∂q̈/∂log D = −2q̈, and √w ∝ √D
+                dx = torch.stack([torch.zeros_like(qd0), -qd0, -2 * qdd0], 1)   # (T, 3, n)
+                Lt = 0.5 * r + sw[:, None] * torch.einsum("trki,tki->tr", jac, dx)
+                Ld = torch.cat([Ld, Lt[..., None]], -1)
+                idx = torch.cat([idx, torch.full((T, 1), P, dtype=idx.dtype, device=idx.device)], -1)
+                P += 1
+            H = torch.zeros(P, P, dtype=q.dtype, device=q.device)
+            g = torch.zeros(P, dtype=q.dtype, device=q.device)
+            Hl = Ld.transpose(-1, -2) @ Ld                                      # (T, L, L)
+            gl = (Ld.transpose(-1, -2) @ r[..., None])[..., 0]                  # (T, L)
+            H.index_put_((idx[:, :, None].expand_as(Hl), idx[:, None, :].expand_as(Hl)), Hl, accumulate=True)
+            g.index_put_((idx,), gl, accumulate=True)
+            if free_time:
+                rt = self._time_residual(traj, tf_ref)
+                dt_dlog = math.sqrt(self.settings.time_weight) * D / (tf_ref - traj.t0)
+                H[-1, -1] += dt_dlog ** 2
+                g[-1] += dt_dlog * rt
+        return H, g
+
+    def _lm_step(self, traj, H, g, damping: float) -> list[torch.Tensor]:
+        """The Levenberg–Marquardt step ``(H + λ diag(H)) Δ = −g`` as parameter changes."""
+        d = H.diagonal()
+        A = H + torch.diag(damping * d + 1e-12 * float(d.max().clamp(min=1e-30)))
+        step = -torch.linalg.solve(A, g)
+        n = traj.delta.numel()
+        out = [step[:n].reshape(traj.delta.shape)]
+        if traj.log_duration.requires_grad:
+            out.append(step[n].reshape(()))
+        return out
 
     def convert(self, times, q_init: torch.Tensor, q_ref: torch.Tensor, contact: torch.Tensor,
                 footprints: torch.Tensor, *, knot_spacing: float = 0.05,
@@ -159,7 +266,7 @@ class MotionConverter:
         bar = None
         if s.progress:
             from tqdm import tqdm
-            bar = tqdm(total=s.adam_steps + s.lbfgs_steps, desc=label, unit="it", leave=False)
+            bar = tqdm(total=s.adam_steps + s.lm_steps + s.lbfgs_steps, desc=label, unit="it", leave=False)
 
         def record(total, J, terms, times_, stage):
             m = feasibility_metrics(terms, contact, times_.detach(), s.inside_tolerance)
@@ -197,6 +304,39 @@ class MotionConverter:
                     sched.step()
                 if done(record(total.detach(), J.detach(), terms, times_, "adam")):
                     stop = True
+                    break
+        if params and s.lm_steps and not stop:
+            damping = s.lm_damping
+            with torch.no_grad():
+                current = float(self.objective(traj, q_ref, contact, footprints, tf_ref, qdd_ref)[0])
+            for _ in range(s.lm_steps):
+                H, g = self._gauss_newton_system(traj, q_ref, contact, footprints, tf_ref, qdd_ref)
+                saved = [p.detach().clone() for p in params]
+                accepted = None
+                while damping < 1e10:
+                    with torch.no_grad():
+                        for p, p0, dp in zip(params, saved, self._lm_step(traj, H, g, damping)):
+                            p.copy_(p0 + dp)
+                        trial = self.objective(traj, q_ref, contact, footprints, tf_ref, qdd_ref)
+                    value = float(trial[0])
+                    if math.isfinite(value) and value < current:
+                        accepted = trial
+                        damping = max(damping / 3.0, 1e-9)
+                        break
+                    damping *= 4.0
+                if accepted is None:        # no decrease at any damping: a (local) minimum
+                    with torch.no_grad():
+                        for p, p0 in zip(params, saved):
+                            p.copy_(p0)
+                    break
+                total, J, terms, *_rest, times_ = accepted
+                improvement = (current - float(total)) / max(current, 1e-300)
+                current = float(total)
+                keep_best(current)
+                if done(record(total, J, terms, times_, "lm")):
+                    stop = True
+                    break
+                if improvement < 1e-6:
                     break
         if params and s.lbfgs_steps and not stop:
             opt = torch.optim.LBFGS(params, lr=1.0, max_iter=1, history_size=s.lbfgs_history,

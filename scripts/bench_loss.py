@@ -1,0 +1,120 @@
+"""Forward + backward time of torchmsk.PhysiologicalLoss, batched vs a naive per-frame loop.
+
+Fixed workload: gait2392 (subject01, 23 coordinates, 92 muscles), ``--batch`` (default 64) windows
+of ``--frames`` (default 60) frames cut from the subject01 walk (resampled to 60 Hz, low-passed at
+6 Hz), ground level and belt speed estimated per window ("auto"), default loss options (rigid
+tendons, the paper's exact QP). The peer, in the same run: the same per-frame computation (the
+loss's :class:`~torchmsk.optim.feasibility.Feasibility` on one frame, with the same q̇, q̈ and
+contact labels, then its backward) in a Python loop over ``--loop-frames`` frames; the ratio is
+per frame. The two agree on the τ_ext part to round-off (printed).
+
+Run:  TORCHMSK_DATA=../shared/data .venv/bin/python scripts/bench_loss.py [--dtype float32]
+      [--device cuda] [--threads 2] [--profile]
+"""
+from __future__ import annotations
+
+import argparse
+import time
+
+import torch
+
+import torchmsk
+from torchmsk.loss import finite_differences
+
+PIPE = "opensim-models/Pipelines/Gait2392_Simbody/"
+
+
+def sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--batch", type=int, default=64)
+    ap.add_argument("--frames", type=int, default=60)
+    ap.add_argument("--dtype", default="float32", choices=["float32", "float64"])
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--loop-frames", type=int, default=60)
+    ap.add_argument("--tendon", default="rigid", choices=["rigid", "elastic"])
+    ap.add_argument("--profile", action="store_true", help="print the forward+backward's top functions")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    device, dtype = torch.device(args.device), getattr(torch, args.dtype)
+
+    model = torchmsk.load_model(PIPE + "OutputReference/subject01_simbody.osim").to(device, dtype)
+    q = torchmsk.read_motion(PIPE + "subject01_walk1_ik.mot").resample(60.0).lowpass(6.0).to_model(model)
+    starts = [(7 * i) % (q.shape[0] - args.frames) for i in range(args.batch)]
+    batch = torch.stack([q[s:s + args.frames] for s in starts])
+    loss = torchmsk.PhysiologicalLoss(model, tendon=args.tendon, ground_height="auto",
+                                      ground_velocity="auto")
+    print(f"workload: gait2392 subject01, {model.n_q} coordinates, {len(model.muscle_names)} muscles; "
+          f"B={args.batch} windows x T={args.frames} frames = {args.batch * args.frames} frames; "
+          f"{args.dtype} on {device} (torch {torch.__version__}, {torch.get_num_threads()} threads), "
+          f"{args.tendon} tendons")
+
+    x = batch.clone().requires_grad_()
+
+    def step():
+        x.grad = None
+        value = loss(x, fps=60.0).sum()
+        value.backward()
+        sync(device)
+
+    def forward():
+        with torch.no_grad():
+            loss(x, fps=60.0)
+        sync(device)
+
+    step()
+    best_fb, best_f = float("inf"), float("inf")
+    for _ in range(args.repeats):
+        t0 = time.perf_counter()
+        step()
+        best_fb = min(best_fb, time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        forward()
+        best_f = min(best_f, time.perf_counter() - t0)
+    n = args.batch * args.frames
+    print(f"torchmsk batched: forward+backward {best_fb:.3f} s ({args.batch / best_fb:.1f} windows/s, "
+          f"{1e3 * best_fb / n:.3f} ms/frame); forward alone (no grad) {best_f:.3f} s")
+    if args.profile:
+        import cProfile
+        import pstats
+        pr = cProfile.Profile()
+        pr.enable()
+        step()
+        pr.disable()
+        pstats.Stats(pr).sort_stats("cumulative").print_stats(25)
+
+    # the peer: the same per-frame computation in a loop
+    with torch.no_grad():
+        _, parts = loss(batch, fps=60.0, return_parts=True)
+    qe = model.enforce_couplers(batch)
+    qd, qdd = finite_differences(qe, 1.0 / 60.0)
+    frames = [(b, t) for b in range(args.batch) for t in range(args.frames)][:args.loop_frames]
+    feas = loss.feasibility
+    t0 = time.perf_counter()
+    loop_tau = []
+    for b, t in frames:
+        qi = qe[b, t:t + 1].clone().requires_grad_()
+        terms = feas(qi, qd[b, t:t + 1], qdd[b, t:t + 1], parts.contact[b, t:t + 1], warm_start=False)
+        value = terms.integrand().sum()
+        value.backward()
+        loop_tau.append(float((terms.tau_ext.detach() ** 2).sum()) / float(model.total_mass) ** 2)
+    sync(device)
+    per_frame_loop = (time.perf_counter() - t0) / len(frames)
+    got = torch.tensor([float(parts.tau_ext[b, t]) for b, t in frames])
+    diff = float((got - torch.tensor(loop_tau)).abs().max())
+    print(f"naive per-frame loop ({len(frames)} frames, forward+backward each): "
+          f"{1e3 * per_frame_loop:.2f} ms/frame  (tau_ext part max |diff| vs batched {diff:.2e})")
+    print(f"ratio: batched is {per_frame_loop / (best_fb / n):.0f}x faster per frame")
+    if (args.batch, args.frames, device.type) == (64, 60, "cpu"):
+        print(f"goal: B=64, T=60 forward+backward <= 0.5 s on 2 CPU cores: "
+              f"{'met' if best_fb <= 0.5 else 'not met'} ({best_fb:.2f} s)")
+
+
+if __name__ == "__main__":
+    main()
