@@ -130,7 +130,7 @@ def walk(data_root):
 
 def test_estimated_ground_reactions_vs_force_plates(walk):
     """Measured on the subject01 treadmill walk (documented in the README): vertical force RMS
-    error 4.6/5.0 % body weight (zmp split), 13.7/13.9 % (the paper's com split); ZMP vs measured
+    error 4.7/5.1 % body weight (zmp split), 13.8/14.1 % (the paper's com split); ZMP vs measured
     centre of pressure in single support 3.4 cm mean. Bounds leave a small margin."""
     model, prepared, kin, measured = walk
     need = inverse_dynamics(model, prepared.q, prepared.qd, prepared.qdd, full=True)

@@ -4,6 +4,7 @@ interrupted fatigue run, and bad input. Short motions and few steps keep it fast
 acceptance runs are scripts/bench_convert.py and scripts/paper_experiments.py."""
 from __future__ import annotations
 
+import copy
 import json
 import math
 
@@ -14,7 +15,7 @@ import torch
 import torchmsk
 from torchmsk import pipeline
 from torchmsk.cli.main import main
-from torchmsk.effects import World, apply_effects, effect_list, slope_gravity
+from torchmsk.effects import World, apply_effects, blend, effect_list, slope_gravity
 from torchmsk.errors import ConfigError, MotionError
 from torchmsk.io.external_loads import read_external_loads
 from torchmsk.io.storage import read_storage
@@ -163,6 +164,32 @@ def test_effects_change_the_world_and_body(data_root):
     right = [i for i, n in enumerate(muscles.names) if n.endswith("_r")]
     assert torch.allclose(muscles.strength[right], torch.full((len(right),), 0.2, dtype=torch.float64))
     assert abs(float(problem.contact.plane.height(world.loads[0].anchor))) < 1e-12
+
+
+def test_blend_steps_from_the_base_to_the_effect(data_root):
+    """Continuation: fraction 0 is the base world and strengths, 1 the effect's; in between
+    gravity keeps its magnitude and turns by that fraction of the slope angle, strengths move
+    linearly and an added spring's force scales (analytic)."""
+    g = torch.tensor([0.0, -9.80665, 0.0], dtype=torch.float64)
+    cfg = _config(data_root)
+    problem = pipeline.load_problem(cfg)
+    base, world = World(g.clone()), World(slope_gravity(g, 30.0, [1.0, 0.0, 0.0]))
+    muscles = copy.deepcopy(problem.muscles)
+    kin = problem.model.kinematics(problem.q[:3])
+    apply_effects(effect_list({"name": "injury", "strength": 0.2, "side": "right", "with": [
+        {"name": "spring", "body": "talus_r", "anchor": "below_start", "stiffness": 100.0}]}),
+        problem.model, muscles, world, kin0=problem.model.kinematics(problem.q[:1]),
+        plane=problem.contact.plane)
+    s0, s1 = problem.muscles.strength, muscles.strength
+    for lam, angle in ((0.0, 0.0), (1 / 3, 10.0), (1.0, 30.0)):
+        w, s = blend(base, world, s0, s1, lam)
+        assert torch.allclose(w.gravity.norm(), g.norm())
+        cos = float(w.gravity @ g) / float(g.norm()) ** 2
+        assert math.isclose(math.degrees(math.acos(min(cos, 1.0))), angle, abs_tol=1e-6)
+        assert torch.allclose(s, (1 - lam) * s0 + lam * s1)
+        assert len(w.loads) == 1
+        f, f1 = w.loads[0](kin).force, world.loads[0](kin).force
+        assert torch.allclose(f, lam * f1)
 
 
 def test_bad_effect_and_config_errors(data_root, tmp_path, monkeypatch, capsys):

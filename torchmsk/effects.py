@@ -14,8 +14,10 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 import torch
+from torch import nn
 
 from .dynamics.loads import Spring
+from .dynamics.rnea import BodyLoads
 from .errors import ConfigError
 from .muscle.hill import select_muscles
 
@@ -134,3 +136,38 @@ def apply_effects(effects: list[dict], model, muscles, world: World, *, kin0=Non
                 raise ConfigError("fatigue rest must be >= 0 s")
             said.append(f"fatigue: {reps} repetitions, {e.get('model', 'giat')} model")
     return said
+
+
+class _ScaledLoad(nn.Module):
+    """A load module's loads times a factor (for continuation)."""
+
+    def __init__(self, load: nn.Module, factor: float):
+        super().__init__()
+        self.load, self.factor = load, float(factor)
+
+    def forward(self, kin) -> BodyLoads:
+        b = self.load(kin)
+        return BodyLoads(b.body, self.factor * b.force, b.point, self.factor * b.torque)
+
+
+def blend(base_world: World, world: World, base_strength: torch.Tensor, strength: torch.Tensor,
+          fraction: float) -> tuple[World, torch.Tensor]:
+    """The world and muscle strengths a ``fraction`` of the way from the base to the effect — the
+    steps of a continuation that applies a strong effect gradually: gravity turns (and scales)
+    from the base's to the effect's, strengths move linearly, external loads scale."""
+    lam = float(fraction)
+    g0, g1 = base_world.gravity, world.gravity
+    n0, n1 = g0.norm(), g1.norm()
+    magnitude = (1 - lam) * n0 + lam * n1
+    if float(n0) < 1e-12 or float(n1) < 1e-12:
+        g = (1 - lam) * g0 + lam * g1
+    else:                                           # slerp: the direction turns at a constant rate
+        u0, u1 = g0 / n0, g1 / n1
+        theta = torch.arccos((u0 @ u1).clamp(-1.0, 1.0))
+        if float(theta) < 1e-9:
+            g = u0 * magnitude
+        else:
+            g = (torch.sin((1 - lam) * theta) * u0 + torch.sin(lam * theta) * u1) / torch.sin(theta) * magnitude
+    loads = [_ScaledLoad(l, lam) for l in world.loads if not any(l is b for b in base_world.loads)]
+    loads = list(base_world.loads) + loads
+    return World(g, loads), (1 - lam) * base_strength + lam * strength

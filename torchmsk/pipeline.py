@@ -29,7 +29,7 @@ import torch
 
 from .dynamics.contact import GroundContact
 from .dynamics.tool import PreparedMotion
-from .effects import World, apply_effects, effect_list
+from .effects import blend, World, apply_effects, effect_list
 from .errors import ConfigError, MotionError
 from .io.grf import write_ground_reactions
 from .io.motion import read_motion, write_motion
@@ -44,7 +44,7 @@ __all__ = ["run", "Problem", "load_problem", "SETTINGS_KEYS"]
 
 log = logging.getLogger("torchmsk.convert")
 SETTINGS_KEYS = set(ConvertSettings.__dataclass_fields__)
-_PIPELINE_OPTIM = {"knot_spacing", "effect", "repetition"}
+_PIPELINE_OPTIM = {"knot_spacing", "effect", "repetition", "effect_stages"}
 
 
 def _plain(cfg) -> dict:
@@ -367,7 +367,7 @@ def _settings(optim: Mapping, stage: str | None = None) -> ConvertSettings:
             raise ConfigError(f"optim.{name} has unknown keys {sorted(bad)}; it takes the optim settings "
                               f"({', '.join(sorted(SETTINGS_KEYS))})")
     if stage is not None:
-        values.update(optim.get(stage) or {})
+        values.update({k: v for k, v in (optim.get(stage) or {}).items() if v is not None})
     return ConvertSettings(**values)
 
 
@@ -442,15 +442,8 @@ def run(cfg, run_dir: str | os.PathLike) -> dict:
             final, report["fatigue"] = _fatigue(problem, muscles, world, optim, settings, retarget,
                                                 fatigue[0], ckpt, run_dir, knot_spacing, foot)
         else:
-            done = ckpt.get("effect")
-            s = _settings(optim, "effect")
-            if done is None:
-                final = _convert(problem, muscles, world, s, q_ref, q_ref, foot, knot_spacing,
-                                 trajectory=copy.deepcopy(retarget.trajectory), label="effect")
-                ckpt.put("effect", _trajectory_state(final))
-                log.info("effect: %s", _summary(final))
-            else:
-                final = _evaluate(problem, muscles, world, s, _restore_trajectory(done, retarget.trajectory))
+            final = _effect(problem, muscles, world, base_world, optim, retarget, q_ref, foot,
+                            knot_spacing, ckpt)
         report["effect"] = _report(final)
         report["effect_metrics"] = effect_metrics(problem, effects, retarget, final)
 
@@ -484,6 +477,48 @@ def run(cfg, run_dir: str | os.PathLike) -> dict:
         from .render.video import render_from_config
         report["rendered"] = [str(p) for p in render_from_config(run_dir, rcfg)]
     return report
+
+
+def _effect(problem, muscles, world, base_world, optim, retarget, q_ref, foot, knot_spacing, ckpt):
+    """Convert the retargeted motion for the effect's body and world. With
+    ``optim.effect_stages`` = n > 1 the effect is applied by continuation: converted at 1/n, 2/n,
+    ... of its strength (gravity turned, strengths and loads blended), each stage starting from
+    the previous one — a strong effect (a 30° slope) from a motion made for none."""
+    s = _settings(optim, "effect")
+    stages = int(optim.get("effect_stages", 1))
+    if stages < 1:
+        raise ConfigError(f"optim.effect_stages must be >= 1, got {stages}")
+    done = ckpt.get("effect")
+    if done is not None:
+        final = _evaluate(problem, muscles, world, s, _restore_trajectory(done, retarget.trajectory))
+        final.J_initial, final.objective_initial = done["J_initial"], done["objective_initial"]
+        final.wall_s, final.iterations = done["report"]["wall_s"], done["report"]["iterations"]
+        return final
+    start = _evaluate(problem, muscles, world, s, copy.deepcopy(retarget.trajectory))
+    traj, wall, iterations = copy.deepcopy(retarget.trajectory), start.wall_s, 0
+    for k in range(1, stages + 1):
+        key = f"effect_stage_{k}"
+        if k < stages and ckpt.get(key) is not None:
+            traj = _restore_trajectory(ckpt.get(key), retarget.trajectory)
+            wall += ckpt.get(key)["report"]["wall_s"]
+            iterations += ckpt.get(key)["report"]["iterations"]
+            continue
+        w, strength = blend(base_world, world, problem.muscles.strength, muscles.strength, k / stages)
+        m = copy.deepcopy(muscles)
+        m.strength.copy_(strength)
+        final = _convert(problem, m, w, s, q_ref, q_ref, foot, knot_spacing, trajectory=traj,
+                         label="effect" if stages == 1 else f"effect {k}/{stages}")
+        wall, iterations = wall + final.wall_s, iterations + final.iterations
+        if k < stages:
+            ckpt.put(key, _trajectory_state(final))
+            log.info("effect stage %d/%d: %s", k, stages, _summary(final))
+        traj = copy.deepcopy(final.trajectory)
+    final.J_initial, final.objective_initial = start.J_final, start.objective_final
+    final.wall_s, final.iterations = wall, iterations
+    ckpt.put("effect", {**_trajectory_state(final), "J_initial": final.J_initial,
+                        "objective_initial": final.objective_initial})
+    log.info("effect: %s", _summary(final))
+    return final
 
 
 def _fatigue(problem, muscles, world, optim, settings, retarget, effect, ckpt, run_dir, knot_spacing, foot):

@@ -19,6 +19,12 @@ target_balance_rms: 0.5
 target_inside: 0.995
 inside_tolerance: 0.001   # m
 progress: true
-effect: {}                # overrides for the conversion after an effect, e.g. {lm_steps: 100}
-repetition:               # overrides for each fatigue repetition (each starts from the previous one)
+effect_stages: 1          # apply an effect by continuation in this many steps (e.g. 3 for a 30° slope)
+# overrides for the conversion after an effect and for each fatigue repetition (null: as above;
+# any other setting with a +, e.g. +optim.effect.tracking_weight=1)
+effect:
+  adam_steps: null
+  lm_steps: null
+repetition:               # each repetition starts from the previous one: a few iterations do
+  adam_steps: null
   lm_steps: 15

@@ -1,0 +1,185 @@
+"""Independent check of a converted motion with OpenSim 4.6: does OpenSim agree it is feasible?
+
+For a run directory of ``torchmsk convert``:
+
+1. OpenSim reads the converted motion (``opensim.Storage``) and its ground reactions
+   (``grf.xml`` → ``grf.mot``, as ``ExternalLoads``);
+2. OpenSim 4.6's own StaticOptimization (AnalyzeTool; the model's muscles, activation exponent 2,
+   muscle physiology on) runs on the converted motion with those ground reactions, with the
+   pipeline's weak pelvis residuals (``gait2392_SO_weak_Residual_Actuators.xml``, optimal force 1)
+   and a reserve actuator on every other coordinate (optimal force 1, controls ±1000) — what a
+   motion needs beyond its muscles shows up in them;
+3. for a run of the subject01 walk, the same for a baseline: the captured walk (IK, 6 Hz low-pass as the ID setup) with the
+   force plates' measured ground reactions, over the same time window;
+4. torchmsk's ``id`` replays the converted motion with the run's ground reactions and compares with
+   the run's own ``torques.sto``.
+
+Reported (RMS over the frames 0.1 s inside each end, where OpenSim's splines of the coordinates
+are not end-affected): pelvis residual forces (N) and moments (N·m), coordinate reserves (N·m),
+the largest reserve; and the ID replay's difference (% of each coordinate's peak torque, for
+coordinates whose peak exceeds 5 N·m or N; absolute for the others, e.g. the pelvis residuals
+that a feasible motion leaves near zero).
+Written to ``RUN_DIR/opensim_check.json``.
+
+Run:  TORCHMSK_DATA=../shared/data .venv/bin/python scripts/opensim_check.py --run RUN_DIR
+      --opensim-python /path/to/venv-with-opensim/bin/python
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).parent))
+import benchlib  # noqa: E402
+
+PIPE = "opensim-models/Pipelines/Gait2392_Simbody/"
+
+
+def opensim_static_optimization(model: str, coordinates: str, external_loads: str, residuals: str,
+                                lowpass: float, t0: float, t1: float, out: str) -> dict:
+    """OpenSim side (runs in a Python with ``opensim``): Storage load, then AnalyzeTool +
+    StaticOptimization with weak pelvis residuals and coordinate reserves; per-actuator RMS."""
+    import opensim as osim
+    osim.Logger.setLevelString("warn")
+    storage = osim.Storage(coordinates)
+    labels = [storage.getColumnLabels().get(i) for i in range(storage.getColumnLabels().getSize())]
+    os.makedirs(out, exist_ok=True)
+    m = osim.Model(model)
+    fs = osim.ForceSet()
+    cs = m.getCoordinateSet()
+    state = m.initSystem()
+    for i in range(cs.getSize()):
+        c = cs.get(i)
+        if c.getName().startswith("pelvis_") or c.getLocked(state):
+            continue
+        a = osim.CoordinateActuator(c.getName())
+        a.setName("reserve_" + c.getName())
+        a.setOptimalForce(1.0)
+        a.setMinControl(-1000.0)
+        a.setMaxControl(1000.0)
+        fs.cloneAndAppend(a)
+    reserves = os.path.join(out, "reserves.xml")
+    fs.printToXML(reserves)
+    tool = osim.AnalyzeTool()
+    tool.setName("check")
+    tool.setModelFilename(model)
+    files = osim.ArrayStr()
+    files.append(residuals)
+    files.append(reserves)
+    tool.setForceSetFiles(files)
+    tool.setReplaceForceSet(False)
+    tool.setExternalLoadsFileName(external_loads)
+    tool.setCoordinatesFileName(coordinates)
+    tool.setLowpassCutoffFrequency(lowpass)
+    tool.setInitialTime(t0)
+    tool.setFinalTime(t1)
+    tool.setResultsDir(out)
+    so = osim.StaticOptimization()
+    so.setStartTime(t0)
+    so.setEndTime(t1)
+    so.setUseMusclePhysiology(True)
+    so.setActivationExponent(2)
+    tool.getAnalysisSet().cloneAndAppend(so)
+    setup = os.path.join(out, "setup.xml")
+    tool.printToXML(setup)
+    ok = osim.AnalyzeTool(setup).run()
+    table = osim.TimeSeriesTable(os.path.join(out, "check_StaticOptimization_force.sto"))
+    names = list(table.getColumnLabels())
+    t = np.array(table.getIndependentColumn())
+    data = np.array([[table.getDependentColumn(n)[i] for n in names] for i in range(table.getNumRows())])
+    keep = (t >= t0 + 0.1) & (t <= t1 - 0.1)
+    rms = {n: float(np.sqrt((data[keep, j] ** 2).mean())) for j, n in enumerate(names)}
+    return {"opensim": osim.GetVersion(), "ok": bool(ok), "storage_rows": storage.getSize(),
+            "storage_columns": len(labels), "frames": int(keep.sum()), "rms": rms}
+
+
+def summarize(res: dict) -> dict:
+    rms = res["rms"]
+    forces = [rms[k] for k in ("FX", "FY", "FZ") if k in rms]
+    moments = [rms[k] for k in ("MX", "MY", "MZ") if k in rms]
+    reserves = {k: v for k, v in rms.items() if k.startswith("reserve_")}
+    return {"pelvis_force_rms_N": float(np.sqrt(np.mean(np.square(forces)))) if forces else None,
+            "pelvis_moment_rms_Nm": float(np.sqrt(np.mean(np.square(moments)))) if moments else None,
+            "reserve_rms_Nm": float(np.sqrt(np.mean(np.square(list(reserves.values()))))) if reserves else None,
+            "largest_reserve": max(reserves.items(), key=lambda kv: kv[1]) if reserves else None,
+            "frames": res["frames"]}
+
+
+def id_replay(run: Path, model_key: str) -> dict:
+    """torchmsk id on the converted motion with the run's ground reactions vs the run's torques."""
+    from torchmsk.cli.main import main as cli
+    from torchmsk.io.storage import read_storage
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "id.sto"
+        rc = cli(["id", "--model", model_key, "--motion", str(run / "motion_converted.mot"),
+                  "--external-loads", str(run / "grf.xml"), "--out", str(out)])
+        assert rc == 0
+        replay = read_storage(out)
+    own = read_storage(run / "torques.sto")
+    cols = [c for c in own.labels if c in replay.labels]
+    a = np.array([np.interp(replay.time, own.time, own.data[:, own.labels.index(c)]) for c in cols]).T
+    b = replay.data[:, [replay.labels.index(c) for c in cols]]
+    keep = (replay.time >= replay.time[0] + 0.1) & (replay.time <= replay.time[-1] - 0.1)
+    peak = np.abs(a[keep]).max(0)
+    rms = np.sqrt(((a[keep] - b[keep]) ** 2).mean(0))
+    loaded = peak > 5.0          # percentages of coordinates that carry a load; the rest absolute
+    rel = rms[loaded] / peak[loaded]
+    return {"median_rms_percent_of_peak": float(100 * np.median(rel)),
+            "max_rms_percent_of_peak": float(100 * rel.max()),
+            "worst": [c for c, l in zip(cols, loaded) if l][int(rel.argmax())],
+            "max_rms_unloaded": float(rms[~loaded].max()) if (~loaded).any() else None,
+            "coordinates_loaded": int(loaded.sum())}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--run", help="a torchmsk convert run directory")
+    benchlib.add_peer_args(ap)
+    args = ap.parse_args()
+    if benchlib.child_main(sys.modules[__name__], args):
+        return 0
+    if not args.run:
+        ap.error("--run RUN_DIR is required")
+    import torchmsk
+    run = Path(args.run).resolve()
+    info = json.loads((run / "run.json").read_text())
+    def path(key):    # OpenSim reads setup paths relative to the setup file: make them absolute
+        return str(Path(torchmsk.resolve(key)).resolve())
+    model = path(info["model"])
+    residuals = path(PIPE + "gait2392_SO_weak_Residual_Actuators.xml")
+    conv = torchmsk.read_motion(run / "motion_converted.mot")
+    t0, t1 = float(conv.time[0]), float(conv.time[-1])
+    results = {"run": str(run)}
+    with tempfile.TemporaryDirectory() as tmp:
+        got = benchlib.run_peer(__file__, args, "opensim_static_optimization", model=model,
+                                coordinates=str(run / "motion_converted.mot"),
+                                external_loads=str(run / "grf.xml"), residuals=residuals,
+                                lowpass=-1.0, t0=t0, t1=t1, out=os.path.join(tmp, "converted"))
+        if got is None:
+            print("OpenSim not available: pass --opensim-python (a Python with opensim==4.6)")
+            return 2
+        results["converted"] = {**summarize(got), "storage_rows": got["storage_rows"], "opensim": got["opensim"]}
+        report = json.loads((run / "report.json").read_text())
+        if (report.get("motion") or {}).get("file") == PIPE + "subject01_walk1_ik.mot":
+            base_t0, base_t1 = max(t0, 0.5), min(t1, 2.5)
+            base = benchlib.run_peer(__file__, args, "opensim_static_optimization", model=model,
+                                     coordinates=path(PIPE + "subject01_walk1_ik.mot"),
+                                     external_loads=path(PIPE + "subject01_walk1_grf.xml"),
+                                     residuals=residuals, lowpass=6.0, t0=base_t0, t1=base_t1,
+                                     out=os.path.join(tmp, "captured"))
+            results["captured_with_force_plates"] = summarize(base)
+    results["id_replay"] = id_replay(run, info["model"])
+    from torchmsk.io.storage import atomic_write_text
+    atomic_write_text(run / "opensim_check.json", json.dumps(results, indent=2) + "\n")
+    print(json.dumps(results, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
