@@ -5,7 +5,7 @@ map: cmu_poser_to_gait2392
 # the kick itself, from the plant of the support (left) foot to the landing of the kicking
 # (right) foot, read off the feet's heights in the IK motion (scripts/cmu_kicks_to_mot.py);
 # null/null: the whole 6.7 s clip (standing, run-up, kick, walking away)
-start: 4.75               # s
+start: 4.80               # s
 end: 5.6
 fps: 60
 lowpass: 12.0             # Hz: a kick is faster than a walk

@@ -29,6 +29,7 @@ import torch
 from torch import nn
 
 from ..errors import ConfigError
+from ..model.kinematics import cross
 from .rnea import BodyLoads
 
 __all__ = ["ContactPoint", "GroundPlane", "GroundContact", "Balance", "default_contact_points",
@@ -85,9 +86,9 @@ class GroundPlane(nn.Module):
         helper = torch.tensor([1.0, 0.0, 0.0], dtype=torch.float64)
         if abs(float(n @ helper)) > 0.9:
             helper = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)
-        e1 = torch.linalg.cross(helper, n)
+        e1 = cross(helper, n)
         e1 = e1 / e1.norm()
-        e2 = torch.linalg.cross(n, e1)
+        e2 = cross(n, e1)
         self.register_buffer("normal", n)
         self.register_buffer("point", torch.as_tensor(point, dtype=torch.float64).reshape(3))
         self.register_buffer("basis", torch.stack([e1, e2]))          # (2, 3) in-plane axes
@@ -117,9 +118,9 @@ def zero_moment_point(plane: GroundPlane, force: torch.Tensor, moment: torch.Ten
     """ZMP ``(..., 3)`` of a ground wrench (``force``, ``moment`` about the ground origin, (..., 3))
     on ``plane``: p = o + n × m_o / (f·n) with f·n floored at ``min_normal`` newtons."""
     n, o = plane.normal, plane.point
-    m_o = moment - torch.linalg.cross(o.expand_as(force), force)
+    m_o = moment - cross(o.expand_as(force), force)
     fn = (force @ n).clamp(min=min_normal)
-    return o + torch.linalg.cross(n.expand_as(m_o), m_o) / fn[..., None]
+    return o + cross(n.expand_as(m_o), m_o) / fn[..., None]
 
 
 def closest_point_in_hull(p: torch.Tensor, pts: torch.Tensor, mask: torch.Tensor
@@ -326,10 +327,10 @@ class GroundContact(nn.Module):
         inside = inside & any_contact
         fn = force @ n
         # tangential moment about the nearest support point (exactly 0 at the ZMP itself)
-        m_cop = moment - torch.linalg.cross(cop, force)
+        m_cop = moment - cross(cop, force)
         m_tan = m_cop - (m_cop @ n)[..., None] * n
         com_g = plane.project_along(com, gravity)
-        m_com = moment - torch.linalg.cross(com_g, force)
+        m_com = moment - cross(com_g, force)
         s = torch.where(any_contact[..., None], m_tan, m_com)
         s_margin = s
         if self.margin > 0:  # the same violation about the nearest point of the shrunk polygon
@@ -342,7 +343,7 @@ class GroundContact(nn.Module):
                 fac = (1.0 - self.margin / n_d.clamp(min=1e-9)).clamp(min=0.0)
                 shrunk = torch.where((self.foot == f)[:, None], c[..., None, :] + d * fac, shrunk)
             cop_m = plane.from_plane(closest_point_in_hull(plane.to_plane(zmp), shrunk, hull_mask)[0])
-            mm = moment - torch.linalg.cross(cop_m, force)
+            mm = moment - cross(cop_m, force)
             s_margin = torch.where(any_contact[..., None], mm - (mm @ n)[..., None] * n, m_com)
         # the ground cannot pull; in flight it gives nothing
         f_bad = torch.where(any_contact[..., None], torch.clamp(-fn, min=0.0)[..., None] * -n, force)
@@ -375,7 +376,7 @@ class GroundContact(nn.Module):
             P = plane.from_plane(cops[f])
             forces.append(F)
             points.append(P)
-            applied = applied + torch.linalg.cross(P, F) + W[..., f:f + 1] * m_normal
+            applied = applied + cross(P, F) + W[..., f:f + 1] * m_normal
         leftover = moment - applied        # the balance violation (and any CoP clamping) as torque
         torques = [W[..., f:f + 1] * (m_normal + leftover) for f in feet]
         bodies = [self.body[(self.foot == f).nonzero()[0, 0]] for f in feet]

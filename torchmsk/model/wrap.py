@@ -65,6 +65,7 @@ import torch
 from torch import Tensor
 
 from torchmsk.errors import ModelError
+from torchmsk.model.kinematics import cross
 
 __all__ = [
     "NO_WRAP", "INSIDE_RADIUS", "WRAPPED", "MANDATORY_WRAP", "CYLINDER", "SPHERE", "ELLIPSOID",
@@ -174,8 +175,7 @@ def _dot(a: Tensor, b: Tensor) -> Tensor:
 
 
 def _cross(a: Tensor, b: Tensor) -> Tensor:
-    a, b = torch.broadcast_tensors(a, b)
-    return torch.linalg.cross(a, b, dim=-1)
+    return cross(a, b)
 
 
 def _norm(v: Tensor) -> Tensor:
