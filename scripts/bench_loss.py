@@ -6,10 +6,12 @@ of ``--frames`` (default 60) frames cut from the subject01 walk (resampled to 60
 tendons, the paper's exact QP). The peer, in the same run: the same per-frame computation (the
 loss's :class:`~torchmsk.optim.feasibility.Feasibility` on one frame, with the same q̇, q̈ and
 contact labels, then its backward) in a Python loop over ``--loop-frames`` frames; the ratio is
-per frame. The two agree on the τ_ext part to round-off (printed).
+per frame. The two agree on the τ_ext part to round-off (printed). With ``--paths polynomial``
+(default: both, in the same run) the loss uses :class:`torchmsk.PolynomialPaths` fitted around the
+walk instead of the exact path geometry; its fit time and the loss values' difference are printed.
 
 Run:  TORCHMSK_DATA=../shared/data .venv/bin/python scripts/bench_loss.py [--dtype float32]
-      [--device cuda] [--threads 2] [--profile]
+      [--device cuda] [--threads 2] [--paths exact|polynomial|both] [--profile]
 """
 from __future__ import annotations
 
@@ -29,6 +31,41 @@ def sync(device: torch.device) -> None:
         torch.cuda.synchronize()
 
 
+def time_loss(loss, x, device, repeats: int, profile: bool):
+    """Best forward+backward and forward-only times over ``repeats`` (after a warm-up), and the
+    per-sample loss values."""
+    def step():
+        x.grad = None
+        value = loss(x, fps=60.0)
+        value.sum().backward()
+        sync(device)
+        return value.detach()
+
+    def forward():
+        with torch.no_grad():
+            loss(x, fps=60.0)
+        sync(device)
+
+    values = step()
+    best_fb, best_f = float("inf"), float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        step()
+        best_fb = min(best_fb, time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        forward()
+        best_f = min(best_f, time.perf_counter() - t0)
+    if profile:
+        import cProfile
+        import pstats
+        pr = cProfile.Profile()
+        pr.enable()
+        step()
+        pr.disable()
+        pstats.Stats(pr).sort_stats("cumulative").print_stats(25)
+    return best_fb, best_f, values
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--batch", type=int, default=64)
@@ -39,6 +76,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--loop-frames", type=int, default=60)
     ap.add_argument("--tendon", default="rigid", choices=["rigid", "elastic"])
+    ap.add_argument("--paths", default="both", choices=["exact", "polynomial", "both"])
     ap.add_argument("--profile", action="store_true", help="print the forward+backward's top functions")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -50,44 +88,40 @@ def main() -> None:
     batch = torch.stack([q[s:s + args.frames] for s in starts])
     loss = torchmsk.PhysiologicalLoss(model, tendon=args.tendon, ground_height="auto",
                                       ground_velocity="auto")
+    kinds = ["exact", "polynomial"] if args.paths == "both" else [args.paths]
     print(f"workload: gait2392 subject01, {model.n_q} coordinates, {len(model.muscle_names)} muscles; "
           f"B={args.batch} windows x T={args.frames} frames = {args.batch * args.frames} frames; "
           f"{args.dtype} on {device} (torch {torch.__version__}, {torch.get_num_threads()} threads), "
           f"{args.tendon} tendons")
 
     x = batch.clone().requires_grad_()
-
-    def step():
-        x.grad = None
-        value = loss(x, fps=60.0).sum()
-        value.backward()
-        sync(device)
-
-    def forward():
-        with torch.no_grad():
-            loss(x, fps=60.0)
-        sync(device)
-
-    step()
-    best_fb, best_f = float("inf"), float("inf")
-    for _ in range(args.repeats):
-        t0 = time.perf_counter()
-        step()
-        best_fb = min(best_fb, time.perf_counter() - t0)
-        t0 = time.perf_counter()
-        forward()
-        best_f = min(best_f, time.perf_counter() - t0)
-    n = args.batch * args.frames
-    print(f"torchmsk batched: forward+backward {best_fb:.3f} s ({args.batch / best_fb:.1f} windows/s, "
-          f"{1e3 * best_fb / n:.3f} ms/frame); forward alone (no grad) {best_f:.3f} s")
-    if args.profile:
-        import cProfile
-        import pstats
-        pr = cProfile.Profile()
-        pr.enable()
-        step()
-        pr.disable()
-        pstats.Stats(pr).sort_stats("cumulative").print_stats(25)
+    best_fb = None
+    values = {}
+    for kind in kinds:
+        if kind == "polynomial":
+            t0 = time.perf_counter()
+            paths = torchmsk.PolynomialPaths.fit(model, around=q)
+            print(f"polynomial paths fitted around the walk in {time.perf_counter() - t0:.1f} s; held-out "
+                  f"worst RMS length {1e3 * paths.worst['length_rms']:.2f} mm, moment arm "
+                  f"{1e3 * paths.worst['moment_arm_rms']:.2f} mm")
+            fn = torchmsk.PhysiologicalLoss(model, tendon=args.tendon, ground_height="auto",
+                                            ground_velocity="auto", paths=paths)
+        else:
+            fn = loss
+        fb, f, values[kind] = time_loss(fn, x, device, args.repeats, args.profile)
+        n = args.batch * args.frames
+        print(f"torchmsk batched, {kind} paths: forward+backward {fb:.3f} s ({args.batch / fb:.1f} windows/s, "
+              f"{1e3 * fb / n:.3f} ms/frame); forward alone (no grad) {f:.3f} s")
+        if kind == "exact":
+            best_fb = fb
+        if (args.batch, args.frames, device.type) == (64, 60, "cpu"):
+            print(f"goal: B=64, T=60 forward+backward <= 0.5 s on 2 CPU cores: "
+                  f"{'met' if fb <= 0.5 else 'not met'} ({fb:.2f} s, {kind} paths)")
+    if len(values) == 2:
+        rel = ((values["polynomial"] - values["exact"]).abs() / values["exact"].abs()).max()
+        print(f"polynomial vs exact paths: loss values differ by at most {100 * float(rel):.2f} %")
+    if best_fb is None:
+        return
 
     # the peer: the same per-frame computation in a loop
     with torch.no_grad():
@@ -110,10 +144,7 @@ def main() -> None:
     diff = float((got - torch.tensor(loop_tau)).abs().max())
     print(f"naive per-frame loop ({len(frames)} frames, forward+backward each): "
           f"{1e3 * per_frame_loop:.2f} ms/frame  (tau_ext part max |diff| vs batched {diff:.2e})")
-    print(f"ratio: batched is {per_frame_loop / (best_fb / n):.0f}x faster per frame")
-    if (args.batch, args.frames, device.type) == (64, 60, "cpu"):
-        print(f"goal: B=64, T=60 forward+backward <= 0.5 s on 2 CPU cores: "
-              f"{'met' if best_fb <= 0.5 else 'not met'} ({best_fb:.2f} s)")
+    print(f"ratio: batched (exact paths) is {per_frame_loop / (best_fb / n):.0f}x faster per frame")
 
 
 if __name__ == "__main__":

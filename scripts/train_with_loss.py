@@ -15,14 +15,16 @@ physically worse than their input.
 Protocol: pre-train on reconstruction (MSE) for ``--pretrain`` steps; then, from the same
 weights and seed, two branches of ``--steps`` steps each: (A) reconstruction only, (B)
 reconstruction + ``--weight`` × PhysiologicalLoss of the decoded motion (default options, ground
-level and belt estimated per window). Report, on the held-out windows, for the captured input and
+level and belt estimated per window; with ``--paths polynomial``, the default, its muscle paths are
+:class:`torchmsk.PolynomialPaths` fitted around the training windows, for speed). Report, with the
+exact-path loss, on the held-out windows, for the captured input and
 for both branches' reconstructions: reconstruction RMS (deg over rotational coordinates, cm over
 the pelvis translations), τ_ext RMS and balance RMS (N·m per actuated coordinate, with the loss's
 rigid tendons and the paper's QP), foot skate (m/s RMS over contact points in contact) and the
 loss value. Written to ``OUT/results.json`` and ``OUT/results.md`` (and a training-curve plot).
 
 Run:  TORCHMSK_DATA=../shared/data .venv/bin/python scripts/train_with_loss.py [--out renders/train_with_loss]
-      [--pretrain 3000] [--steps 150] [--weight 0.05] [--seed 0] [--threads 2]
+      [--pretrain 3000] [--steps 150] [--weight 0.05] [--paths polynomial|exact] [--seed 0] [--threads 2]
 """
 from __future__ import annotations
 
@@ -117,6 +119,8 @@ def main() -> int:
     ap.add_argument("--batch", type=int, default=16)
     ap.add_argument("--weight", type=float, default=0.05, help="weight of the physiological loss")
     ap.add_argument("--lr", type=float, default=1e-3)
+    ap.add_argument("--paths", default="polynomial", choices=["polynomial", "exact"],
+                    help="muscle paths of the training loss (evaluation always uses the exact ones)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args()
@@ -149,6 +153,12 @@ def main() -> int:
         return model.enforce_couplers(y)
 
     loss = torchmsk.PhysiologicalLoss(model, ground_height="auto", ground_velocity="auto")
+    train_loss = loss
+    if args.paths == "polynomial":
+        paths = torchmsk.PolynomialPaths.fit(model, around=train)
+        print(f"polynomial paths: held-out worst RMS length {1e3 * paths.worst['length_rms']:.2f} mm, "
+              f"moment arm {1e3 * paths.worst['moment_arm_rms']:.2f} mm")
+        train_loss = torchmsk.PhysiologicalLoss(model, ground_height="auto", ground_velocity="auto", paths=paths)
     torch.manual_seed(args.seed)
     net = ConvAutoEncoder(int(free.sum()))
     gen = torch.Generator().manual_seed(args.seed)
@@ -181,7 +191,7 @@ def main() -> int:
             opt.zero_grad()
             x = batch()
             r, y = recon(net, x)
-            p = loss(y, fps=FPS).mean() if w > 0 else torch.zeros(())
+            p = train_loss(y, fps=FPS).mean() if w > 0 else torch.zeros(())
             (r + w * p).backward()
             opt.step()
             curve.append([float(r), float(p)])

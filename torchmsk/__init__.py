@@ -10,9 +10,10 @@ from .errors import ConfigError, DataNotFoundError, ModelError, MotionError, Tor
 from .io import Motion, read_motion, windows, write_motion
 from .loss import PhysiologicalLoss
 from .model import Model, load_model
+from .model.polynomial_paths import PolynomialPaths
 
 __version__ = "0.1.0"
 
 __all__ = ["load_model", "Model", "read_motion", "write_motion", "Motion", "windows",
-           "PhysiologicalLoss", "resolve", "TorchmskError", "ModelError", "MotionError",
+           "PhysiologicalLoss", "PolynomialPaths", "resolve", "TorchmskError", "ModelError", "MotionError",
            "DataNotFoundError", "ConfigError", "__version__"]

@@ -99,13 +99,17 @@ class PhysiologicalLoss(nn.Module):
             the loss continuously differentiable there, at about ten times the QP's cost.
         ground: use the ground model (contact, balance, skate, penetration); ``"auto"``: when the
             model has feet (Delp-style calcn/toes bodies) — an arm welded to ground has none.
+        paths: ``"exact"`` (default: the model's path geometry) or a
+            :class:`~torchmsk.model.polynomial_paths.PolynomialPaths` fitted around the motions the
+            loss will see (``PolynomialPaths.fit(model, around=q_train)``): several times faster
+            forwards and backwards, within its recorded fit errors (``paths.errors``).
     """
 
     def __init__(self, model, *, family: str = "degroote2016", tendon: str = "rigid",
                  weights: dict | None = None, gravity=None, strength=None, ground_height=0.0,
                  ground_velocity=(0.0, 0.0, 0.0), height_threshold: float = 0.04,
                  speed_threshold: float = 0.6, split: str = "zmp", regularization: float = 0.0,
-                 ground="auto"):
+                 ground="auto", paths="exact"):
         super().__init__()
         unknown = set(weights or {}) - set(DEFAULT_WEIGHTS)
         if unknown:
@@ -133,7 +137,12 @@ class PhysiologicalLoss(nn.Module):
             ground = {"calcn_r", "calcn_l"} <= set(model.body_names)
         contact = (GroundContact(model, plane=plane, split=split, height_threshold=height_threshold,
                                  speed_threshold=speed_threshold).to(model.dtype) if ground else None)
-        self.feasibility = Feasibility(model, muscles, contact, gravity=g, regularization=regularization)
+        if isinstance(paths, str) and paths != "exact":
+            raise ConfigError(f"paths must be 'exact' or a PolynomialPaths, got {paths!r}")
+        if not isinstance(paths, str) and (getattr(paths, "names", None) != list(model.muscle_names)):
+            raise ConfigError("paths was fitted for a model with other muscles than this one's")
+        self.feasibility = Feasibility(model, muscles, contact, gravity=g, regularization=regularization,
+                                       paths=None if isinstance(paths, str) else paths)
         m = model
         self._free = ~(m.locked | m.dependent)
         self.mass = float(m.total_mass)

@@ -83,12 +83,15 @@ class Feasibility(nn.Module):
             max force)) that share the QP with the muscles (e.g. torque-driven arms).
         regularization: ε (N·m)² of the Tikhonov term on normalised forces; 0 (default) solves the
             paper's QP exactly; with ε > 0 ``qp_value`` carries the objective V.
+        paths: where lengths and moment arms come from: None (default) the model's exact paths, or
+            a :class:`~torchmsk.model.polynomial_paths.PolynomialPaths` fitted to them.
     """
 
     def __init__(self, model, muscles: HillMuscles, contact: GroundContact | None, *, gravity=None,
                  loads: list[nn.Module] | None = None, actuators: list | None = None,
-                 regularization: float = 0.0):
+                 regularization: float = 0.0, paths: nn.Module | None = None):
         super().__init__()
+        self.paths = paths
         if not regularization >= 0:
             raise ValueError(f"regularization must be >= 0, got {regularization}")
         self.regularization = float(regularization)
@@ -134,7 +137,7 @@ class Feasibility(nn.Module):
                                            model.center_of_mass(q), self.gravity)
             tau = inverse_dynamics(model, q, qd, qdd, gravity=self.gravity,
                                    loads=BodyLoads.cat([balance.loads, extra]), fold=True)
-        l_mt, r = model.moment_arms(q, create_graph=torch.is_grad_enabled())
+        l_mt, r = (self.paths or model.moment_arms)(q, create_graph=torch.is_grad_enabled())
         v_mt = -(r @ qd[..., None])[..., 0]
         guess = self._fibers if (warm_start and self._fibers is not None
                                  and self._fibers.shape[1:] == l_mt.shape) else None

@@ -1,0 +1,113 @@
+"""Polynomial muscle paths: against OpenSim 4.6's lengths and moment arms at the walk's poses
+(shared reference), against torchmsk's exact paths on fresh samples (the recorded errors are
+honest), moment arms as the polynomial's own derivative (finite differences, gradcheck), and the
+loss they speed up."""
+from __future__ import annotations
+
+import csv
+from collections import defaultdict
+
+import pytest
+import torch
+
+import torchmsk
+from torchmsk.model.polynomial_paths import PolynomialPaths, _exponents, _monomials
+
+PIPE = "opensim-models/Pipelines/Gait2392_Simbody/"
+
+
+@pytest.fixture(scope="module")
+def fitted(data_root):
+    model = torchmsk.load_model(data_root / PIPE / "OutputReference/subject01_simbody.osim")
+    walk = torchmsk.read_motion(data_root / PIPE / "subject01_walk1_ik.mot").to_model(model)
+    return model, walk, PolynomialPaths.fit(model, around=walk)
+
+
+def test_matches_opensim_at_the_walks_poses(fitted, shared_reference):
+    model, _, paths = fitted
+    folder = shared_reference / "muscles"
+    with open(folder / "poses.csv", newline="") as f:
+        poses = {r["pose"]: r for r in csv.DictReader(f) if r["model"] == "subject01_simbody"}
+    with open(folder / "muscle_lengths_moment_arms.csv", newline="") as f:
+        lengths = {(r["pose"], r["muscle"]): float(r["mt_length"]) for r in csv.DictReader(f)
+                   if r["model"] == "subject01_simbody"}
+    arms = defaultdict(dict)
+    with open(folder / "moment_arms_all_coords.csv", newline="") as f:
+        for r in csv.DictReader(f):
+            if r["model"] == "subject01_simbody":
+                arms[r["pose"]][(r["muscle"], r["coordinate"])] = float(r["moment_arm"])
+    checked = 0
+    for pose, row in poses.items():
+        if not pose.startswith("ik_") or pose not in arms:
+            continue
+        q = torch.tensor([float(row[c]) for c in model.coordinate_names], dtype=torch.float64)
+        l, r = paths(q)
+        ref_l = torch.tensor([lengths[(pose, m)] for m in model.muscle_names], dtype=torch.float64)
+        assert (l - ref_l).abs().max() < 1e-3, pose                       # 1 mm
+        pairs = list(arms[pose])
+        ours = torch.stack([r[model.muscle_names.index(m), model.coordinate_index[c]] for m, c in pairs])
+        ref = torch.tensor([arms[pose][p] for p in pairs], dtype=torch.float64)
+        assert (ours - ref).abs().max() < 4e-3, pose                      # 4 mm at worst
+        assert (ours - ref).pow(2).mean().sqrt() < 3e-4, pose             # 0.3 mm RMS
+        checked += 1
+    assert checked >= 2
+
+
+def test_recorded_errors_hold_on_fresh_samples(fitted):
+    """The errors the fit reports (held-out samples) describe fresh samples from the same box too:
+    their RMS is within 1.5x of the recorded one for every muscle."""
+    model, walk, paths = fitted
+    gen = torch.Generator().manual_seed(123)
+    lo = torch.maximum(model.range_lo, walk.min(0).values - 0.35)
+    hi = torch.minimum(model.range_hi, walk.max(0).values + 0.35)
+    q = model.enforce_couplers(lo + (hi - lo) * torch.rand(2000, model.n_q, generator=gen, dtype=torch.float64))
+    l0, r0 = model.moment_arms(q)
+    l, r = paths(q)
+    for m, name in enumerate(model.muscle_names):
+        e = paths.errors[name]
+        assert (l[:, m] - l0[:, m]).pow(2).mean().sqrt() <= 1.5 * e["length_rms"] + 1e-6, name
+        cols = [model.coordinate_index[c] for c in e["coordinates"]]
+        err = (r[:, m, cols] - r0[:, m, cols]).pow(2).mean().sqrt()
+        assert err <= 1.5 * e["moment_arm_rms"] + 1e-6, name
+        others = [k for k in range(model.n_q) if k not in cols]
+        assert r0[:, m, others].abs().max() < 1e-4 and r[:, m, others].abs().max() == 0, name
+    worst = paths.worst
+    assert worst["length_rms"] < 5e-4 and worst["moment_arm_rms"] < 2e-3
+
+
+def test_moment_arms_are_the_polynomials_derivative(fitted):
+    model, walk, paths = fitted
+    q = walk[::20].clone().requires_grad_()
+    l, r = paths(q)
+    (g,) = torch.autograd.grad(l[:, 5].sum(), q)
+    assert torch.allclose(-g, r[:, 5], atol=1e-12)
+    small = PolynomialPaths(["a", "b"], 3, [{
+        "coordinates": torch.tensor([0, 2]), "muscles": torch.tensor([1, 0]),
+        "exponents": _exponents(2, 3), "coefficients": torch.randn(10, 2, dtype=torch.float64),
+        "center": torch.tensor([0.1, -0.2], dtype=torch.float64),
+        "half": torch.tensor([0.5, 2.0], dtype=torch.float64)}], {})
+    x = torch.randn(4, 3, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda v: small(v), (x,))
+    assert torch.autograd.gradgradcheck(lambda v: small(v)[1], (x,))
+
+
+def test_monomials_by_hand():
+    u = torch.tensor([[2.0, 3.0]], dtype=torch.float64)
+    E = _exponents(2, 2)                            # 1, x, y, x², xy, y² in some order
+    assert sorted(map(tuple, E.tolist())) == [(0, 0), (0, 1), (0, 2), (1, 0), (1, 1), (2, 0)]
+    phi, dphi = _monomials(u, E)
+    for p, (a, b) in enumerate(E.tolist()):
+        assert phi[0, p] == 2.0 ** a * 3.0 ** b
+        assert dphi[0, 0, p] == (a * 2.0 ** (a - 1) * 3.0 ** b if a else 0.0)
+        assert dphi[0, 1, p] == (b * 2.0 ** a * 3.0 ** (b - 1) if b else 0.0)
+
+
+def test_loss_with_polynomial_paths_is_close_to_exact(fitted):
+    model, walk, paths = fitted
+    windows = torch.stack([walk[i:i + 30] for i in (0, 40, 80)])
+    exact = torchmsk.PhysiologicalLoss(model, ground_height="auto", ground_velocity="auto")
+    fast = torchmsk.PhysiologicalLoss(model, ground_height="auto", ground_velocity="auto", paths=paths)
+    a, b = exact(windows, fps=60.0), fast(windows, fps=60.0)
+    assert torch.allclose(a, b, rtol=0.05)
+    with pytest.raises(torchmsk.ConfigError, match="paths"):
+        torchmsk.PhysiologicalLoss(model, paths="polynomial")

@@ -1,0 +1,226 @@
+"""Polynomial muscle paths: each musculotendon length as a polynomial of the coordinates it spans.
+
+The exact path (:class:`~torchmsk.model.paths.MusclePaths`) costs a gather, the wrapping and one
+reverse pass per evaluation, and its moment arms a contraction with every body's Jacobian; a
+learning loop that differentiates through the moment arms pays all of it twice. A polynomial
+surrogate — OpenSim 4.5+'s ``FunctionBasedPath`` with a ``MultivariatePolynomialFunction``, as
+its ``PolynomialPathFitter`` makes them — gives lengths and moment arms (its exact derivative)
+from a few small matrix products, with second derivatives for free.
+
+The fit (:meth:`PolynomialPaths.fit`): sample the coordinates uniformly in a box (the model's
+coordinate ranges, or a reference motion's span widened by a margin, within the ranges); take the
+exact lengths and moment arms there; find the coordinates each muscle spans (a moment arm above
+0.01 mm anywhere); group muscles that span the same coordinates; and fit each group's lengths and
+moment arms together by least squares in the monomials of total degree <= d of the normalised
+coordinates, raising d from ``min_degree`` until held-out samples meet the tolerances (or
+``max_degree``). The held-out errors per muscle are kept in :attr:`PolynomialPaths.errors`.
+
+Differences from the exact path: conditional path points switch discontinuously and wrapping can
+kink a moment arm; a polynomial smooths both (the errors record where). Outside the sampled box
+a polynomial extrapolates freely: fit around the motions it will see.
+"""
+from __future__ import annotations
+
+import itertools
+import logging
+import math
+
+import torch
+from torch import nn
+
+__all__ = ["PolynomialPaths"]
+
+log = logging.getLogger("torchmsk.paths")
+
+SPAN_THRESHOLD = 1e-5   # m: a muscle spans a coordinate if its moment arm exceeds this somewhere
+
+
+def _exponents(k: int, degree: int) -> torch.Tensor:
+    """All exponent tuples of k variables with total degree <= degree ``(P, k)``, by degree."""
+    rows = [e for d in range(degree + 1) for e in itertools.product(range(d + 1), repeat=k) if sum(e) == d]
+    return torch.tensor(rows, dtype=torch.long).reshape(len(rows), k)
+
+
+def _monomials(u: torch.Tensor, E: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Monomials of ``u (N, k)`` with exponents ``E (P, k)`` ``(N, P)`` and their derivatives
+    with respect to each variable ``(N, k, P)``."""
+    N, k = u.shape
+    d = int(E.max()) if E.numel() else 0
+    powers = [torch.ones_like(u)]
+    for _ in range(d):
+        powers.append(powers[-1] * u)
+    pw = torch.stack(powers, -1)                                         # (N, k, d+1)
+    dpw = torch.cat([torch.zeros_like(pw[..., :1]),
+                     pw[..., :-1] * torch.arange(1, d + 1, dtype=u.dtype, device=u.device)], -1)
+    var = torch.arange(k, device=u.device).expand_as(E)
+    f, df = pw[:, var, E], dpw[:, var, E]                                # (N, P, k)
+    phi = f.prod(-1)
+    eye = torch.eye(k, dtype=torch.bool, device=u.device)
+    if k == 0:
+        return phi, phi.new_zeros(N, 0, phi.shape[-1])
+    dphi = torch.stack([torch.where(eye[j], df, f).prod(-1) for j in range(k)], 1)
+    return phi, dphi
+
+
+class PolynomialPaths(nn.Module):
+    """Lengths and moment arms of a model's muscles from fitted polynomials (see the module doc).
+
+    Build with :meth:`fit`. Called like :meth:`torchmsk.Model.moment_arms`: ``q (..., n_q)`` →
+    ``l_MT (..., M)``, ``r (..., M, n_q)`` with r = −∂l/∂q (columns of dependent coordinates 0:
+    the fit is over the independent ones, the couplers folded in, as the exact model does).
+
+    Attributes:
+        errors: muscle name -> held-out ``{"length_rms", "length_max", "moment_arm_rms",
+            "moment_arm_max"}`` (m), and ``"coordinates"`` and ``"degree"`` of its polynomial.
+    """
+
+    def __init__(self, names: list[str], n_q: int, groups: list[dict], errors: dict):
+        super().__init__()
+        self.names, self.n_q, self.errors = list(names), int(n_q), errors
+        self._groups = []
+        order = []
+        for g, grp in enumerate(groups):
+            for key in ("coordinates", "muscles", "exponents", "coefficients", "center", "half"):
+                self.register_buffer(f"g{g}_{key}", grp[key])
+            order += grp["muscles"].tolist()
+            self._groups.append(g)
+        self.register_buffer("order", torch.argsort(torch.tensor(order, dtype=torch.long)))
+
+    def _group(self, g: int) -> tuple[torch.Tensor, ...]:
+        return tuple(getattr(self, f"g{g}_{k}") for k in
+                     ("coordinates", "muscles", "exponents", "coefficients", "center", "half"))
+
+    def forward(self, q: torch.Tensor, *, create_graph: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+        """``q (..., n_q)`` → lengths ``(..., M)`` and moment arms ``(..., M, n_q)`` (``create_graph``
+        is accepted for the exact model's signature: the polynomials are always differentiable)."""
+        lead = q.shape[:-1]
+        qf = q.reshape(-1, q.shape[-1])
+        N = qf.shape[0]
+        ls, rs = [], []
+        for g in self._groups:
+            coords, _, E, C, center, half = self._group(g)
+            u = (qf.index_select(-1, coords) - center) / half
+            phi, dphi = _monomials(u, E)
+            ls.append(phi @ C)                                              # (N, M_g)
+            dl = (dphi @ C) / half[:, None]                                 # (N, k, M_g)
+            r = qf.new_zeros(N, C.shape[1], self.n_q)
+            rs.append(r.index_copy(-1, coords, -dl.transpose(-1, -2)))
+        l = torch.cat(ls, -1).index_select(-1, self.order)
+        r = torch.cat(rs, -2).index_select(-2, self.order)
+        return l.reshape(lead + l.shape[-1:]), r.reshape(lead + r.shape[-2:])
+
+    @property
+    def worst(self) -> dict:
+        """The largest held-out errors over all muscles (m)."""
+        keys = ("length_rms", "length_max", "moment_arm_rms", "moment_arm_max")
+        return {k: max(e[k] for e in self.errors.values()) for k in keys}
+
+    @classmethod
+    @torch.no_grad()
+    def fit(cls, model, *, around: torch.Tensor | None = None, margin: float = 0.35,
+            samples: int = 3000, min_degree: int = 2, max_degree: int = 6,
+            length_tolerance: float = 5e-4, moment_arm_tolerance: float = 1e-3,
+            seed: int = 0, chunk: int = 1000) -> "PolynomialPaths":
+        """Fit polynomial paths to ``model``'s exact ones.
+
+        Args:
+            model: a :class:`torchmsk.Model` with muscles.
+            around: a reference motion ``(..., n_q)``: sample each coordinate over its span there
+                widened by ``margin`` (rad or m), within its range; None: the whole ranges.
+            samples: fitting samples (as many again are held out for the errors).
+            min_degree, max_degree: the degrees tried, lowest first.
+            length_tolerance, moment_arm_tolerance: held-out RMS (m) every muscle of a group must
+                meet for its degree to be accepted.
+            seed: of the sampling.
+        """
+        dtype, device = model.dtype, model.device
+        free = ~model.dependent
+        lo, hi = model.range_lo.to(torch.float64).clone(), model.range_hi.to(torch.float64).clone()
+        if around is not None:
+            ref = torch.as_tensor(around, dtype=torch.float64).reshape(-1, model.n_q)
+            if not torch.isfinite(ref).all():
+                raise ValueError("the reference motion for the polynomial paths has NaN/inf values")
+            lo = torch.maximum(lo, ref.min(0).values - margin)
+            hi = torch.minimum(hi, ref.max(0).values + margin)
+            hi = torch.maximum(hi, lo)
+        gen = torch.Generator().manual_seed(seed)
+
+        def draw(n):
+            q = lo + (hi - lo) * torch.rand(n, model.n_q, generator=gen, dtype=torch.float64)
+            q = torch.where(free, q, torch.zeros_like(q))
+            return model.enforce_couplers(q.to(dtype=dtype, device=device))
+
+        def exact(q):
+            parts = [model.moment_arms(c) for c in q.split(chunk)]
+            return (torch.cat([p[0] for p in parts]).to(torch.float64).cpu(),
+                    torch.cat([p[1] for p in parts]).to(torch.float64).cpu())
+
+        q_fit, q_test = draw(samples), draw(samples)
+        l_fit, r_fit = exact(q_fit)
+        l_test, r_test = exact(q_test)
+        q_fit, q_test = q_fit.to(torch.float64).cpu(), q_test.to(torch.float64).cpu()
+        span = (r_fit.abs().amax(0) > SPAN_THRESHOLD) & free.cpu()[None, :]   # (M, n_q)
+        names = list(model.muscle_names)
+        by_coords: dict[tuple, list[int]] = {}
+        for m in range(len(names)):
+            by_coords.setdefault(tuple(span[m].nonzero().flatten().tolist()), []).append(m)
+        groups, errors = [], {}
+        for coords, muscles in by_coords.items():
+            grp, err = _fit_group(q_fit, l_fit, r_fit, q_test, l_test, r_test, list(coords), muscles,
+                                  lo, hi, min_degree, max_degree, length_tolerance, moment_arm_tolerance,
+                                  [names[i] for i in muscles])
+            groups.append({k: (v.to(device=device, dtype=dtype) if v.is_floating_point() else v.to(device))
+                           for k, v in grp.items()})
+            coord_names = [model.coordinate_names[c] for c in coords]
+            for m, e in zip(muscles, err):
+                errors[names[m]] = {**e, "coordinates": coord_names, "degree": int(grp["exponents"].sum(-1).max())
+                                    if len(grp["exponents"]) else 0}
+        out = cls(names, model.n_q, groups, errors)
+        w = out.worst
+        log.info("polynomial paths: %d muscles in %d coordinate groups; held-out worst RMS: length "
+                 "%.2g mm, moment arm %.2g mm", len(names), len(groups), 1e3 * w["length_rms"],
+                 1e3 * w["moment_arm_rms"])
+        return out
+
+
+def _fit_group(q_fit, l_fit, r_fit, q_test, l_test, r_test, coords, muscles, lo, hi,
+               min_degree, max_degree, length_tol, arm_tol, names) -> tuple[dict, list[dict]]:
+    """Least-squares fit of one group's lengths and moment arms, degree raised until the held-out
+    errors meet the tolerances; float64 throughout."""
+    c = torch.tensor(coords, dtype=torch.long)
+    m = torch.tensor(muscles, dtype=torch.long)
+    center = (lo[c] + hi[c]) / 2 if len(coords) else torch.zeros(0, dtype=torch.float64)
+    half = ((hi[c] - lo[c]) / 2).clamp(min=1e-9) if len(coords) else torch.zeros(0, dtype=torch.float64)
+    k = len(coords)
+
+    def design(q):
+        u = (q[:, c] - center) / half
+        return u
+
+    best = None
+    for degree in range(min_degree if k else 0, (max_degree if k else 0) + 1):
+        E = _exponents(k, degree)
+        phi, dphi = _monomials(design(q_fit), E)
+        # rows: lengths, then −∂l/∂q_j for each spanned coordinate (both in metres)
+        A = torch.cat([phi] + [-dphi[:, j] / half[j] for j in range(k)], 0)
+        B = torch.cat([l_fit[:, m]] + [r_fit[:, m, c[j]] for j in range(k)], 0)
+        C = torch.linalg.lstsq(A, B, driver="gelsd").solution                 # (P, M_g)
+        phi_t, dphi_t = _monomials(design(q_test), E)
+        el = phi_t @ C - l_test[:, m]                                          # (S, M_g)
+        er = (-(dphi_t @ C) / half[:, None] if k else phi_t.new_zeros(len(phi_t), 0, len(muscles)))
+        er = er - r_test[:, m][:, :, c].transpose(-1, -2) if k else er        # (S, k, M_g)
+        err = [{"length_rms": float(el[:, i].pow(2).mean().sqrt()), "length_max": float(el[:, i].abs().max()),
+                "moment_arm_rms": float(er[:, :, i].pow(2).mean().sqrt()) if k else 0.0,
+                "moment_arm_max": float(er[:, :, i].abs().max()) if k else 0.0}
+               for i in range(len(muscles))]
+        worst = max(max(e["length_rms"] / length_tol, e["moment_arm_rms"] / arm_tol) for e in err)
+        if best is None or worst < best[0]:
+            best = (worst, E, C, err)
+        if worst <= 1.0:
+            break
+    _, E, C, err = best
+    if not math.isfinite(best[0]) or best[0] > 1.0:
+        log.warning("polynomial paths: %s miss the tolerances at degree %d (worst %.2g x tolerance)",
+                    ", ".join(names), int(E.sum(-1).max()) if len(E) else 0, best[0])
+    return {"coordinates": c, "muscles": m, "exponents": E, "coefficients": C, "center": center,
+            "half": half}, err
