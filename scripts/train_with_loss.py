@@ -4,8 +4,8 @@ Data: windows of the shared captured trials on one body (gait2392 scaled to subj
 subject01 treadmill walk (IK .mot), the Hamner subject02 treadmill run (IK .mot; its arm columns
 dropped), and the CMU start-walk-stop clips 131_01 and 131_02 (BVH, cgspeed skeleton, brought onto the model by
 torchmsk's BVH IK; cached under ``--out``). All resampled to 60 Hz and low-passed at 8 Hz, cut
-into 1 s windows (60 frames). Each trial's first 75 % of frames train, its last 25 % are held
-out (no window crosses the split).
+into 1 s windows (60 frames). Each trial's first 75 % of frames train, the rest (at least one
+window) are held out (no window crosses the split).
 
 Model: a temporal convolutional auto-encoder over the free coordinates (normalised per
 coordinate): Conv1d encoder with two stride-2 stages down to a 16-channel code at 1/4 of the frame
@@ -92,7 +92,11 @@ class ConvAutoEncoder(nn.Module):
 
 
 def split_windows(q: torch.Tensor, stride: int):
-    cut = int(0.75 * q.shape[0])
+    """Training windows from the first 75 % of the frames, held-out ones from the rest — at least
+    one window's worth of frames is held out, so short trials give one held-out window."""
+    if q.shape[0] < 2 * WINDOW:
+        raise SystemExit(f"a trial has {q.shape[0]} frames, fewer than two {WINDOW}-frame windows")
+    cut = min(int(0.75 * q.shape[0]), q.shape[0] - WINDOW)
     return torchmsk.windows(q[:cut], WINDOW, stride), torchmsk.windows(q[cut:], WINDOW, WINDOW // 2)
 
 

@@ -54,13 +54,14 @@ def test_matches_opensim_at_the_walks_poses(fitted, shared_reference):
 
 
 def test_recorded_errors_hold_on_fresh_samples(fitted):
-    """The errors the fit reports (held-out samples) describe fresh samples from the same box too:
-    their RMS is within 1.5x of the recorded one for every muscle."""
+    """The errors the fit reports (held-out samples) describe fresh samples drawn the same way too
+    (near the walk's frames, each coordinate moved by up to 0.35 rad or m): their RMS is within
+    1.5x of the recorded one for every muscle."""
     model, walk, paths = fitted
     gen = torch.Generator().manual_seed(123)
-    lo = torch.maximum(model.range_lo, walk.min(0).values - 0.35)
-    hi = torch.minimum(model.range_hi, walk.max(0).values + 0.35)
-    q = model.enforce_couplers(lo + (hi - lo) * torch.rand(2000, model.n_q, generator=gen, dtype=torch.float64))
+    pick = torch.randint(len(walk), (2000,), generator=gen)
+    step = (2 * torch.rand(2000, model.n_q, generator=gen, dtype=torch.float64) - 1) * 0.35
+    q = model.enforce_couplers(torch.minimum(torch.maximum(walk[pick] + step, model.range_lo), model.range_hi))
     l0, r0 = model.moment_arms(q)
     l, r = paths(q)
     for m, name in enumerate(model.muscle_names):

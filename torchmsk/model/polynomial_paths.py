@@ -7,8 +7,8 @@ surrogate — OpenSim 4.5+'s ``FunctionBasedPath`` with a ``MultivariatePolynomi
 its ``PolynomialPathFitter`` makes them — gives lengths and moment arms (its exact derivative)
 from a few small matrix products, with second derivatives for free.
 
-The fit (:meth:`PolynomialPaths.fit`): sample the coordinates uniformly in a box (the model's
-coordinate ranges, or a reference motion's span widened by a margin, within the ranges); take the
+The fit (:meth:`PolynomialPaths.fit`): sample the coordinates (near a reference motion's frames,
+or uniformly over the model's coordinate ranges); take the
 exact lengths and moment arms there; find the coordinates each muscle spans (a moment arm above
 0.01 mm anywhere); group muscles that span the same coordinates; and fit each group's lengths and
 moment arms together by least squares in the monomials of total degree <= d of the normalised
@@ -17,7 +17,8 @@ coordinates, raising d from ``min_degree`` until held-out samples meet the toler
 
 Differences from the exact path: conditional path points switch discontinuously and wrapping can
 kink a moment arm; a polynomial smooths both (the errors record where). Outside the sampled box
-a polynomial extrapolates freely: fit around the motions it will see.
+a polynomial extrapolates freely: fit around the motions it will see. The errors are measured on
+held-out samples drawn the same way — near the reference, not everywhere in its span.
 """
 from __future__ import annotations
 
@@ -118,15 +119,17 @@ class PolynomialPaths(nn.Module):
     @classmethod
     @torch.no_grad()
     def fit(cls, model, *, around: torch.Tensor | None = None, margin: float = 0.35,
-            samples: int = 3000, min_degree: int = 2, max_degree: int = 6,
+            samples: int = 3000, min_degree: int = 2, max_degree: int = 8,
             length_tolerance: float = 5e-4, moment_arm_tolerance: float = 1e-3,
             seed: int = 0, chunk: int = 1000) -> "PolynomialPaths":
         """Fit polynomial paths to ``model``'s exact ones.
 
         Args:
             model: a :class:`torchmsk.Model` with muscles.
-            around: a reference motion ``(..., n_q)``: sample each coordinate over its span there
-                widened by ``margin`` (rad or m), within its range; None: the whole ranges.
+            around: a reference motion ``(..., n_q)``: sample near its frames (each coordinate of a
+                random frame moved uniformly by up to ``margin``, rad or m, within its range), as
+                OpenSim's PolynomialPathFitter samples around a reference trajectory; None:
+                uniformly over the whole coordinate ranges.
             samples: fitting samples (as many again are held out for the errors).
             min_degree, max_degree: the degrees tried, lowest first.
             length_tolerance, moment_arm_tolerance: held-out RMS (m) every muscle of a group must
@@ -136,17 +139,22 @@ class PolynomialPaths(nn.Module):
         dtype, device = model.dtype, model.device
         free = ~model.dependent
         lo, hi = model.range_lo.to(torch.float64).clone(), model.range_hi.to(torch.float64).clone()
+        gen = torch.Generator().manual_seed(seed)
+        ref = None
         if around is not None:
-            ref = torch.as_tensor(around, dtype=torch.float64).reshape(-1, model.n_q)
+            ref = torch.as_tensor(around, dtype=torch.float64).reshape(-1, model.n_q).cpu()
             if not torch.isfinite(ref).all():
                 raise ValueError("the reference motion for the polynomial paths has NaN/inf values")
             lo = torch.maximum(lo, ref.min(0).values - margin)
-            hi = torch.minimum(hi, ref.max(0).values + margin)
-            hi = torch.maximum(hi, lo)
-        gen = torch.Generator().manual_seed(seed)
+            hi = torch.maximum(torch.minimum(hi, ref.max(0).values + margin), lo)
 
         def draw(n):
-            q = lo + (hi - lo) * torch.rand(n, model.n_q, generator=gen, dtype=torch.float64)
+            if ref is None:         # uniform in the coordinate ranges
+                q = lo + (hi - lo) * torch.rand(n, model.n_q, generator=gen, dtype=torch.float64)
+            else:                   # the reference's frames, each coordinate moved by up to ±margin
+                pick = torch.randint(len(ref), (n,), generator=gen)
+                step = (2 * torch.rand(n, model.n_q, generator=gen, dtype=torch.float64) - 1) * margin
+                q = torch.minimum(torch.maximum(ref[pick] + step, lo), hi)
             q = torch.where(free, q, torch.zeros_like(q))
             return model.enforce_couplers(q.to(dtype=dtype, device=device))
 
