@@ -87,9 +87,15 @@ def test_moment_arms_are_the_polynomials_derivative(fitted):
         "exponents": _exponents(2, 3), "coefficients": torch.randn(10, 2, dtype=torch.float64),
         "center": torch.tensor([0.1, -0.2], dtype=torch.float64),
         "half": torch.tensor([0.5, 2.0], dtype=torch.float64)}], {})
-    x = torch.randn(4, 3, dtype=torch.float64, requires_grad=True)
+    x = torch.randn(4, 3, dtype=torch.float64, requires_grad=True)    # inside and outside the box
     assert torch.autograd.gradcheck(lambda v: small(v), (x,))
     assert torch.autograd.gradgradcheck(lambda v: small(v)[1], (x,))
+    # beyond the box (coordinate 0 above 0.1 + 0.5) the length continues linearly: C¹ at the edge
+    edge = torch.tensor([0.6, 0.0, 0.3], dtype=torch.float64)
+    out = torch.tensor([0.6 + 0.2, 0.0, 0.3], dtype=torch.float64)
+    (l_e, r_e), (l_o, r_o) = small(edge), small(out)
+    assert torch.allclose(r_e, r_o)
+    assert torch.allclose(l_o, l_e - 0.2 * r_e[:, 0])
 
 
 def test_monomials_by_hand():

@@ -17,7 +17,8 @@ coordinates, raising d from ``min_degree`` until held-out samples meet the toler
 
 Differences from the exact path: conditional path points switch discontinuously and wrapping can
 kink a moment arm; a polynomial smooths both (the errors record where). Outside the sampled box
-a polynomial extrapolates freely: fit around the motions it will see. The errors are measured on
+a polynomial would extrapolate wildly, so there each length is continued linearly from the box's
+boundary (the moment arms held at their boundary values); fit around the motions it will see. The errors are measured on
 held-out samples drawn the same way — near the reference, not everywhere in its span.
 """
 from __future__ import annotations
@@ -93,7 +94,8 @@ class PolynomialPaths(nn.Module):
 
     def forward(self, q: torch.Tensor, *, create_graph: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
         """``q (..., n_q)`` → lengths ``(..., M)`` and moment arms ``(..., M, n_q)`` (``create_graph``
-        is accepted for the exact model's signature: the polynomials are always differentiable)."""
+        is accepted for the exact model's signature: the polynomials are always differentiable).
+        Outside the fitted coordinate box the lengths continue linearly (C¹)."""
         lead = q.shape[:-1]
         qf = q.reshape(-1, q.shape[-1])
         N = qf.shape[0]
@@ -101,9 +103,11 @@ class PolynomialPaths(nn.Module):
         for g in self._groups:
             coords, _, E, C, center, half = self._group(g)
             u = (qf.index_select(-1, coords) - center) / half
-            phi, dphi = _monomials(u, E)
-            ls.append(phi @ C)                                              # (N, M_g)
-            dl = (dphi @ C) / half[:, None]                                 # (N, k, M_g)
+            inside = u.clamp(-1.0, 1.0)          # beyond the fitted box: continued linearly
+            phi, dphi = _monomials(inside, E)
+            slope = dphi @ C                                                # (N, k, M_g) ∂l/∂u
+            ls.append(phi @ C + ((u - inside)[..., None] * slope).sum(-2))  # (N, M_g)
+            dl = slope / half[:, None]                                      # (N, k, M_g)
             r = qf.new_zeros(N, C.shape[1], self.n_q)
             rs.append(r.index_copy(-1, coords, -dl.transpose(-1, -2)))
         l = torch.cat(ls, -1).index_select(-1, self.order)
