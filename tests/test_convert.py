@@ -90,6 +90,26 @@ def test_converter_reduces_J_on_the_walk(data_root):
     assert conv.metrics["zmp_inside_fraction"] > 0.8
 
 
+def test_polynomial_paths_inside_the_optimisation_report_exact_numbers(data_root):
+    """optim.paths=polynomial: the optimisation runs on the smooth surrogate, and J before and
+    after are the exact model's (recomputed independently here from the two trajectories)."""
+    from torchmsk.model.polynomial_paths import PolynomialPaths
+    cfg = _config(data_root, optim={"lm_steps": 5, "progress": False})
+    problem = pipeline.load_problem(cfg)
+    problem.paths = PolynomialPaths.fit(problem.model, around=problem.q, samples=1500)
+    world = World(problem.model.gravity.clone())
+    settings = pipeline._settings(cfg["optim"])
+    start = BSplineTrajectory.fit(problem.times, problem.q, knot_spacing=0.05)
+    conv = pipeline._convert(problem, problem.muscles, world, settings, problem.q, problem.q,
+                             problem.footprints, 0.05, trajectory=copy.deepcopy(start))
+    problem.paths = None
+    before = pipeline._evaluate(problem, problem.muscles, world, settings, start)
+    after = pipeline._evaluate(problem, problem.muscles, world, settings, conv.trajectory)
+    assert math.isclose(conv.J_initial, before.J_final, rel_tol=1e-9)
+    assert math.isclose(conv.J_final, after.J_final, rel_tol=1e-9)
+    assert conv.J_final < 0.1 * conv.J_initial and conv.iterations > 0
+
+
 def test_gauss_newton_system_against_autograd_and_finite_differences(data_root):
     """The Levenberg–Marquardt stage's g = Jᵀr equals half the autograd gradient of the objective,
     and its H = JᵀJ matches Jacobian-vector products of the residuals by central differences."""

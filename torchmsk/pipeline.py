@@ -44,7 +44,7 @@ __all__ = ["run", "Problem", "load_problem", "SETTINGS_KEYS"]
 
 log = logging.getLogger("torchmsk.convert")
 SETTINGS_KEYS = set(ConvertSettings.__dataclass_fields__)
-_PIPELINE_OPTIM = {"knot_spacing", "effect", "repetition", "effect_stages"}
+_PIPELINE_OPTIM = {"knot_spacing", "effect", "repetition", "effect_stages", "paths"}
 
 
 def _plain(cfg) -> dict:
@@ -69,6 +69,7 @@ class Problem:
     phases: torch.Tensor         # (T, K) contact of the contact points (from the capture)
     footprints: torch.Tensor     # (T, K, 3) captured contact point positions
     model_key: str
+    paths: object = None         # PolynomialPaths used inside the optimisation (None: exact paths)
 
 
 def _uniform(times: np.ndarray, q: np.ndarray, fps: float | None) -> tuple[np.ndarray, np.ndarray]:
@@ -373,11 +374,35 @@ def _settings(optim: Mapping, stage: str | None = None) -> ConvertSettings:
 
 def _convert(problem, muscles, world, settings, q_init, q_ref, footprints, knot_spacing,
              trajectory=None, label="convert"):
-    feas = Feasibility(problem.model, muscles, problem.contact, gravity=world.gravity, loads=world.loads)
-    conv = MotionConverter(feas, settings).convert(
+    """Convert; with ``problem.paths`` (``optim.paths=polynomial``) the optimisation runs on the
+    polynomial paths and the start and the result are then evaluated on the exact ones, so every
+    reported number is the exact model's."""
+    def converter(paths, s):
+        feas = Feasibility(problem.model, muscles, problem.contact, gravity=world.gravity,
+                           loads=world.loads, paths=paths)
+        return MotionConverter(feas, s)
+
+    def evaluate(traj):
+        s = copy.copy(settings)
+        s.adam_steps = s.lm_steps = s.lbfgs_steps = 0
+        s.progress = False
+        return converter(None, s).convert(problem.times, q_init, q_ref, problem.phases, footprints,
+                                          knot_spacing=knot_spacing, trajectory=traj, label=label)
+
+    if problem.paths is not None and (settings.adam_steps or settings.lm_steps or settings.lbfgs_steps):
+        traj = trajectory or BSplineTrajectory.fit(problem.times, q_init, knot_spacing=knot_spacing)
+        start = evaluate(copy.deepcopy(traj))
+        conv = converter(problem.paths, settings).convert(
+            problem.times, q_init, q_ref, problem.phases, footprints, knot_spacing=knot_spacing,
+            trajectory=traj if trajectory is not None else None, label=label)
+        final = evaluate(conv.trajectory)
+        final.J_initial, final.objective_initial = start.J_final, start.objective_final
+        final.iterations, final.wall_s = conv.iterations, conv.wall_s + start.wall_s + final.wall_s
+        final.history = conv.history
+        return final
+    return converter(None, settings).convert(
         problem.times, q_init, q_ref, problem.phases, footprints, knot_spacing=knot_spacing,
         trajectory=trajectory, label=label)
-    return conv
 
 
 def _evaluate(problem, muscles, world, settings, trajectory) -> Conversion:
@@ -404,6 +429,16 @@ def run(cfg, run_dir: str | os.PathLike) -> dict:
     ckpt = Checkpoint(run_dir / "checkpoint.pt", _config_hash(cfg), bool(cfg.get("resume", True)))
     problem = load_problem(cfg)
     model = problem.model
+    paths = optim.get("paths", "exact")
+    if paths == "polynomial":
+        from .model.polynomial_paths import PolynomialPaths
+        problem.paths = PolynomialPaths.fit(model, around=problem.q)
+        w = problem.paths.worst
+        log.info("polynomial muscle paths inside the optimisation (held-out worst RMS: length %.2f mm, "
+                 "moment arm %.2f mm); reports use the exact paths", 1e3 * w["length_rms"],
+                 1e3 * w["moment_arm_rms"])
+    elif paths != "exact":
+        raise ConfigError(f"optim.paths={paths!r}; choose exact or polynomial")
     base_world = World(model.gravity.clone())
     write_motion(run_dir / "motion_captured.mot", model, problem.times, problem.q)
 

@@ -19,6 +19,9 @@ target_balance_rms: 0.5
 target_inside: 0.995
 inside_tolerance: 0.001   # m
 progress: true
+paths: exact              # muscle paths inside the optimisation: exact, or polynomial (PolynomialPaths fitted around
+                          # the captured motion: smooth where conditional path points make lengths jump, and
+                          # faster); the reported numbers always come from the exact paths
 effect_stages: 1          # apply an effect by continuation in this many steps (e.g. 3 for a 30° slope)
 # overrides for the conversion after an effect and for each fatigue repetition (null: as above;
 # any other setting with a +, e.g. +optim.effect.tracking_weight=1)
