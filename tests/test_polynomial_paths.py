@@ -86,7 +86,8 @@ def test_moment_arms_are_the_polynomials_derivative(fitted):
         "coordinates": torch.tensor([0, 2]), "muscles": torch.tensor([1, 0]),
         "exponents": _exponents(2, 3), "coefficients": torch.randn(10, 2, dtype=torch.float64),
         "center": torch.tensor([0.1, -0.2], dtype=torch.float64),
-        "half": torch.tensor([0.5, 2.0], dtype=torch.float64)}], {})
+        "half": torch.tensor([0.5, 2.0], dtype=torch.float64),
+        "length_bounds": torch.tensor([[-1e9, -1e9], [1e9, 1e9]], dtype=torch.float64)}], {})
     x = torch.randn(4, 3, dtype=torch.float64, requires_grad=True)    # inside and outside the box
     assert torch.autograd.gradcheck(lambda v: small(v), (x,))
     assert torch.autograd.gradgradcheck(lambda v: small(v)[1], (x,))
@@ -96,6 +97,10 @@ def test_moment_arms_are_the_polynomials_derivative(fitted):
     (l_e, r_e), (l_o, r_o) = small(edge), small(out)
     assert torch.allclose(r_e, r_o)
     assert torch.allclose(l_o, l_e - 0.2 * r_e[:, 0])
+    # far out, lengths are held within the sampled span (widened by half): finite, no moment arm
+    far = walk[:5] + 50.0
+    l_far, r_far = paths(model.enforce_couplers(far))
+    assert torch.isfinite(l_far).all() and (l_far > 0).all() and torch.isfinite(r_far).all()
 
 
 def test_monomials_by_hand():

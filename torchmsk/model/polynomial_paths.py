@@ -18,7 +18,9 @@ coordinates, raising d from ``min_degree`` until held-out samples meet the toler
 Differences from the exact path: conditional path points switch discontinuously and wrapping can
 kink a moment arm; a polynomial smooths both (the errors record where). Outside the sampled box
 a polynomial would extrapolate wildly, so there each length is continued linearly from the box's
-boundary (the moment arms held at their boundary values); fit around the motions it will see. The errors are measured on
+boundary (the moment arms held at their boundary values), and every length is held within the
+sampled lengths' span widened by half of it on each side (above half the shortest: no negative lengths, no passive forces
+overflowing for a wild network output); fit around the motions it will see. The errors are measured on
 held-out samples drawn the same way — near the reference, not everywhere in its span.
 """
 from __future__ import annotations
@@ -82,7 +84,7 @@ class PolynomialPaths(nn.Module):
         self._groups = []
         order = []
         for g, grp in enumerate(groups):
-            for key in ("coordinates", "muscles", "exponents", "coefficients", "center", "half"):
+            for key in ("coordinates", "muscles", "exponents", "coefficients", "center", "half", "length_bounds"):
                 self.register_buffer(f"g{g}_{key}", grp[key])
             order += grp["muscles"].tolist()
             self._groups.append(g)
@@ -90,7 +92,7 @@ class PolynomialPaths(nn.Module):
 
     def _group(self, g: int) -> tuple[torch.Tensor, ...]:
         return tuple(getattr(self, f"g{g}_{k}") for k in
-                     ("coordinates", "muscles", "exponents", "coefficients", "center", "half"))
+                     ("coordinates", "muscles", "exponents", "coefficients", "center", "half", "length_bounds"))
 
     def forward(self, q: torch.Tensor, *, create_graph: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
         """``q (..., n_q)`` → lengths ``(..., M)`` and moment arms ``(..., M, n_q)`` (``create_graph``
@@ -101,13 +103,15 @@ class PolynomialPaths(nn.Module):
         N = qf.shape[0]
         ls, rs = [], []
         for g in self._groups:
-            coords, _, E, C, center, half = self._group(g)
+            coords, _, E, C, center, half, bounds = self._group(g)
             u = (qf.index_select(-1, coords) - center) / half
             inside = u.clamp(-1.0, 1.0)          # beyond the fitted box: continued linearly
             phi, dphi = _monomials(inside, E)
             slope = dphi @ C                                                # (N, k, M_g) ∂l/∂u
-            ls.append(phi @ C + ((u - inside)[..., None] * slope).sum(-2))  # (N, M_g)
-            dl = slope / half[:, None]                                      # (N, k, M_g)
+            l = phi @ C + ((u - inside)[..., None] * slope).sum(-2)         # (N, M_g)
+            held = (l < bounds[0]) | (l > bounds[1])   # far out: the length held, no moment arm
+            ls.append(torch.minimum(torch.maximum(l, bounds[0]), bounds[1]))
+            dl = torch.where(held[:, None, :], torch.zeros_like(slope), slope) / half[:, None]
             r = qf.new_zeros(N, C.shape[1], self.n_q)
             rs.append(r.index_copy(-1, coords, -dl.transpose(-1, -2)))
         l = torch.cat(ls, -1).index_select(-1, self.order)
@@ -234,5 +238,9 @@ def _fit_group(q_fit, l_fit, r_fit, q_test, l_test, r_test, coords, muscles, lo,
     if not math.isfinite(best[0]) or best[0] > 1.0:
         log.warning("polynomial paths: %s miss the tolerances at degree %d (worst %.2g x tolerance)",
                     ", ".join(names), int(E.sum(-1).max()) if len(E) else 0, best[0])
+    lm = l_fit[:, m]
+    lmin, lmax = lm.min(0).values, lm.max(0).values
+    bounds = torch.stack([torch.maximum(lmin - 0.5 * (lmax - lmin), 0.5 * lmin),
+                          lmax + 0.5 * (lmax - lmin)])                                # (2, M_g)
     return {"coordinates": c, "muscles": m, "exponents": E, "coefficients": C, "center": center,
-            "half": half}, err
+            "half": half, "length_bounds": bounds}, err
