@@ -42,15 +42,27 @@ PIPE = "opensim-models/Pipelines/Gait2392_Simbody/"
 
 
 def opensim_static_optimization(model: str, coordinates: str, external_loads: str, residuals: str,
-                                lowpass: float, t0: float, t1: float, out: str) -> dict:
+                                lowpass: float, t0: float, t1: float, out: str,
+                                strength: dict | None = None, gravity: list | None = None) -> dict:
     """OpenSim side (runs in a Python with ``opensim``): Storage load, then AnalyzeTool +
-    StaticOptimization with weak pelvis residuals and coordinate reserves; per-actuator RMS."""
+    StaticOptimization with weak pelvis residuals and coordinate reserves; per-actuator RMS.
+    ``strength``: muscle -> factor on its max isometric force (an injury); ``gravity``: (3,)."""
     import opensim as osim
     osim.Logger.setLevelString("warn")
     storage = osim.Storage(coordinates)
     labels = [storage.getColumnLabels().get(i) for i in range(storage.getColumnLabels().getSize())]
     os.makedirs(out, exist_ok=True)
     m = osim.Model(model)
+    if strength or gravity:          # the effect's body and world, as a model file of its own
+        muscles = m.getMuscles()
+        for name, factor in (strength or {}).items():
+            mus = muscles.get(name)
+            mus.setMaxIsometricForce(mus.getMaxIsometricForce() * factor)
+        if gravity:
+            m.setGravity(osim.Vec3(*gravity))
+        model = os.path.join(out, "model_with_effect.osim")
+        m.printToXML(model)
+        m = osim.Model(model)
     fs = osim.ForceSet()
     cs = m.getCoordinateSet()
     state = m.initSystem()
@@ -137,6 +149,25 @@ def id_replay(run: Path, model_key: str) -> dict:
             "coordinates_loaded": int(loaded.sum())}
 
 
+def effect_body(info: dict) -> tuple[dict, list | None]:
+    """The run's muscle strengths (an injury: muscle -> factor) and gravity (None if unchanged),
+    from run.json — the body and world the converted motion was made for. Fatigue changes the
+    strengths per repetition and is not reproduced here."""
+    import torchmsk
+    from torchmsk.effects import World, apply_effects, effect_list
+    from torchmsk.muscle.hill import HillMuscles
+    effects = [e for e in effect_list(info.get("effect") or {"name": "none"}) if e["name"] == "injury"]
+    strength = {}
+    if effects:
+        model = torchmsk.load_model(info["model"])
+        muscles = HillMuscles(model.spec.muscles)
+        apply_effects(effects, model, muscles, World(model.gravity.clone()))
+        strength = {n: float(f) for n, f in zip(muscles.names, muscles.strength) if abs(float(f) - 1.0) > 1e-12}
+    g = [float(x) for x in info.get("gravity", [])]
+    g0 = [float(x) for x in info.get("gravity_original", g)]
+    return strength, (g if g and max(abs(a - b) for a, b in zip(g, g0)) > 1e-12 else None)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--run", help="a torchmsk convert run directory")
@@ -156,11 +187,15 @@ def main() -> int:
     conv = torchmsk.read_motion(run / "motion_converted.mot")
     t0, t1 = float(conv.time[0]), float(conv.time[-1])
     results = {"run": str(run)}
+    strength, gravity = effect_body(info)
+    if strength:
+        results["strength_changed_muscles"] = len(strength)
     with tempfile.TemporaryDirectory() as tmp:
         got = benchlib.run_peer(__file__, args, "opensim_static_optimization", model=model,
                                 coordinates=str(run / "motion_converted.mot"),
                                 external_loads=str(run / "grf.xml"), residuals=residuals,
-                                lowpass=-1.0, t0=t0, t1=t1, out=os.path.join(tmp, "converted"))
+                                lowpass=-1.0, t0=t0, t1=t1, out=os.path.join(tmp, "converted"),
+                                strength=strength, gravity=gravity)
         if got is None:
             print("OpenSim not available: pass --opensim-python (a Python with opensim==4.6)")
             return 2

@@ -34,12 +34,13 @@ from pathlib import Path
 from torchmsk.io.storage import atomic_write_text
 
 KICK = ["motion=kick_10"]          # its default window is the kick itself (configs/motion/kick_10.yaml)
-LONG = ["optim.effect.lm_steps=120"]  # an effect moves the motion further than retargeting does
+LONG = ["optim.effect.lm_steps=120", "+optim.effect.lbfgs_steps=100"]  # an effect moves the motion
+# further than retargeting does; L-BFGS continues where Levenberg–Marquardt stops at a kink
 EXPERIMENTS = {
     "limp": ["effect=injury", "effect.strength=0.2", "effect.side=right", *LONG],
-    # 30° from a level walk in one go ends in a local minimum: three continuation stages (10°, 20°, 30°)
-    "slope": ["effect=slope", "effect.angle_deg=30", "optim.effect_stages=3", *LONG],
-    "spring": [*KICK, "effect=spring", *LONG],
+    # 30° from a level walk in one go ends in a local minimum: continuation in 5° stages
+    "slope": ["effect=slope", "effect.angle_deg=30", "optim.effect_stages=6", *LONG],
+    "spring": [*KICK, "effect=spring", "optim.effect_stages=2", *LONG],
     "fatigue": [*KICK, "effect=fatigue", "effect.repetitions=50", "effect.save=[1,20,50]"],
 }
 FEASIBLE = {"tau_ext_rms": 1.0, "balance_rms": 1.0, "zmp_inside_fraction": 0.99}

@@ -29,7 +29,7 @@ import torch
 
 from .dynamics.contact import GroundContact
 from .dynamics.tool import PreparedMotion
-from .effects import blend, World, apply_effects, effect_list
+from .effects import World, apply_effects, blend, effect_list
 from .errors import ConfigError, MotionError
 from .io.grf import write_ground_reactions
 from .io.motion import read_motion, write_motion
@@ -390,11 +390,11 @@ def _convert(problem, muscles, world, settings, q_init, q_ref, footprints, knot_
                                           knot_spacing=knot_spacing, trajectory=traj, label=label)
 
     if problem.paths is not None and (settings.adam_steps or settings.lm_steps or settings.lbfgs_steps):
-        traj = trajectory or BSplineTrajectory.fit(problem.times, q_init, knot_spacing=knot_spacing)
-        start = evaluate(copy.deepcopy(traj))
+        start = evaluate(copy.deepcopy(trajectory) if trajectory is not None
+                         else BSplineTrajectory.fit(problem.times, q_init, knot_spacing=knot_spacing))
         conv = converter(problem.paths, settings).convert(
             problem.times, q_init, q_ref, problem.phases, footprints, knot_spacing=knot_spacing,
-            trajectory=traj if trajectory is not None else None, label=label)
+            trajectory=trajectory, label=label)
         final = evaluate(conv.trajectory)
         final.J_initial, final.objective_initial = start.J_final, start.objective_final
         final.iterations, final.wall_s = conv.iterations, conv.wall_s + start.wall_s + final.wall_s

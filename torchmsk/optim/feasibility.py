@@ -137,7 +137,8 @@ class Feasibility(nn.Module):
                                            model.center_of_mass(q), self.gravity)
             tau = inverse_dynamics(model, q, qd, qdd, gravity=self.gravity,
                                    loads=BodyLoads.cat([balance.loads, extra]), fold=True)
-        l_mt, r = (self.paths or model.moment_arms)(q, create_graph=torch.is_grad_enabled())
+        paths = model.moment_arms if self.paths is None else self.paths
+        l_mt, r = paths(q, create_graph=torch.is_grad_enabled())
         v_mt = -(r @ qd[..., None])[..., 0]
         guess = self._fibers if (warm_start and self._fibers is not None
                                  and self._fibers.shape[1:] == l_mt.shape) else None
