@@ -191,6 +191,17 @@ def test_run_dir_contract_errors_say_what_is_missing(tmp_path):
         read_run_dir(tmp_path)
 
 
+def test_history_keeps_numbers_and_skips_the_stage_column(tmp_path):
+    from torchmsk.render.rundir import _read_history
+    path = tmp_path / "history.csv"
+    path.write_text("iteration,stage,objective,J\n0,lm,3.5,2.0\n1,lbfgs,1.5,1.0\n")
+    h = _read_history(path)
+    assert set(h) == {"iteration", "objective", "J"} and h["J"].tolist() == [2.0, 1.0]
+    path.write_text("iteration,J\n0,abc\n")
+    with pytest.raises(ConfigError, match="history.csv: non-numeric"):
+        _read_history(path)
+
+
 def test_render_configs_match_the_settings():
     """configs/render/*.yaml: none is disabled; every key of video.yaml is a VideoSettings field
     (or one of render_from_config's), and its values validate."""

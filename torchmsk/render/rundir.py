@@ -16,7 +16,7 @@ Contract (the converter writes it; every path is relative to the run directory):
                                 N m or N) + the balance violation tau+ (columns balance_x,
                                 balance_y, balance_z, N m) of the converted motion
       residuals_original.sto    optional: the same for the original motion
-      history.csv               optional: the optimisation, header ``iteration,J[,<term>...]``
+      history.csv               optional: the optimisation, header ``iteration[,stage],J[,<term>...]``
                                 (e.g. J_tau_ext, J_balance), one row per iteration
       repetitions/              optional, fatigue runs:
         rep_001/motion_converted.mot   the motion after repetition 1 (3 digits, from 1); each
@@ -222,12 +222,14 @@ def _read_history(path: Path) -> dict[str, np.ndarray] | None:
     names = [x.strip() for x in lines[0].split(",")]
     if not names or names[0] != "iteration" or "J" not in names:
         raise ConfigError(f"{path}: the header must start with 'iteration' and include 'J', got {lines[0]!r}")
+    keep = [i for i, n in enumerate(names) if n != "stage"]     # the optimiser stage's name (text)
     try:
-        rows = np.array([[float(v) for v in line.split(",")] for line in lines[1:]], dtype=np.float64)
+        rows = np.array([[float(v) for i, v in enumerate(line.split(",")) if i in keep] for line in lines[1:]],
+                        dtype=np.float64)
     except ValueError as e:
         raise ConfigError(f"{path}: non-numeric value ({e})") from None
-    rows = rows.reshape(-1, len(names))
-    return {n: rows[:, i] for i, n in enumerate(names)}
+    rows = rows.reshape(-1, len(keep))
+    return {names[i]: rows[:, j] for j, i in enumerate(keep)}
 
 
 def _model_file(run: Path, info: dict) -> Path:
