@@ -7,10 +7,13 @@ For a run directory of ``torchmsk convert``:
 2. OpenSim 4.6's own StaticOptimization (AnalyzeTool; the model's muscles, activation exponent 2,
    muscle physiology on) runs on the converted motion with those ground reactions, with the
    pipeline's weak pelvis residuals (``gait2392_SO_weak_Residual_Actuators.xml``, optimal force 1)
-   and a reserve actuator on every other coordinate (optimal force 1, controls ±1000) — what a
+   and a reserve actuator on every other coordinate (optimal force ``--reserve-optimal-force``,
+   default 0.1 N·m, so that 1 N·m of reserve costs SO as much as 100 fully active muscles and
+   reserves appear only where the muscles cannot do it; controls up to ±1000 N·m) — what a
    motion needs beyond its muscles shows up in them;
-3. for a run of the subject01 walk, the same for a baseline: the captured walk (IK, 6 Hz low-pass as the ID setup) with the
-   force plates' measured ground reactions, over the same time window;
+3. for a run of the subject01 walk, the same for a baseline: the captured walk (IK, 6 Hz low-pass
+   as the ID setup) with the force plates' measured ground reactions, over the same time window,
+   for the same (injured) body — what the motion needed before the conversion;
 4. torchmsk's ``id`` replays the converted motion with the run's ground reactions and compares with
    the run's own ``torques.sto``.
 
@@ -43,7 +46,8 @@ PIPE = "opensim-models/Pipelines/Gait2392_Simbody/"
 
 def opensim_static_optimization(model: str, coordinates: str, external_loads: str, residuals: str,
                                 lowpass: float, t0: float, t1: float, out: str,
-                                strength: dict | None = None, gravity: list | None = None) -> dict:
+                                strength: dict | None = None, gravity: list | None = None,
+                                reserve_optimal_force: float = 0.1) -> dict:
     """OpenSim side (runs in a Python with ``opensim``): Storage load, then AnalyzeTool +
     StaticOptimization with weak pelvis residuals and coordinate reserves; per-actuator RMS.
     ``strength``: muscle -> factor on its max isometric force (an injury); ``gravity``: (3,)."""
@@ -72,9 +76,9 @@ def opensim_static_optimization(model: str, coordinates: str, external_loads: st
             continue
         a = osim.CoordinateActuator(c.getName())
         a.setName("reserve_" + c.getName())
-        a.setOptimalForce(1.0)
-        a.setMinControl(-1000.0)
-        a.setMaxControl(1000.0)
+        a.setOptimalForce(reserve_optimal_force)
+        a.setMinControl(-1000.0 / reserve_optimal_force)
+        a.setMaxControl(1000.0 / reserve_optimal_force)
         fs.cloneAndAppend(a)
     reserves = os.path.join(out, "reserves.xml")
     fs.printToXML(reserves)
@@ -171,6 +175,8 @@ def effect_body(info: dict) -> tuple[dict, list | None]:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--run", help="a torchmsk convert run directory")
+    ap.add_argument("--reserve-optimal-force", type=float, default=0.1,
+                    help="N·m per unit control of the coordinate reserves (smaller: costlier reserves)")
     benchlib.add_peer_args(ap)
     args = ap.parse_args()
     if benchlib.child_main(sys.modules[__name__], args):
@@ -195,7 +201,8 @@ def main() -> int:
                                 coordinates=str(run / "motion_converted.mot"),
                                 external_loads=str(run / "grf.xml"), residuals=residuals,
                                 lowpass=-1.0, t0=t0, t1=t1, out=os.path.join(tmp, "converted"),
-                                strength=strength, gravity=gravity)
+                                strength=strength, gravity=gravity,
+                                reserve_optimal_force=args.reserve_optimal_force)
         if got is None:
             print("OpenSim not available: pass --opensim-python (a Python with opensim==4.6)")
             return 2
@@ -207,7 +214,8 @@ def main() -> int:
                                      coordinates=path(PIPE + "subject01_walk1_ik.mot"),
                                      external_loads=path(PIPE + "subject01_walk1_grf.xml"),
                                      residuals=residuals, lowpass=6.0, t0=base_t0, t1=base_t1,
-                                     out=os.path.join(tmp, "captured"))
+                                     out=os.path.join(tmp, "captured"), strength=strength,
+                                     reserve_optimal_force=args.reserve_optimal_force)
             results["captured_with_force_plates"] = summarize(base)
     results["id_replay"] = id_replay(run, info["model"])
     from torchmsk.io.storage import atomic_write_text

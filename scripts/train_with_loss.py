@@ -137,24 +137,35 @@ def main() -> int:
     free = ~(model.locked | model.dependent)
     rot = torch.tensor([c.motion_type == "rotational" for c in model.spec.coordinates]) & free
     trans = ~rot & free
-    train, test, sizes = [], [], {}
+    train, test, sizes, trial_of = [], [], {}, []
     for name, (kind, key) in TRIALS.items():
         q = load_trial(model, kind, key, out / "cache")
         a, b = split_windows(q, stride=10)
         train.append(a)
         test.append(b)
+        trial_of += [name] * len(b)
         sizes[name] = {"frames": int(q.shape[0]), "train_windows": len(a), "test_windows": len(b)}
     train, test = torch.cat(train), torch.cat(test)
     print(f"windows: {len(train)} train, {len(test)} held out ({WINDOW} frames at {FPS:g} Hz); {sizes}")
 
-    mean = train[..., free].reshape(-1, int(free.sum())).mean(0)
-    std = train[..., free].reshape(-1, int(free.sum())).std(0).clamp(min=1e-3)
+    # the network sees each window's horizontal pelvis position relative to its first frame (where
+    # on the floor or treadmill a window was captured is not the motion's business)
+    horizontal = torch.tensor([model.coordinate_index[c] for c in ("pelvis_tx", "pelvis_tz")])
+
+    def relative(x):
+        offset = torch.zeros_like(x[:, :1])
+        offset[..., horizontal] = x[:, :1, horizontal]
+        return x - offset, offset
+
+    rel = relative(train)[0][..., free].reshape(-1, int(free.sum()))
+    mean, std = rel.mean(0), rel.std(0).clamp(min=1e-3)
 
     def decode(net, x):
         """The network on normalised free coordinates; locked/dependent ones follow the model."""
-        y = x.clone()
-        y[..., free] = net((x[..., free] - mean) / std) * std + mean
-        return model.enforce_couplers(y)
+        xr, offset = relative(x)
+        y = xr.clone()
+        y[..., free] = net((xr[..., free] - mean) / std) * std + mean
+        return model.enforce_couplers(y + offset)
 
     loss = torchmsk.PhysiologicalLoss(model, ground_height="auto", ground_velocity="auto")
     train_loss = loss
@@ -183,7 +194,8 @@ def main() -> int:
     start = {k: v.clone() for k, v in net.state_dict().items()}
     start_opt = opt.state_dict()
 
-    results, curves = {}, {}
+    results, curves, per_trial = {}, {}, {}
+    trials = {name: torch.tensor([t == name for t in trial_of]) for name in TRIALS}
     for branch, w in (("reconstruction", 0.0), ("reconstruction+physiological", args.weight)):
         net.load_state_dict(start)
         opt = torch.optim.Adam(net.parameters(), lr=args.lr)
@@ -198,21 +210,29 @@ def main() -> int:
             p = train_loss(y, fps=FPS).mean() if w > 0 else torch.zeros(())
             (r + w * p).backward()
             opt.step()
-            curve.append([float(r), float(p)])
+            curve.append([float(r.detach()), float(p.detach())])
         with torch.no_grad():
             y = decode(net, test)
         results[branch] = {**metrics(loss, model, y, test, rot, trans), "train_s": time.perf_counter() - t0}
+        per_trial[branch] = {name: metrics(loss, model, y[sel], test[sel], rot, trans) for name, sel in trials.items()}
         curves[branch] = curve
     results["captured (held-out input)"] = metrics(loss, model, test, test, rot, trans)
+    per_trial["captured (held-out input)"] = {name: metrics(loss, model, test[sel], test[sel], rot, trans)
+                                              for name, sel in trials.items()}
 
     info = {"trials": sizes, "train_windows": len(train), "test_windows": len(test), "args": vars(args),
             "torch": torch.__version__, "threads": torch.get_num_threads(),
-            "wall_s": time.perf_counter() - t_start, "results": results}
+            "wall_s": time.perf_counter() - t_start, "results": results, "per_trial": per_trial}
     atomic_write_text(out / "results.json", json.dumps(info, indent=2) + "\n")
     cols = ["recon_rms_deg", "recon_rms_cm", "tau_ext_rms_Nm", "balance_rms_Nm", "skate_rms_m_s", "loss"]
     lines = ["| held-out windows | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
     for k, v in results.items():
         lines.append(f"| {k} | " + " | ".join(f"{v[c]:.3g}" for c in cols) + " |")
+    lines += ["", "| τ_ext RMS N·m / balance RMS N·m per held-out trial | " + " | ".join(TRIALS) + " |",
+              "|---" * (len(TRIALS) + 1) + "|"]
+    for k, v in per_trial.items():
+        lines.append(f"| {k} | " + " | ".join(f"{v[n]['tau_ext_rms_Nm']:.3g} / {v[n]['balance_rms_Nm']:.3g}"
+                                           for n in TRIALS) + " |")
     table = "\n".join(lines)
     atomic_write_text(out / "results.md", table + "\n")
     print(table)

@@ -110,6 +110,29 @@ def test_polynomial_paths_inside_the_optimisation_report_exact_numbers(data_root
     assert conv.J_final < 0.1 * conv.J_initial and conv.iterations > 0
 
 
+def test_swing_feet_below_the_ground_cost_their_depth(data_root):
+    """Lowering the whole body by δ (pelvis_ty) pushes swing contact points δ deeper: their
+    residual grows by √w·δ; stance points are the footprints' business, not this term's."""
+    from torchmsk.optim.converter import ConvertSettings, MotionConverter
+    from torchmsk.optim.feasibility import Feasibility
+    cfg = _config(data_root)
+    problem = pipeline.load_problem(cfg)
+    s = ConvertSettings(progress=False)
+    conv = MotionConverter(Feasibility(problem.model, problem.muscles, problem.contact), s)
+    q = problem.q[:4].clone()
+    q[:, problem.model.coordinate_index["pelvis_ty"]] -= 0.5          # every point under the floor
+    zero = torch.zeros_like(q)
+    K = problem.phases.shape[1]
+    contact = torch.zeros(4, K, dtype=torch.bool)
+    contact[:, 0] = True                                            # one stance point
+    blocks = [conv.residual_blocks(q - d * torch.eye(q.shape[1])[problem.model.coordinate_index["pelvis_ty"]],
+                                   zero, zero, q, contact, problem.footprints[:4])[0][1][:, -K:]
+              for d in (0.0, 0.01)]
+    w = math.sqrt(s.footprint_weight)
+    assert torch.allclose(blocks[1][:, 1:] - blocks[0][:, 1:], torch.full((4, K - 1), 0.01 * w, dtype=q.dtype))
+    assert (blocks[0][:, 0] == 0).all() and (blocks[0][:, 1:] > 0).all()
+
+
 def test_gauss_newton_system_against_autograd_and_finite_differences(data_root):
     """The Levenberg–Marquardt stage's g = Jᵀr equals half the autograd gradient of the objective,
     and its H = JᵀJ matches Jacobian-vector products of the residuals by central differences."""

@@ -7,7 +7,7 @@ lm_steps: 60              # Levenberg–Marquardt iterations (each: one Jacobian
 lm_damping: 1.0e-3        # initial damping, relative to the Gauss–Newton diagonal
 lbfgs_steps: 0
 lbfgs_history: 20
-footprint_weight: 1.0e5   # (N m)^2 per m^2 of stance-foot drift, per contact point
+footprint_weight: 1.0e5   # (N m)^2 per m^2 of stance-foot drift (and swing-foot depth below ground), per contact point
 tracking_weight: 10.0     # (N m)^2 per rad^2 away from the reference motion
 acceleration_weight: 1.0e-3  # (N m)^2 per (rad/s^2)^2 of acceleration away from the reference
 limit_weight: 1.0e5       # (N m)^2 per rad^2 beyond a coordinate's range

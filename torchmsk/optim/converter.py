@@ -39,7 +39,7 @@ class ConvertSettings:
     lm_damping: float = 1e-3            # its initial damping (relative to the Gauss–Newton diagonal)
     lbfgs_steps: int = 0                # then L-BFGS
     lbfgs_history: int = 20
-    footprint_weight: float = 1e5       # (N·m)² per m² of footprint drift, per contact point
+    footprint_weight: float = 1e5       # (N·m)² per m² of footprint drift (and of swing depth below ground), per contact point
     tracking_weight: float = 10.0       # (N·m)² per rad² (or m²) away from the reference
     acceleration_weight: float = 1e-3   # (N·m)² per (rad/s²)² of acceleration away from the reference
     limit_weight: float = 1e5           # (N·m)² per rad² beyond a coordinate's range
@@ -117,8 +117,9 @@ class MotionConverter:
         """Per-frame residuals ``ρ (T, R)`` whose weighted squares make the objective:
         Σ_t w_t ‖ρ_t‖² with trapezoid weights w_t (s). Each frame's ρ_t depends on that frame's
         q, q̇, q̈ only. Columns: τ_ext (N·m), s with the margin (N·m), lever × pulling force,
-        then √weight × footprint drift, range violation, distance to the reference and
-        acceleration change. Returns (ρ, terms)."""
+        then √weight × footprint drift (stance contact points) and depth below the ground (the
+        others: a swing foot may not pass through the floor), range violation, distance to the
+        reference and acceleration change. Returns (ρ, terms)."""
         blocks, terms = self.residual_blocks(q, qd, qdd, q_ref, contact, footprints, qdd_ref)
         return torch.cat(blocks, -1), terms
 
@@ -130,7 +131,9 @@ class MotionConverter:
         b = terms.balance
         cols = [terms.tau_ext, b.s_margin, PULL_LEVER * b.force_residual]
         x = self.feasibility.contact.positions(terms.kin)
-        cols.append((math.sqrt(s.footprint_weight) * (x - footprints) * contact[..., None].to(x.dtype)).flatten(-2))
+        stance = contact[..., None].to(x.dtype)
+        below = torch.relu(-self.feasibility.contact.plane.height(x)) * (1.0 - stance[..., 0])
+        cols.append(math.sqrt(s.footprint_weight) * torch.cat([((x - footprints) * stance).flatten(-2), below], -1))
         over = torch.relu(q - self._hi) + torch.relu(self._lo - q)
         cols.append(math.sqrt(s.limit_weight) * over[:, self._free])
         cols.append(math.sqrt(s.tracking_weight) * (q - q_ref)[:, self._free])
