@@ -41,7 +41,9 @@ EXPERIMENTS = {
     # 30° from a level walk in one go ends in a local minimum: continuation in 5° stages
     "slope": ["effect=slope", "effect.angle_deg=30", "optim.effect_stages=6", *LONG],
     "spring": [*KICK, "effect=spring", "optim.effect_stages=2", *LONG],
-    "fatigue": [*KICK, "effect=fatigue", "effect.repetitions=50", "effect.save=[1,20,50]"],
+    # smooth polynomial muscle paths inside the optimisation: on the exact ones Levenberg–Marquardt
+    # stalls where gait2392's iliacus/psoas conditional path points make lengths jump
+    "fatigue": [*KICK, "effect=fatigue", "effect.repetitions=50", "effect.save=[1,20,50]", "optim.paths=polynomial"],
 }
 FEASIBLE = {"tau_ext_rms": 1.0, "balance_rms": 1.0, "zmp_inside_fraction": 0.99}
 

@@ -8,7 +8,7 @@ into 1 s windows (60 frames). Each trial's first 75 % of frames train, the rest 
 window) are held out (no window crosses the split).
 
 Model: a temporal convolutional auto-encoder over the free coordinates (normalised per
-coordinate): Conv1d encoder with two stride-2 stages down to a 16-channel code at 1/4 of the frame
+coordinate; the pelvis's horizontal position and heading relative to the window's first frame): Conv1d encoder with two stride-2 stages down to a 16-channel code at 1/4 of the frame
 rate, and the mirror decoder — compression, so reconstructions are not exact and can be
 physically worse than their input.
 
@@ -24,7 +24,7 @@ rigid tendons and the paper's QP), foot skate (m/s RMS over contact points in co
 loss value. Written to ``OUT/results.json`` and ``OUT/results.md`` (and a training-curve plot).
 
 Run:  TORCHMSK_DATA=../shared/data .venv/bin/python scripts/train_with_loss.py [--out renders/train_with_loss]
-      [--pretrain 3000] [--steps 150] [--weight 0.05] [--paths polynomial|exact] [--seed 0] [--threads 2]
+      [--pretrain 6000] [--steps 150] [--weight 0.01] [--paths polynomial|exact] [--seed 0] [--threads 2]
 """
 from __future__ import annotations
 
@@ -118,10 +118,10 @@ def metrics(loss, model, q: torch.Tensor, ref: torch.Tensor, rot: torch.Tensor, 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--out", default="renders/train_with_loss")
-    ap.add_argument("--pretrain", type=int, default=3000)
+    ap.add_argument("--pretrain", type=int, default=6000)
     ap.add_argument("--steps", type=int, default=150)
     ap.add_argument("--batch", type=int, default=16)
-    ap.add_argument("--weight", type=float, default=0.05, help="weight of the physiological loss")
+    ap.add_argument("--weight", type=float, default=0.01, help="weight of the physiological loss")
     ap.add_argument("--lr", type=float, default=1e-3)
     ap.add_argument("--paths", default="polynomial", choices=["polynomial", "exact"],
                     help="muscle paths of the training loss (evaluation always uses the exact ones)")
@@ -148,9 +148,9 @@ def main() -> int:
     train, test = torch.cat(train), torch.cat(test)
     print(f"windows: {len(train)} train, {len(test)} held out ({WINDOW} frames at {FPS:g} Hz); {sizes}")
 
-    # the network sees each window's horizontal pelvis position relative to its first frame (where
-    # on the floor or treadmill a window was captured is not the motion's business)
-    horizontal = torch.tensor([model.coordinate_index[c] for c in ("pelvis_tx", "pelvis_tz")])
+    # the network sees each window's horizontal pelvis position and heading relative to its first
+    # frame (where on the floor, and facing where, a window was captured is not the motion's business)
+    horizontal = torch.tensor([model.coordinate_index[c] for c in ("pelvis_tx", "pelvis_tz", "pelvis_rotation")])
 
     def relative(x):
         offset = torch.zeros_like(x[:, :1])

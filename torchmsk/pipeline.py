@@ -136,8 +136,11 @@ def load_problem(cfg: Mapping) -> Problem:
         raise ConfigError(f"dtype must be float64 or float32, got {cfg.get('dtype')!r}")
     model = load_model(mcfg["file"], skip=mcfg.get("skip") or [], dtype=dtype)
     mus = mcfg.get("muscle") or {}
+    unknown = set(mus) - {"family", "tendon", "passive"}
+    if unknown:
+        raise ConfigError(f"model.muscle has unknown keys {sorted(unknown)}; it takes family, tendon, passive")
     muscles = HillMuscles(model.spec.muscles, family=mus.get("family", "degroote2016"),
-                          tendon=mus.get("tendon", "elastic")).to(dtype)
+                          tendon=mus.get("tendon", "elastic"), passive=bool(mus.get("passive", True))).to(dtype)
     times, q = load_motion(model, cfg["motion"])
     c = cfg.get("contact") or {}
     contact = GroundContact(model, split=c.get("split", "zmp"), margin=float(c.get("margin", 0.02)),

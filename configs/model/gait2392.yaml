@@ -4,3 +4,4 @@ skip: []
 muscle:
   family: degroote2016
   tendon: elastic
+  passive: true

@@ -4,3 +4,4 @@ skip: []                  # element tags to leave out of the model (torchmsk ins
 muscle:
   family: degroote2016    # degroote2016 (smooth, for optimisation) | thelen2003 | millard2012
   tendon: elastic         # elastic | rigid
+  passive: true           # passive fibre force in the muscle force bounds (OpenSim's SO leaves it out)

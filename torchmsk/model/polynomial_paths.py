@@ -97,7 +97,8 @@ class PolynomialPaths(nn.Module):
     def forward(self, q: torch.Tensor, *, create_graph: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
         """``q (..., n_q)`` → lengths ``(..., M)`` and moment arms ``(..., M, n_q)`` (``create_graph``
         is accepted for the exact model's signature: the polynomials are always differentiable).
-        Outside the fitted coordinate box the lengths continue linearly (C¹)."""
+        Outside the fitted coordinate box the lengths continue linearly, and far out they are
+        held within the sampled lengths' widened span (see the module doc)."""
         lead = q.shape[:-1]
         qf = q.reshape(-1, q.shape[-1])
         N = qf.shape[0]
