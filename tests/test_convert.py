@@ -242,6 +242,10 @@ def test_bad_effect_and_config_errors(data_root, tmp_path, monkeypatch, capsys):
                       *_problem_parts(data_root))
     with pytest.raises(ConfigError, match="strenght"):
         effect_list({"name": "injury", "strenght": 0.2})
+    cfg = _config(data_root)
+    cfg["model"]["muscle"]["pasive"] = False
+    with pytest.raises(ConfigError, match="pasive"):
+        pipeline.load_problem(cfg)
     rc, out = _convert(tmp_path, "effect=injury", "effect.muscles=[soleus_x]", "effect.side=null", name="bad")
     assert rc == 1 and not (out / "report.json").exists()      # no finished-looking output
     with pytest.raises(SystemExit):                               # Hydra's own message for a typo
