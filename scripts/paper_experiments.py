@@ -40,7 +40,9 @@ EXPERIMENTS = {
     "limp": ["effect=injury", "effect.strength=0.2", "effect.side=right", *LONG],
     # 30° from a level walk in one go ends in a local minimum: continuation in 5° stages
     "slope": ["effect=slope", "effect.angle_deg=30", "optim.effect_stages=6", *LONG],
-    "spring": [*KICK, "effect=spring", "optim.effect_stages=2", *LONG],
+    # a 100 N/m band, in four continuation stages, on smooth polynomial muscle paths (with the exact
+    # ones, or in two stages, Levenberg–Marquardt stalls at τ_ext RMS 1.7 N·m; 300 N/m: 5 N·m)
+    "spring": [*KICK, "effect=spring", "effect.stiffness=100", "optim.effect_stages=4", "optim.paths=polynomial", *LONG],
     # smooth polynomial muscle paths inside the optimisation: on the exact ones Levenberg–Marquardt
     # stalls where gait2392's iliacus/psoas conditional path points make lengths jump
     "fatigue": [*KICK, "effect=fatigue", "effect.repetitions=50", "effect.save=[1,20,50]", "optim.paths=polynomial"],

@@ -1,9 +1,10 @@
 """A small motion model trained with and without torchmsk.PhysiologicalLoss, measured on held-out data.
 
 Data: windows of the shared captured trials on one body (gait2392 scaled to subject01): the
-subject01 treadmill walk (IK .mot), the Hamner subject02 treadmill run (IK .mot; its arm columns
-dropped), and the CMU start-walk-stop clips 131_01 and 131_02 (BVH, cgspeed skeleton, brought onto the model by
-torchmsk's BVH IK; cached under ``--out``). All resampled to 60 Hz and low-passed at 8 Hz, cut
+subject01 treadmill walk (IK .mot) and the Hamner subject02 treadmill run (IK .mot; its arm
+columns dropped); with ``--bvh`` also the CMU start-walk-stop clips 131_01 and 131_02 (BVH,
+cgspeed skeleton, brought onto the model by torchmsk's BVH IK; cached under ``--out``), left out
+by default (see BVH_TRIALS). All resampled to 60 Hz and low-passed at 8 Hz, cut
 into 1 s windows (60 frames). Each trial's first 75 % of frames train, the rest (at least one
 window) are held out (no window crosses the split).
 
@@ -46,6 +47,12 @@ MODEL = "opensim-models/Pipelines/Gait2392_Simbody/OutputReference/subject01_sim
 TRIALS = {
     "subject01_walk": ("mot", "opensim-models/Pipelines/Gait2392_Simbody/subject01_walk1_ik.mot"),
     "hamner_run": ("mot", "opensim-models/Pipelines/Hamner/outputReference/ResultsIK/subject02_running_ik.mot"),
+}
+# Left out: the CMU start-walk-stop clips 131_01/02 (cgspeed skeleton). Their BVH IK onto gait2392
+# gives implausible subtalar, mtp and hip-rotation angles (ranges up to 3 rad, frame-to-frame jumps
+# of 0.7 rad after the 8 Hz low-pass): BVH joints do not observe those coordinates. Add them back
+# with "--bvh" once the cgspeed map constrains them.
+BVH_TRIALS = {
     "cmu_131_01_walk": ("bvh", "cmu-mocap/cmu_131_01_start_walk_stop.bvh"),
     "cmu_131_02_walk": ("bvh", "cmu-mocap/cmu_131_02_start_walk_stop.bvh"),
 }
@@ -125,6 +132,7 @@ def main() -> int:
     ap.add_argument("--lr", type=float, default=1e-3)
     ap.add_argument("--paths", default="polynomial", choices=["polynomial", "exact"],
                     help="muscle paths of the training loss (evaluation always uses the exact ones)")
+    ap.add_argument("--bvh", action="store_true", help="also train on the CMU 131 BVH walks (see BVH_TRIALS)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args()
@@ -138,7 +146,8 @@ def main() -> int:
     rot = torch.tensor([c.motion_type == "rotational" for c in model.spec.coordinates]) & free
     trans = ~rot & free
     train, test, sizes, trial_of = [], [], {}, []
-    for name, (kind, key) in TRIALS.items():
+    trial_set = {**TRIALS, **(BVH_TRIALS if args.bvh else {})}
+    for name, (kind, key) in trial_set.items():
         q = load_trial(model, kind, key, out / "cache")
         a, b = split_windows(q, stride=10)
         train.append(a)
@@ -195,7 +204,7 @@ def main() -> int:
     start_opt = opt.state_dict()
 
     results, curves, per_trial = {}, {}, {}
-    trials = {name: torch.tensor([t == name for t in trial_of]) for name in TRIALS}
+    trials = {name: torch.tensor([t == name for t in trial_of]) for name in trial_set}
     for branch, w in (("reconstruction", 0.0), ("reconstruction+physiological", args.weight)):
         net.load_state_dict(start)
         opt = torch.optim.Adam(net.parameters(), lr=args.lr)
@@ -228,11 +237,11 @@ def main() -> int:
     lines = ["| held-out windows | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
     for k, v in results.items():
         lines.append(f"| {k} | " + " | ".join(f"{v[c]:.3g}" for c in cols) + " |")
-    lines += ["", "| τ_ext RMS N·m / balance RMS N·m per held-out trial | " + " | ".join(TRIALS) + " |",
-              "|---" * (len(TRIALS) + 1) + "|"]
+    lines += ["", "| τ_ext RMS N·m / balance RMS N·m per held-out trial | " + " | ".join(trial_set) + " |",
+              "|---" * (len(trial_set) + 1) + "|"]
     for k, v in per_trial.items():
         lines.append(f"| {k} | " + " | ".join(f"{v[n]['tau_ext_rms_Nm']:.3g} / {v[n]['balance_rms_Nm']:.3g}"
-                                           for n in TRIALS) + " |")
+                                           for n in trial_set) + " |")
     table = "\n".join(lines)
     atomic_write_text(out / "results.md", table + "\n")
     print(table)
