@@ -139,8 +139,8 @@ def inverse_dynamics(model, q: torch.Tensor, qd: torch.Tensor, qdd: torch.Tensor
     w1 = u0 * th_d[..., 0:1]
     w12 = w1 + u1 * th_d[..., 1:2]
     wJ = w12 + u2 * th_d[..., 2:3]                                                 # in F
-    dwJ = (u0 * th_dd[..., 0:1] + u1 * th_dd[..., 1:2] + cross(w1, u1, dim=-1) * th_d[..., 1:2]
-           + u2 * th_dd[..., 2:3] + cross(w12, u2, dim=-1) * th_d[..., 2:3])
+    dwJ = (u0 * th_dd[..., 0:1] + u1 * th_dd[..., 1:2] + cross(w1, u1) * th_d[..., 1:2]
+           + u2 * th_dd[..., 2:3] + cross(w12, u2) * th_d[..., 2:3])
     tJ = (a[:, 3:] * th_d[..., 3:, None]).sum(-2)
     dtJ = (a[:, 3:] * th_dd[..., 3:, None]).sum(-2)
     lead = q.shape[:-1]
@@ -156,30 +156,30 @@ def inverse_dynamics(model, q: torch.Tensor, qd: torch.Tensor, qdd: torch.Tensor
     # joint adds its own relative motion to its child; the parent's terms enter the increments.
     w = model.along_paths(wJ_g)                                               # angular velocities
     wp, wc = w.index_select(-2, par), w.index_select(-2, ch)
-    al = model.along_paths(cross(wp, wJ_g, dim=-1) + dwJ_g)             # angular accelerations
+    al = model.along_paths(cross(wp, wJ_g) + dwJ_g)                           # angular accelerations
     alp, alc = al.index_select(-2, par), al.index_select(-2, ch)
     rM, rc = oM - pp, pc - oM
-    vM_rel = cross(wp, rM, dim=-1) + tJ_g                                # v_M − v_p
-    a_inc = (cross(alp, rM, dim=-1) + cross(wp, vM_rel, dim=-1) + cross(wp, tJ_g, dim=-1)
-             + dtJ_g + cross(alc, rc, dim=-1) + cross(wc, cross(wc, rc, dim=-1), dim=-1))
+    vM_rel = cross(wp, rM) + tJ_g                                              # v_M − v_p
+    a_inc = (cross(alp, rM) + cross(wp, vM_rel) + cross(wp, tJ_g)
+             + dtJ_g + cross(alc, rc) + cross(wc, cross(wc, rc)))
     a_o = model.along_paths(a_inc) - g                   # origin accelerations; gravity as ground's
     # Newton–Euler wrench of each body about the ground origin (ground's own row is zero)
     r = rotate(R, model.body_com)
     c = p + r
-    a_c = a_o + cross(al, r, dim=-1) + cross(w, cross(w, r, dim=-1), dim=-1)
+    a_c = a_o + cross(al, r) + cross(w, cross(w, r))
     force = model.body_mass[:, None] * a_c
     I_w = R @ model.body_inertia @ R.transpose(-1, -2)
-    moment = rotate(I_w, al) + cross(w, rotate(I_w, w), dim=-1) + cross(c, force, dim=-1)
+    moment = rotate(I_w, al) + cross(w, rotate(I_w, w)) + cross(c, force)
     if loads is not None:  # external loads, subtracted from the bodies they act on
         if bool((loads.body == 0).any()):
             raise ValueError("external loads cannot act on ground")
-        m_ext = cross(loads.point, loads.force, dim=-1) + loads.torque
+        m_ext = cross(loads.point, loads.force) + loads.torque
         force = force.index_add(-2, loads.body, -loads.force.expand(lead + loads.force.shape[-2:]))
         moment = moment.index_add(-2, loads.body, -m_ext.expand(lead + m_ext.shape[-2:]))
     # backward pass as sums over each joint's subtree
     f_sub, n_sub = model.over_subtrees(force), model.over_subtrees(moment)
     total_f, total_n = force.sum(-2), moment.sum(-2)
-    n_M = n_sub - cross(oM, f_sub, dim=-1)                                # about o_M
+    n_M = n_sub - cross(oM, f_sub)                                              # about o_M
     axes_w = R_WF @ torch.stack([u0, u1, u2], -1)                               # rotation axes in ground
     axes_t = R_WF @ a[:, 3:].transpose(-1, -2)
     tau_r = (axes_w * n_M[..., :, None]).sum(-2) * d1[..., :3]

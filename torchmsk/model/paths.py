@@ -233,7 +233,7 @@ class MusclePaths(nn.Module):
         g = grads[0]
         o = self._layout(kin.p.index_select(-2, self.point_body))             # body origins
         a = torch.einsum("...mpc,mpb->...mbc", g, self.point_onehot)
-        b = torch.einsum("...mpc,mpb->...mbc", cross(pts - o, g, dim=-1), self.point_onehot)
+        b = torch.einsum("...mpc,mpb->...mbc", cross(pts - o, g), self.point_onehot)
         if self.has_wrapping:
             # wrap objects move with their bodies: dl = G_p·dp + tr(G_Rᵀ dR), dR = [ω]× R
             obj_R, obj_p = leaves[1], leaves[2]
@@ -244,7 +244,7 @@ class MusclePaths(nn.Module):
                                  A[..., 0, 1] - A[..., 1, 0]], -1)
             r = obj_p - kin.p.index_select(-2, self.wrap_slot_body)
             wa = G_p.unflatten(-2, self.wrap_onehot.shape[:2])
-            wb = (cross(r, G_p, dim=-1) + axial).unflatten(-2, self.wrap_onehot.shape[:2])
+            wb = (cross(r, G_p) + axial).unflatten(-2, self.wrap_onehot.shape[:2])
             a = a.index_add(-3, self.wrap_muscles, torch.einsum("...mwc,mwb->...mbc", wa, self.wrap_onehot))
             b = b.index_add(-3, self.wrap_muscles, torch.einsum("...mwc,mwb->...mbc", wb, self.wrap_onehot))
         dl = (torch.einsum("...mbc,...bcq->...mq", a, kin.Jv)

@@ -174,10 +174,6 @@ def _dot(a: Tensor, b: Tensor) -> Tensor:
     return (a * b).sum(-1)
 
 
-def _cross(a: Tensor, b: Tensor) -> Tensor:
-    return cross(a, b)
-
-
 def _norm(v: Tensor) -> Tensor:
     return torch.sqrt(torch.clamp(_dot(v, v), min=_eps2(v)))
 
@@ -202,7 +198,7 @@ def _div(a: Tensor | float, b: Tensor, fallback: float = 0.0) -> Tensor:
 
 def _angle(u: Tensor, v: Tensor) -> Tensor:
     """Angle between two vectors in [0, pi] (acos of the normalised dot, computed stably)."""
-    return torch.atan2(_norm(_cross(u, v)), _dot(u, v))
+    return torch.atan2(_norm(cross(u, v)), _dot(u, v))
 
 
 def _dsign(x: Tensor) -> Tensor:
@@ -237,13 +233,13 @@ def _intersect_lines(p1: Tensor, p2: Tensor, p3: Tensor, p4: Tensor):
     vec2 = p4 - p3
     mag2 = _norm(vec2)
     vec2 = _normalize(vec2)
-    cp = _cross(vec1, vec2)
+    cp = cross(vec1, vec2)
     denom = _dot(cp, cp)
     ok = denom > _ROUNDOFF_ERROR
     safe = torch.where(ok, denom, torch.ones_like(denom))
     d31 = p3 - p1
-    t = _dot(d31, _cross(vec1, cp)) / safe
-    s = _dot(d31, _cross(vec2, cp)) / safe
+    t = _dot(d31, cross(vec1, cp)) / safe
+    s = _dot(d31, cross(vec2, cp)) / safe
     pint2 = p3 + t[..., None] * vec2
     pint1 = p1 + s[..., None] * vec1
     return pint1, s / mag1, pint2, t / mag2, ok
@@ -400,7 +396,7 @@ def _cylinder_tangent_candidates(pt: Tensor, axis_pt: Tensor, R: Tensor, ez: Ten
     d = R * R / dist_axis
     pp = axis_pt + d[..., None] * vv
     h = _sqrt(R * R - d * d)[..., None]
-    uu = _cross(ez, vv)
+    uu = cross(ez, vv)
     return pp + h * uu, pp - h * uu, dist_axis
 
 
@@ -411,9 +407,9 @@ def _cylinder_slide_tangents(p, s, r1, r2, p11, p22, p11_dist, p22_dist, R, far,
     axispt = mpt * ez
     l1 = _normalize(p - axispt)
     l2 = _normalize(s - axispt)
-    normal = _normalize(_cross(l1, l2))
-    vert1 = _normalize(_cross(ez, normal))
-    vert2 = _normalize(_cross(normal, ez))
+    normal = _normalize(cross(l1, l2))
+    vert1 = _normalize(cross(ez, normal))
+    vert2 = _normalize(cross(normal, ez))
     apex1 = axispt + R[..., None] * vert1
     apex2 = axispt + R[..., None] * vert2
     dist1 = _dot(mpt - apex1, mpt - apex1)
@@ -422,7 +418,7 @@ def _cylinder_slide_tangents(p, s, r1, r2, p11, p22, p11_dist, p22_dist, R, far,
     apex = _where3(far, _where3(first, apex2, apex1), _where3(first, apex1, apex2))
     uu = _normalize(p - apex)
     vv = _normalize(s - apex)
-    normal = _normalize(_cross(uu, vv))
+    normal = _normalize(cross(uu, vv))
     d = -_dot(p, normal)
     z1, z2 = p[..., 2], s[..., 2]
 
@@ -544,7 +540,7 @@ def wrap_sphere(p: Tensor, s: Tensor, radius: Tensor, quadrant: Tensor) -> Segme
     crosses = (disc >= 0) & (l1 > 0) & (l1 < 1) & (l2 > 0) & (l2 < 1) & (l1 >= l2)
 
     p1p2 = _normalize(ri)
-    n = _normalize(_cross(p1p2, _normalize(s)))
+    n = _normalize(cross(p1p2, _normalize(s)))
     r1a, r1b = _sphere_tangent_candidates(p, n, R, np1)
     r2a, r2b = _sphere_tangent_candidates(s, n, R, np2)
     n1a, n1b, n2a, n2b = (_normalize(x) for x in (r1a, r1b, r2a, r2b))
@@ -598,7 +594,7 @@ def wrap_sphere(p: Tensor, s: Tensor, radius: Tensor, quadrant: Tensor) -> Segme
 def _sphere_tangent_candidates(pt: Tensor, n: Tensor, R: Tensor, dist: Tensor):
     """Tangent points from pt to the sphere in the plane with normal n through the centre."""
     y = _normalize(-pt)
-    z = _cross(n, y)
+    z = cross(n, y)
     a1 = torch.asin(torch.clamp(R / dist, -1.0, 1.0 - float(torch.finfo(R.dtype).eps)))
     c = torch.cos(a1)[..., None]
     sn = torch.sin(a1)[..., None]
@@ -710,7 +706,7 @@ def _ellipsoid_wrap(p1, p2, a, factor, p1e, p2e, l1, l2, axis, sign, method):
     start = _where3(flip, mirrored, c1)
 
     # wrapping plane through p1, p2 and c1
-    vs = _normalize(_cross(p1p2, p1 - c1))
+    vs = _normalize(cross(p1p2, p1 - c1))
     vs4 = -_dot(vs, c1)
     r1 = _ellipsoid_tangent_point(p1, p1e, start, a, vs, vs4)
     r2 = _ellipsoid_tangent_point(p2, p2e, start, a, vs, vs4)
@@ -922,7 +918,7 @@ def _ellipsoid_tangent_point(p: Tensor, pe: Tensor, start: Tensor, a: Tensor, vs
     alpha = _div(-vs4 * nn - k, det)
     beta = _div(1.0 + vs4 * k, det)
     q0 = alpha[..., None] * vs + beta[..., None] * n_p
-    d = _cross(vs, n_p)
+    d = cross(vs, n_p)
     A = ((d / a) ** 2).sum(-1)
     B = 2.0 * (q0 * d / (a * a)).sum(-1)
     C = ((q0 / a) ** 2).sum(-1) - 1.0
@@ -1064,8 +1060,8 @@ def _ellipsoid_arc(r1, r2, a, vs, vs4, far, factor):
     ar2 = _normalize(r2 - a0)
     phi0 = _angle(ar1, ar2)
     dphi = torch.where(far, -(2 * math.pi - phi0), phi0) / n_seg
-    vsz = _normalize(_cross(ar1, ar2))
-    vsy = _cross(vsz, ar1)
+    vsz = _normalize(cross(ar1, ar2))
+    vsy = cross(vsz, ar1)
 
     j = torch.arange(k_max + 1, dtype=r1.dtype, device=r1.device)
     phi = j * dphi[..., None]  # (..., k_max + 1)
