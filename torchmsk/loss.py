@@ -101,8 +101,9 @@ class PhysiologicalLoss(nn.Module):
             model has feet (Delp-style calcn/toes bodies) — an arm welded to ground has none.
         paths: ``"exact"`` (default: the model's path geometry) or a
             :class:`~torchmsk.model.polynomial_paths.PolynomialPaths` fitted around the motions the
-            loss will see (``PolynomialPaths.fit(model, around=q_train)``): several times faster
-            forwards and backwards, within its recorded fit errors (``paths.errors``).
+            loss will see (``PolynomialPaths.fit(model, around=q_train)``): 1.5–2× faster
+            forwards and backwards on CPU (BENCHMARKS.md), within its recorded fit errors
+            (``paths.errors``).
     """
 
     def __init__(self, model, *, family: str = "degroote2016", tendon: str = "rigid",
