@@ -150,13 +150,14 @@ def closest_point_in_hull(p: torch.Tensor, pts: torch.Tensor, mask: torch.Tensor
     closest = torch.gather(c.flatten(-3, -2), -2, best[..., None, None].expand(best.shape + (1, 2)))[..., 0, :]
     # inside: no hull edge has p strictly outside. Edge (i, j) is a hull edge when every active
     # point lies on its left (cross >= 0); p is outside it when cross(ab, p - a) < 0.
-    rel = pts[..., :, None, None, :] - a[..., None, :, :, :]               # (..., K(pt), K, K, 2)
-    cr = ab[..., None, :, :, 0] * rel[..., 1] - ab[..., None, :, :, 1] * rel[..., 0]
     tol = 1e-12
-    all_left = ((cr >= -tol) | ~mask[..., :, None, None]).all(-3)        # (..., K, K)
-    edge = pair & (L2 > 0) & all_left
-    cp = ab[..., 0] * (p[..., None, None, 1] - a[..., 1]) - ab[..., 1] * (p[..., None, None, 0] - a[..., 0])
-    outside_edge = edge & (cp < -tol)
+    with torch.no_grad():   # a boolean test: no graph for the O(K³) part
+        rel = pts[..., :, None, None, :] - a[..., None, :, :, :]           # (..., K(pt), K, K, 2)
+        cr = ab[..., None, :, :, 0] * rel[..., 1] - ab[..., None, :, :, 1] * rel[..., 0]
+        all_left = ((cr >= -tol) | ~mask[..., :, None, None]).all(-3)    # (..., K, K)
+        edge = pair & (L2 > 0) & all_left
+        cp = ab[..., 0] * (p[..., None, None, 1] - a[..., 1]) - ab[..., 1] * (p[..., None, None, 0] - a[..., 0])
+        outside_edge = edge & (cp < -tol)
     n_active = mask.sum(-1)
     has_area = edge.any(-1).any(-1) & (n_active >= 3)
     inside = has_area & ~outside_edge.any(-1).any(-1)
