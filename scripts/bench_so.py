@@ -26,20 +26,9 @@ def opensim_so(model: str, motion: str, loads: str, setup: str, residuals: str, 
     import opensim as osim
     osim.Logger.setLevelString("error")
     out = tempfile.mkdtemp()
-    tool = osim.AnalyzeTool(setup, False)
-    tool.setName("walk")
-    tool.setModelFilename(model)
-    files = osim.ArrayStr()
-    files.append(residuals)
-    files.append(reserves)
-    tool.setForceSetFiles(files)
-    tool.setReplaceForceSet(False)
-    tool.setExternalLoadsFileName(loads)
-    tool.setCoordinatesFileName(motion)
-    tool.setLowpassCutoffFrequency(6.0)
-    tool.setInitialTime(0.5)
-    tool.setFinalTime(2.5)
-    tool.setResultsDir(out)
+    tool = benchlib.configure_analyze_tool(
+        osim.AnalyzeTool(setup, False), name="walk", model=model, force_sets=[residuals, reserves],
+        external_loads=loads, coordinates=motion, lowpass=6.0, t0=0.5, t1=2.5, out=out)
     so = osim.StaticOptimization.safeDownCast(tool.getAnalysisSet().get("StaticOptimization"))
     so.setStartTime(0.5)
     so.setEndTime(2.5)

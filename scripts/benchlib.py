@@ -58,3 +58,25 @@ def run_peer(script: str, args, name: str, **kwargs) -> dict | None:
         sys.stderr.write(out.stderr)
         raise RuntimeError(f"OpenSim peer {name} failed")
     return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def configure_analyze_tool(tool, *, name: str, model: str, force_sets: list[str], external_loads: str,
+                           coordinates: str, lowpass: float, t0: float, t1: float, out: str):
+    """Set an ``opensim.AnalyzeTool`` (run in the OpenSim interpreter) to analyse ``coordinates``
+    on ``model`` with extra force sets (residuals, reserves) appended and ``external_loads``,
+    over [t0, t1], results into ``out``."""
+    import opensim as osim
+    tool.setName(name)
+    tool.setModelFilename(model)
+    files = osim.ArrayStr()
+    for f in force_sets:
+        files.append(f)
+    tool.setForceSetFiles(files)
+    tool.setReplaceForceSet(False)
+    tool.setExternalLoadsFileName(external_loads)
+    tool.setCoordinatesFileName(coordinates)
+    tool.setLowpassCutoffFrequency(lowpass)
+    tool.setInitialTime(t0)
+    tool.setFinalTime(t1)
+    tool.setResultsDir(out)
+    return tool

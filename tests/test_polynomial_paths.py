@@ -11,7 +11,7 @@ import pytest
 import torch
 
 import torchmsk
-from torchmsk.model.polynomial_paths import PolynomialPaths, _exponents, _monomials
+from torchmsk.model.polynomial_paths import PolynomialPaths, _exponents, _fit_group, _monomials
 
 PIPE = "opensim-models/Pipelines/Gait2392_Simbody/"
 
@@ -123,3 +123,27 @@ def test_loss_with_polynomial_paths_is_close_to_exact(fitted):
     assert torch.allclose(a, b, rtol=0.05)
     with pytest.raises(torchmsk.ConfigError, match="paths"):
         torchmsk.PhysiologicalLoss(model, paths="polynomial")
+
+
+def test_fit_recovers_a_polynomial_path_exactly():
+    """Lengths that are a quadratic of two coordinates (analytic moment arms −∂l/∂q) are fitted
+    to round-off at degree 2, and a muscle spanning no coordinate gets its constant length."""
+    gen = torch.Generator().manual_seed(0)
+    q = 2 * torch.rand(2, 400, 3, generator=gen, dtype=torch.float64) - 1      # fit / test samples
+
+    def exact(x):
+        a, c = x[:, 0], x[:, 2]
+        l = torch.stack([0.3 + 0.1 * a - 0.05 * a * c + 0.02 * c ** 2, torch.full_like(a, 0.25)], -1)
+        r = torch.zeros(len(x), 2, 3, dtype=torch.float64)
+        r[:, 0, 0], r[:, 0, 2] = -(0.1 - 0.05 * c), -(-0.05 * a + 0.04 * c)
+        return l, r
+
+    (l0, r0), (l1, r1) = exact(q[0]), exact(q[1])
+    lo, hi = -torch.ones(3, dtype=torch.float64), torch.ones(3, dtype=torch.float64)
+    grp, err, degree = _fit_group(q[0], l0, r0, q[1], l1, r1, [0, 2], [0], lo, hi, 2, 8, 5e-4, 1e-3, ["a"])
+    assert degree == 2 and err[0]["length_max"] < 1e-12 and err[0]["moment_arm_max"] < 1e-12
+    grp, err, degree = _fit_group(q[0], l0, r0, q[1], l1, r1, [], [1], lo, hi, 2, 8, 5e-4, 1e-3, ["b"])
+    assert degree == 0 and err[0]["length_max"] < 1e-12 and err[0]["moment_arm_rms"] == 0.0
+    paths = PolynomialPaths(["b"], 3, [grp], {})
+    l, r = paths(q[1])
+    assert torch.allclose(l[:, 0], torch.full((400,), 0.25, dtype=torch.float64)) and (r == 0).all()

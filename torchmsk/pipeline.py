@@ -380,41 +380,37 @@ def _convert(problem, muscles, world, settings, q_init, q_ref, footprints, knot_
     """Convert; with ``problem.paths`` (``optim.paths=polynomial``) the optimisation runs on the
     polynomial paths and the start and the result are then evaluated on the exact ones, so every
     reported number is the exact model's."""
-    def converter(paths, s):
+    def convert(paths, s, traj):
         feas = Feasibility(problem.model, muscles, problem.contact, gravity=world.gravity,
                            loads=world.loads, paths=paths)
-        return MotionConverter(feas, s)
+        return MotionConverter(feas, s).convert(problem.times, q_init, q_ref, problem.phases, footprints,
+                                                knot_spacing=knot_spacing, trajectory=traj, label=label)
 
-    def evaluate(traj):
-        s = copy.copy(settings)
-        s.adam_steps = s.lm_steps = s.lbfgs_steps = 0
-        s.progress = False
-        return converter(None, s).convert(problem.times, q_init, q_ref, problem.phases, footprints,
-                                          knot_spacing=knot_spacing, trajectory=traj, label=label)
+    if problem.paths is None or not (settings.adam_steps or settings.lm_steps or settings.lbfgs_steps):
+        return convert(None, settings, trajectory)
+    start = convert(None, _no_steps(settings), copy.deepcopy(trajectory) if trajectory is not None
+                    else BSplineTrajectory.fit(problem.times, q_init, knot_spacing=knot_spacing))
+    conv = convert(problem.paths, settings, trajectory)
+    final = convert(None, _no_steps(settings), conv.trajectory)
+    final.J_initial, final.objective_initial = start.J_final, start.objective_final
+    final.iterations, final.wall_s = conv.iterations, conv.wall_s + start.wall_s + final.wall_s
+    final.history = conv.history
+    return final
 
-    if problem.paths is not None and (settings.adam_steps or settings.lm_steps or settings.lbfgs_steps):
-        start = evaluate(copy.deepcopy(trajectory) if trajectory is not None
-                         else BSplineTrajectory.fit(problem.times, q_init, knot_spacing=knot_spacing))
-        conv = converter(problem.paths, settings).convert(
-            problem.times, q_init, q_ref, problem.phases, footprints, knot_spacing=knot_spacing,
-            trajectory=trajectory, label=label)
-        final = evaluate(conv.trajectory)
-        final.J_initial, final.objective_initial = start.J_final, start.objective_final
-        final.iterations, final.wall_s = conv.iterations, conv.wall_s + start.wall_s + final.wall_s
-        final.history = conv.history
-        return final
-    return converter(None, settings).convert(
-        problem.times, q_init, q_ref, problem.phases, footprints, knot_spacing=knot_spacing,
-        trajectory=trajectory, label=label)
+
+def _no_steps(settings: ConvertSettings) -> ConvertSettings:
+    """The settings with every optimiser stage off: a conversion that only evaluates."""
+    s = copy.copy(settings)
+    s.adam_steps = s.lm_steps = s.lbfgs_steps = 0
+    s.progress = False
+    return s
 
 
 def _evaluate(problem, muscles, world, settings, trajectory) -> Conversion:
     """A finished stage restored from a checkpoint: its terms recomputed (no optimisation)."""
-    s = copy.copy(settings)
-    s.adam_steps = s.lm_steps = s.lbfgs_steps = 0
-    s.progress = False
     q = trajectory()[0].detach()
-    return _convert(problem, muscles, world, s, q, q, problem.footprints, 0.05, trajectory=trajectory)
+    return _convert(problem, muscles, world, _no_steps(settings), q, q, problem.footprints, 0.05,
+                    trajectory=trajectory)
 
 
 def run(cfg, run_dir: str | os.PathLike) -> dict:

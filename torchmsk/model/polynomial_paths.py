@@ -37,6 +37,7 @@ __all__ = ["PolynomialPaths"]
 log = logging.getLogger("torchmsk.paths")
 
 SPAN_THRESHOLD = 1e-5   # m: a muscle spans a coordinate if its moment arm exceeds this somewhere
+_GROUP_KEYS = ("coordinates", "muscles", "exponents", "coefficients", "center", "half", "length_bounds")
 
 
 def _exponents(k: int, degree: int) -> torch.Tensor:
@@ -59,9 +60,9 @@ def _monomials(u: torch.Tensor, E: torch.Tensor) -> tuple[torch.Tensor, torch.Te
     var = torch.arange(k, device=u.device).expand_as(E)
     f, df = pw[:, var, E], dpw[:, var, E]                                # (N, P, k)
     phi = f.prod(-1)
-    eye = torch.eye(k, dtype=torch.bool, device=u.device)
     if k == 0:
         return phi, phi.new_zeros(N, 0, phi.shape[-1])
+    eye = torch.eye(k, dtype=torch.bool, device=u.device)
     dphi = torch.stack([torch.where(eye[j], df, f).prod(-1) for j in range(k)], 1)
     return phi, dphi
 
@@ -81,18 +82,15 @@ class PolynomialPaths(nn.Module):
     def __init__(self, names: list[str], n_q: int, groups: list[dict], errors: dict):
         super().__init__()
         self.names, self.n_q, self.errors = list(names), int(n_q), errors
-        self._groups = []
-        order = []
+        self.n_groups = len(groups)
         for g, grp in enumerate(groups):
-            for key in ("coordinates", "muscles", "exponents", "coefficients", "center", "half", "length_bounds"):
+            for key in _GROUP_KEYS:
                 self.register_buffer(f"g{g}_{key}", grp[key])
-            order += grp["muscles"].tolist()
-            self._groups.append(g)
-        self.register_buffer("order", torch.argsort(torch.tensor(order, dtype=torch.long)))
+        order = torch.cat([grp["muscles"].cpu() for grp in groups]) if groups else torch.zeros(0, dtype=torch.long)
+        self.register_buffer("order", torch.argsort(order))
 
     def _group(self, g: int) -> tuple[torch.Tensor, ...]:
-        return tuple(getattr(self, f"g{g}_{k}") for k in
-                     ("coordinates", "muscles", "exponents", "coefficients", "center", "half", "length_bounds"))
+        return tuple(getattr(self, f"g{g}_{k}") for k in _GROUP_KEYS)
 
     def forward(self, q: torch.Tensor, *, create_graph: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
         """``q (..., n_q)`` → lengths ``(..., M)`` and moment arms ``(..., M, n_q)`` (``create_graph``
@@ -103,7 +101,7 @@ class PolynomialPaths(nn.Module):
         qf = q.reshape(-1, q.shape[-1])
         N = qf.shape[0]
         ls, rs = [], []
-        for g in self._groups:
+        for g in range(self.n_groups):
             coords, _, E, C, center, half, bounds = self._group(g)
             u = (qf.index_select(-1, coords) - center) / half
             inside = u.clamp(-1.0, 1.0)          # beyond the fitted box: continued linearly
@@ -183,15 +181,14 @@ class PolynomialPaths(nn.Module):
             by_coords.setdefault(tuple(span[m].nonzero().flatten().tolist()), []).append(m)
         groups, errors = [], {}
         for coords, muscles in by_coords.items():
-            grp, err = _fit_group(q_fit, l_fit, r_fit, q_test, l_test, r_test, list(coords), muscles,
+            grp, err, degree = _fit_group(q_fit, l_fit, r_fit, q_test, l_test, r_test, list(coords), muscles,
                                   lo, hi, min_degree, max_degree, length_tolerance, moment_arm_tolerance,
                                   [names[i] for i in muscles])
             groups.append({k: (v.to(device=device, dtype=dtype) if v.is_floating_point() else v.to(device))
                            for k, v in grp.items()})
             coord_names = [model.coordinate_names[c] for c in coords]
             for m, e in zip(muscles, err):
-                errors[names[m]] = {**e, "coordinates": coord_names, "degree": int(grp["exponents"].sum(-1).max())
-                                    if len(grp["exponents"]) else 0}
+                errors[names[m]] = {**e, "coordinates": coord_names, "degree": degree}
         out = cls(names, model.n_q, groups, errors)
         w = out.worst
         log.info("polynomial paths: %d muscles in %d coordinate groups; held-out worst RMS: length "
@@ -200,48 +197,51 @@ class PolynomialPaths(nn.Module):
         return out
 
 
+def _rms_max(x: torch.Tensor) -> tuple[float, float]:
+    """RMS and largest magnitude of ``x`` (0, 0 when empty: a muscle spanning no coordinate)."""
+    return (float(x.pow(2).mean().sqrt()), float(x.abs().max())) if x.numel() else (0.0, 0.0)
+
+
 def _fit_group(q_fit, l_fit, r_fit, q_test, l_test, r_test, coords, muscles, lo, hi,
-               min_degree, max_degree, length_tol, arm_tol, names) -> tuple[dict, list[dict]]:
+               min_degree, max_degree, length_tol, arm_tol, names) -> tuple[dict, list[dict], int]:
     """Least-squares fit of one group's lengths and moment arms, degree raised until the held-out
-    errors meet the tolerances; float64 throughout."""
+    errors meet the tolerances; float64 throughout. Returns the group's buffers, each muscle's
+    held-out errors and the degree."""
     c = torch.tensor(coords, dtype=torch.long)
     m = torch.tensor(muscles, dtype=torch.long)
-    center = (lo[c] + hi[c]) / 2 if len(coords) else torch.zeros(0, dtype=torch.float64)
-    half = ((hi[c] - lo[c]) / 2).clamp(min=1e-9) if len(coords) else torch.zeros(0, dtype=torch.float64)
     k = len(coords)
-
-    def design(q):
-        u = (q[:, c] - center) / half
-        return u
-
+    center, half = (lo[c] + hi[c]) / 2, ((hi[c] - lo[c]) / 2).clamp(min=1e-9)
+    u_fit, u_test = (q_fit[:, c] - center) / half, (q_test[:, c] - center) / half
+    r_fit_g = r_fit[:, m][:, :, c].transpose(-1, -2)                       # (S, k, M_g)
+    r_test_g = r_test[:, m][:, :, c].transpose(-1, -2)
     best = None
     for degree in range(min_degree if k else 0, (max_degree if k else 0) + 1):
         E = _exponents(k, degree)
-        phi, dphi = _monomials(design(q_fit), E)
+        phi, dphi = _monomials(u_fit, E)
         # rows: lengths, then −∂l/∂q_j for each spanned coordinate (both in metres)
         A = torch.cat([phi] + [-dphi[:, j] / half[j] for j in range(k)], 0)
-        B = torch.cat([l_fit[:, m]] + [r_fit[:, m, c[j]] for j in range(k)], 0)
+        B = torch.cat([l_fit[:, m]] + [r_fit_g[:, j] for j in range(k)], 0)
         C = torch.linalg.lstsq(A, B, driver="gelsd").solution                 # (P, M_g)
-        phi_t, dphi_t = _monomials(design(q_test), E)
+        phi_t, dphi_t = _monomials(u_test, E)
         el = phi_t @ C - l_test[:, m]                                          # (S, M_g)
-        er = (-(dphi_t @ C) / half[:, None] if k else phi_t.new_zeros(len(phi_t), 0, len(muscles)))
-        er = er - r_test[:, m][:, :, c].transpose(-1, -2) if k else er        # (S, k, M_g)
-        err = [{"length_rms": float(el[:, i].pow(2).mean().sqrt()), "length_max": float(el[:, i].abs().max()),
-                "moment_arm_rms": float(er[:, :, i].pow(2).mean().sqrt()) if k else 0.0,
-                "moment_arm_max": float(er[:, :, i].abs().max()) if k else 0.0}
-               for i in range(len(muscles))]
+        er = -(dphi_t @ C) / half[:, None] - r_test_g                          # (S, k, M_g)
+        err = []
+        for i in range(len(muscles)):
+            (l_rms, l_max), (r_rms, r_max) = _rms_max(el[:, i]), _rms_max(er[:, :, i])
+            err.append({"length_rms": l_rms, "length_max": l_max, "moment_arm_rms": r_rms,
+                        "moment_arm_max": r_max})
         worst = max(max(e["length_rms"] / length_tol, e["moment_arm_rms"] / arm_tol) for e in err)
         if best is None or worst < best[0]:
-            best = (worst, E, C, err)
+            best = (worst, E, C, err, degree)
         if worst <= 1.0:
             break
-    _, E, C, err = best
-    if not math.isfinite(best[0]) or best[0] > 1.0:
+    worst, E, C, err, degree = best
+    if not math.isfinite(worst) or worst > 1.0:
         log.warning("polynomial paths: %s miss the tolerances at degree %d (worst %.2g x tolerance)",
-                    ", ".join(names), int(E.sum(-1).max()) if len(E) else 0, best[0])
+                    ", ".join(names), degree, worst)
     lm = l_fit[:, m]
     lmin, lmax = lm.min(0).values, lm.max(0).values
     bounds = torch.stack([torch.maximum(lmin - 0.5 * (lmax - lmin), 0.5 * lmin),
                           lmax + 0.5 * (lmax - lmin)])                                # (2, M_g)
     return {"coordinates": c, "muscles": m, "exponents": E, "coefficients": C, "center": center,
-            "half": half, "length_bounds": bounds}, err
+            "half": half, "length_bounds": bounds}, err, degree
