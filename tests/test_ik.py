@@ -254,7 +254,12 @@ def test_cli_markers_and_bvh(tmp_path, data_root, s01, s01_ik):
               scale_set=None, marker_set=None)
     assert cli.run(argparse.Namespace(**ns)) == 0
     q = torchmsk.read_motion(out).to_model(s01)
-    assert torch.allclose(q, s01_ik.q[:len(q)], atol=1e-6)
+    setup = read_ik_setup(data_root / S01 / "subject01_Setup_IK.xml")
+    lib = run_ik(s01, read_trc(setup.marker_file), setup.marker_weights, setup.coordinate_tasks,
+                 time_range=(0.5, 0.7))
+    assert torch.allclose(q, lib.q, atol=1e-6)                     # the .mot keeps 1e-8 rad
+    # and the same frames of the whole trial's solve, to within the convergence tolerance
+    assert float((q - s01_ik.q[:len(q)]).abs().max()) < np.deg2rad(0.05)
     m = torchmsk.load_model(data_root / "opensim-models/Models/Gait2392_Simbody/gait2392_thelen2003muscle.osim")
     bvh = read_bvh(data_root / "cmu-mocap/cmu_10_01_soccer_kick_poserskel.bvh")
     bvh.motion = bvh.motion[400:430:10]

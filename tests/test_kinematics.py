@@ -42,6 +42,26 @@ def test_jacobians_match_finite_differences(data_root, key):
         assert torch.allclose(w, kin.Jw[..., i], atol=1e-8), model.coordinate_names[i]
 
 
+@pytest.mark.parametrize("key", [GAIT, RAJAGOPAL, ARM])
+def test_point_kinematics_match_finite_differences(data_root, key):
+    """Model.point_kinematics (Jacobians straight from the joint axes) against central
+    differences of the points' positions, on every model marker (couplers included)."""
+    model = torchmsk.load_model(data_root / key)
+    q = model.enforce_couplers(_random_pose(model, 3, seed=1))
+    body, local = model.marker_body, model.marker_local
+    q_out, x, J = model.point_kinematics(q, body, local)
+    assert torch.allclose(x, model.markers(q), atol=1e-14)
+    h = 1e-6
+    for i in range(model.n_q):
+        if model.dependent[i]:
+            assert float(J[..., i].abs().max()) == 0.0     # folded into the independent column
+            continue
+        dq = torch.zeros(model.n_q, dtype=torch.float64)
+        dq[i] = h
+        v = (model.markers(q + dq) - model.markers(q - dq)) / (2 * h)
+        assert torch.allclose(v, J[..., i], atol=1e-8), model.coordinate_names[i]
+
+
 def test_ground_is_identity_and_rotations_orthonormal(data_root):
     model = torchmsk.load_model(data_root / GAIT)
     R, p = model.body_poses(_random_pose(model, 4))

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import torch
 
-from ..model.kinematics import axis_angle_matrix, cross, rotate, skew
+from ..model.kinematics import cross, rotate, skew
 
 __all__ = ["inverse_dynamics", "Dynamics", "coupled_derivatives", "BodyLoads", "mass_matrix", "fold_generalized"]
 
@@ -129,9 +129,7 @@ def inverse_dynamics(model, q: torch.Tensor, qd: torch.Tensor, qdd: torch.Tensor
                        d2[..., 3:] * qd_t ** 2 + d1[..., 3:] * qdd_t], -1)
 
     a = model.joint_axes                                                           # (nj, 6, 3)
-    R1 = axis_angle_matrix(a[:, 0], v[..., 0])
-    R12 = R1 @ axis_angle_matrix(a[:, 1], v[..., 1])
-    R_FM = R12 @ axis_angle_matrix(a[:, 2], v[..., 2])
+    R1, R12, R_FM = model.joint_rotations(v[..., :3])
     p_FM = (v[..., 3:, None] * a[:, 3:]).sum(-2)
     u0 = a[:, 0].expand(R1.shape[:-1])
     u1 = rotate(R1, a[:, 1])

@@ -11,13 +11,12 @@ __all__ = ["cross", "skew", "axis_angle_matrix", "compose", "invert", "apply", "
 
 
 def cross(a: torch.Tensor, b: torch.Tensor, dim: int = -1) -> torch.Tensor:
-    """``a × b`` of broadcastable ``(..., 3)`` vectors (component-wise: on CPU several times
-    faster than ``torch.linalg.cross``, forwards and backwards)."""
-    if dim != -1:
-        raise ValueError("cross works on the last dimension")
-    a0, a1, a2 = a.unbind(-1)
-    b0, b1, b2 = b.unbind(-1)
-    return torch.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], -1)
+    """``a × b`` of broadcastable vectors with their 3 components on ``dim`` (component-wise: on
+    CPU several times faster than ``torch.linalg.cross``, forwards and backwards; ``dim=-2`` on
+    ``(..., 3, n)`` layouts keeps every component contiguous)."""
+    a0, a1, a2 = a.unbind(dim)
+    b0, b1, b2 = b.unbind(dim)
+    return torch.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], dim)
 
 
 def skew(v: torch.Tensor) -> torch.Tensor:

@@ -25,7 +25,7 @@ from torch import nn
 
 from ..errors import ModelError, MotionError
 from .functions import FunctionBank
-from .kinematics import apply, axis_angle_matrix, compose, rotate, skew
+from .kinematics import apply, compose, cross, rotate, skew
 from .osim import read_osim
 from .paths import MusclePaths
 from .spec import ModelSpec
@@ -90,7 +90,16 @@ class Model(nn.Module):
                                                          dtype=torch.long).reshape(-1))
         self.register_buffer("_lin_column", torch.tensor([c for row in cols for c in row[3:]],
                                                          dtype=torch.long).reshape(-1))
+        # the axes that move with a coordinate, for point Jacobians straight from the axes
+        # (:meth:`point_kinematics`): their joint, slot (0-2 rotation, 3-5 translation), coordinate
+        moving = [(j, k, inputs[6 * j + k]) for j in range(nj) for k in range(6) if inputs[6 * j + k] >= 0]
+        for name, col in (("_axis_joint", 0), ("_axis_slot", 1), ("_axis_coordinate", 2)):
+            self.register_buffer(name, torch.tensor([m[col] for m in moving], dtype=torch.long))
         self.register_buffer("joint_axes", torch.tensor(axes, dtype=f64))
+        # Rodrigues' constant parts for the three rotation axes of every joint: K = [a]x and K^2
+        K = skew(self.joint_axes[:, :3])                                    # (nj, 3, 3, 3)
+        self.register_buffer("_axis_K", K)
+        self.register_buffer("_axis_KK", K @ K)
         self.register_buffer("parent_R", torch.tensor(parent_R, dtype=f64))
         self.register_buffer("parent_p", torch.tensor(parent_p, dtype=f64))
         self.register_buffer("child_R", torch.tensor(child_R, dtype=f64))
@@ -110,6 +119,8 @@ class Model(nn.Module):
             for k, j in enumerate(level):
                 position[child_body[j]] = k
             order += [child_body[j] for j in level]
+        self.register_buffer("_joints_by_level", torch.tensor([j for level in self._levels for j in level],
+                                                              dtype=torch.long))
         rank = {b: i for i, b in enumerate(order)}
         self.register_buffer("_body_order", torch.tensor([rank[b] for b in range(len(order))],
                                                          dtype=torch.long))
@@ -265,15 +276,25 @@ class Model(nn.Module):
         return torch.maximum(torch.minimum(q, hi), lo)
 
     # ---- kinematics ---------------------------------------------------------------------------------
+    def joint_rotations(self, angles: torch.Tensor
+                        ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Every joint's successive body-fixed rotations by ``angles (..., nj, 3)`` about its three
+        rotation axes: ``R1``, ``R1 R2`` and ``R1 R2 R3`` ``(..., nj, 3, 3)`` (Rodrigues)."""
+        s = torch.sin(angles)[..., None, None]
+        c = torch.cos(angles)[..., None, None]
+        eye = torch.eye(3, dtype=angles.dtype, device=angles.device)
+        Rk = eye + s * self._axis_K + (1.0 - c) * self._axis_KK            # (..., nj, 3, 3, 3)
+        R1 = Rk[..., 0, :, :]
+        R12 = R1 @ Rk[..., 1, :, :]
+        return R1, R12, R12 @ Rk[..., 2, :, :]
+
     def _joint_motion(self, q: torch.Tensor, jacobians: bool):
         """Per-joint transform F->M pieces: rotation, translation and (optionally) the joint's
         angular and linear velocity per unit coordinate speed, expressed in F."""
         vals = self.joint_functions(q, order=1 if jacobians else 0)
         v = vals[0].unflatten(-1, (-1, 6))                                  # (..., nj, 6)
         a = self.joint_axes                                                 # (nj, 6, 3)
-        R1 = axis_angle_matrix(a[:, 0], v[..., 0])
-        R12 = R1 @ axis_angle_matrix(a[:, 1], v[..., 1])
-        R = R12 @ axis_angle_matrix(a[:, 2], v[..., 2])
+        R1, R12, R = self.joint_rotations(v[..., :3])
         t = (v[..., 3:, None] * a[:, 3:]).sum(-2)                            # in F
         if not jacobians:
             return R, t, None, None
@@ -337,9 +358,12 @@ class Model(nn.Module):
         lead = R_FM.shape[:-3]
         Rs = [torch.eye(3, dtype=R_FM.dtype, device=R_FM.device).expand(lead + (1, 3, 3))]
         ps = [p_FM.new_zeros(lead + (1, 3))]
-        for level, lpar in self.levels:
+        sizes = [len(level) for level in self._levels]
+        R_lv = R_PC.index_select(-3, self._joints_by_level).split(sizes, -3)
+        p_lv = p_PC.index_select(-2, self._joints_by_level).split(sizes, -2)
+        for (_, lpar), R_l, p_l in zip(self.levels, R_lv, p_lv):
             Rp, pp = Rs[-1].index_select(-3, lpar), ps[-1].index_select(-2, lpar)
-            Rc, pc = compose(Rp, pp, R_PC.index_select(-3, level), p_PC.index_select(-2, level))
+            Rc, pc = compose(Rp, pp, R_l, p_l)
             Rs.append(Rc)
             ps.append(pc)
         return self.join_levels(Rs, -3), self.join_levels(ps, -2)
@@ -389,6 +413,48 @@ class Model(nn.Module):
         """Jacobians ``(..., n, 3, n_q)`` of points ``x`` (..., n, 3) in ground fixed on ``body`` (n,)."""
         r = x - kin.p.index_select(-2, body)
         return kin.Jv.index_select(-3, body) - skew(r) @ kin.Jw.index_select(-3, body)
+
+    def point_kinematics(self, q: torch.Tensor, body: torch.Tensor, local: torch.Tensor
+                         ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Points fixed on bodies and their Jacobians, without every body's Jacobian.
+
+        The same numbers as :meth:`kinematics` with ``jacobians=True`` followed by
+        :meth:`point_jacobians`, built straight from the joint axes: the column of coordinate
+        ``k`` for a point ``x`` on body ``b`` sums, over the axes on the joints above ``b`` that
+        move with ``k``, ``w_a × (x − o_a)`` (rotation about axis ``w_a`` centred at ``o_a``) or
+        ``t_a`` (translation). Several times cheaper for a few dozen points (inverse kinematics).
+
+        Args:
+            q: ``(..., n_q)`` coordinates; couplers are enforced first.
+            body: ``(n,)`` body indices; local: ``(n, 3)`` or ``(..., n, 3)`` body-frame points.
+        Returns:
+            ``q`` with couplers enforced, points in ground ``(..., n, 3)`` and their Jacobians
+            ``(..., n, 3, n_q)`` with respect to the independent coordinates.
+        """
+        self.check_q(q)
+        q = self.enforce_couplers(q)
+        R_FM, p_FM, w, lin = self._joint_motion(q, True)
+        R, p = self.compose_tree(R_FM, p_FM)
+        x = self.points_in_ground(R, p, body, local)
+        R_WF, o_M = self.joint_frames(R, p, p_FM)
+        # in a (..., 3, axes) layout: every component a contiguous row
+        axes = (R_WF @ torch.cat([w, lin], -1)).transpose(-3, -2)           # (..., 3, nj, 6) in ground
+        axes = axes.flatten(-2).index_select(-1, 6 * self._axis_joint + self._axis_slot)  # (..., 3, A)
+        rotation = (self._axis_slot < 3).to(x.dtype)
+        omega = axes * rotation
+        centre = o_M.index_select(-2, self._axis_joint).transpose(-1, -2)   # (..., 3, A)
+        # w × (x − o) + t, with w = 0 for translation axes and t = 0 for rotation axes
+        shift = axes * (1.0 - rotation) - cross(omega, centre, -2)
+        # only the (point, axis) pairs where the axis lies on the point's path to ground
+        on_path = self.ancestry.index_select(0, body).index_select(1, self._axis_joint)  # (n, A)
+        point, axis = torch.nonzero(on_path, as_tuple=True)                 # (P,), (P,)
+        cols = cross(omega.index_select(-1, axis), x.transpose(-1, -2).index_select(-1, point), -2) \
+            + shift.index_select(-1, axis)                                   # (..., 3, P)
+        n = x.shape[-2]
+        slot = point * self.n_q + self._axis_coordinate.index_select(0, axis)
+        J = x.new_zeros(x.shape[:-2] + (3, n * self.n_q)).index_add(-1, slot, cols)
+        J = J.unflatten(-1, (n, self.n_q)).transpose(-3, -2)                # (..., n, 3, n_q)
+        return q, x, self.fold_couplers(q, J)
 
     def points_in_ground(self, R: torch.Tensor, p: torch.Tensor, body: torch.Tensor,
                          local: torch.Tensor) -> torch.Tensor:

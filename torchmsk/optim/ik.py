@@ -25,8 +25,8 @@ per-frame blocks (still batched over frames), steps accepted on the total object
 
 Warm starts (``warm_start=True``), instead of OpenSim's frame-after-frame sequence: the first frame
 is solved from several headings of the root (the model may face any way in the lab) and random
-poses, the root's six coordinates of every frame are then fitted alone from that solution (a few
-iterations), then all coordinates of all frames; finally frames whose error stands out (against the running median, or against both
+poses; every eighth frame is then solved from that solution (the root's six coordinates alone
+for a few iterations, then all), and all frames from those solutions interpolated in time; finally frames whose error stands out (against the running median, or against both
 neighbours) are re-solved from the nearest trusted frame's solution on either side, sweep after
 sweep (local minima left by the batched start).
 """
@@ -87,10 +87,10 @@ def model_marker_points(model, names) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def _points(model, q, body, local, jacobians: bool):
-    kin = model.kinematics(q, jacobians=jacobians)
-    x = model.points_in_ground(kin.R, kin.p, body, local)
-    J = model.point_jacobians(kin, body, x) if jacobians else None
-    return kin.q, x, J
+    if jacobians:
+        return model.point_kinematics(q, body, local)
+    kin = model.kinematics(q)
+    return kin.q, model.points_in_ground(kin.R, kin.p, body, local), None
 
 
 def marker_errors(model, q: torch.Tensor, targets: torch.Tensor, body: torch.Tensor,
@@ -175,6 +175,16 @@ def _lm(model, q: torch.Tensor, prob: _Problem, free: torch.Tensor, iterations: 
             step = torch.where(bad[:, None], torch.linalg.lstsq(A, rhs[..., None]).solution[..., 0],
                                step)
         step = step * m
+        # converged where the (nearly undamped) Gauss–Newton model predicts a negligible
+        # decrease: no trial evaluation needed
+        predicted = -(ga * step).sum(-1) - 0.5 * (step * (Hm @ step[..., None])[..., 0]).sum(-1)
+        settled = (predicted <= tolerance * (cost[idx] + 1e-12)) & (mua <= 1e-2)
+        if bool(settled.any()):
+            converged = converged.index_copy(0, idx, settled)
+            keep = torch.nonzero(~settled)[:, 0]
+            if len(keep) == 0:
+                break
+            idx, qa, ga, Ha, mua, step = idx[keep], qa[keep], ga[keep], Ha[keep], mua[keep], step[keep]
         trial = torch.minimum(torch.maximum(qa + step, prob.lo), prob.hi)
         qt, ct, gt, Ht = _evaluate(model, model.enforce_couplers(trial), prob, frames[idx])
         ca = cost[idx]
@@ -340,7 +350,7 @@ def solve_ik(model, targets: torch.Tensor, body: torch.Tensor, local: torch.Tens
              weights: torch.Tensor | None = None, *, coordinates: CoordinateTargets | None = None,
              q0: torch.Tensor | None = None, fixed: list[str] | tuple[str, ...] = (),
              bounds: str = "clamped", smoothness: float = 0.0, max_iterations: int = 40,
-             tolerance: float = 1e-8, warm_start: bool = True, repair_sweeps: int = 6
+             tolerance: float = 1e-6, warm_start: bool = True, repair_sweeps: int = 6
              ) -> IKResult:
     """Fit model coordinates to point targets in every frame (see the module docstring).
 
@@ -417,7 +427,8 @@ def solve_ik(model, targets: torch.Tensor, body: torch.Tensor, local: torch.Tens
     # frames alone first (warm start, batched solve, repairs), then the smoothness coupling
     alone = _Problem(prob.targets, prob.body, prob.local, prob.sqrt_w, prob.coords, lo, hi, 0.0)
     if warm_start and T > 0:
-        q, iterations = _warm_start(model, q, alone, free)
+        q, iterations = _warm_start(model, q, alone, free, iterations=max_iterations,
+                                    tolerance=tolerance)
     q, cost, converged, it = _lm(model, q, alone, free, max_iterations, tolerance)
     iterations += it
     for _ in range(repair_sweeps if warm_start else 0):
@@ -467,8 +478,19 @@ def _starts(q: torch.Tensor, prob: _Problem, free: torch.Tensor, heading: int | 
     return torch.minimum(torch.maximum(starts, prob.lo), prob.hi)
 
 
+def _interpolate_frames(q: torch.Tensor, rows: torch.Tensor, T: int) -> torch.Tensor:
+    """Coordinates ``q (R, n)`` known at increasing frame indices ``rows (R,)`` (first 0, last
+    ``T - 1``), linearly interpolated to every frame: ``(T, n)``."""
+    t = torch.arange(T, device=q.device)
+    hi = torch.searchsorted(rows, t).clamp(1, len(rows) - 1)
+    lo = hi - 1
+    u = ((t - rows[lo]).to(q.dtype) / (rows[hi] - rows[lo]).to(q.dtype))[:, None]
+    return q[lo] + u * (q[hi] - q[lo])
+
+
 def _warm_start(model, q: torch.Tensor, prob: _Problem, free: torch.Tensor, n_random: int = 12,
-                root_iterations: int = 4):
+                root_iterations: int = 4, stride: int = 8, iterations: int = 40,
+                tolerance: float = 1e-8):
     root, heading = _root_coordinates(model)
     root_free = torch.zeros_like(free)
     root_free[root] = True
@@ -476,8 +498,8 @@ def _warm_start(model, q: torch.Tensor, prob: _Problem, free: torch.Tensor, n_ra
     t0 = _first_frame(prob)
     starts = _starts(q[t0], prob, free, heading, n_random, root)
     rows = torch.full((len(starts),), t0, dtype=torch.long, device=q.device)
-    starts, _, _, i1 = _lm(model, starts, prob, root_free, 10, 1e-8, rows)
-    starts, cost, _, i2 = _lm(model, starts, prob, free, 40, 1e-10, rows)
+    starts, _, _, i1 = _lm(model, starts, prob, root_free, 4, 1e-6, rows)
+    starts, cost, _, i2 = _lm(model, starts, prob, free, 8, 1e-6, rows)
     best = starts[int(torch.argmin(cost))].clone()
     # a start may land whole turns away: take the angle equivalent nearest the initial guess
     turn = _angles(model) & free
@@ -490,9 +512,17 @@ def _warm_start(model, q: torch.Tensor, prob: _Problem, free: torch.Tensor, n_ra
     _, _, _, H = _evaluate(model, best[None], prob, rows1)
     blind = torch.diagonal(H[0]) <= 1e-14
     best = torch.where(blind, q[t0], best)
-    q = best.expand_as(q).clone()
-    q, _, _, i3 = _lm(model, q, prob, root_free, root_iterations, 1e-6)
-    return q, i1 + i2 + i3
+    # every stride-th frame (and the last) from that solution: the root alone first, then all;
+    # the other frames start from these solutions interpolated
+    T = q.shape[0]
+    rows = torch.unique(torch.cat([torch.arange(0, T, stride, device=q.device),
+                                   torch.tensor([T - 1], device=q.device)]))
+    qc = best.expand(len(rows), -1).clone()
+    qc, _, _, i3 = _lm(model, qc, prob, root_free, root_iterations, 1e-6, rows)
+    qc, _, _, i4 = _lm(model, qc, prob, free, iterations, max(tolerance, 1e-4), rows)
+    q = _interpolate_frames(qc, rows, T) if T > 1 else qc
+    q = model.enforce_couplers(torch.minimum(torch.maximum(q, prob.lo), prob.hi))
+    return q, i1 + i2 + i3 + i4
 
 
 def _suspects(cost: torch.Tensor, window: int = 31, factor: float = 4.0) -> torch.Tensor:
