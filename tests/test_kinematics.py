@@ -112,3 +112,22 @@ def test_wrong_q_shape(data_root):
     model = torchmsk.load_model(data_root / GAIT)
     with pytest.raises(torchmsk.MotionError, match="23 coordinates"):
         model.body_poses(torch.zeros(5, 22, dtype=torch.float64))
+
+
+@pytest.mark.parametrize("n", [4, 20_000])
+def test_cross_and_matmul_helpers_match_torch(n):
+    """kinematics.cross (both the small-operand and the component-wise branch, broadcasting
+    ranks, dim=-2) and kinematics.matmul (constant operands) against torch's own."""
+    from torchmsk.model.kinematics import cross, matmul, rotate
+    g = torch.Generator().manual_seed(0)
+    a = torch.randn(n, 1, 3, generator=g, dtype=torch.float64)
+    b = torch.randn(5, 3, generator=g, dtype=torch.float64)
+    ref = torch.linalg.cross(a, b.expand(n, 5, 3))
+    assert torch.allclose(cross(a, b), ref, atol=1e-14)
+    assert torch.allclose(cross(a.mT, b.mT, -2), ref.mT, atol=1e-14)
+    R = torch.randn(n, 5, 3, 3, generator=g, dtype=torch.float64)
+    C = torch.randn(5, 3, 3, generator=g, dtype=torch.float64)
+    assert torch.allclose(matmul(R, C), R @ C, atol=1e-13)
+    assert torch.allclose(matmul(C, R), C @ R, atol=1e-13)
+    assert torch.allclose(rotate(C, a[..., 0, :][:, None, :].expand(n, 5, 3)),
+                          (C @ a[..., 0, :][:, None, :, None])[..., 0], atol=1e-13)

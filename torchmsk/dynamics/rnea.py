@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import torch
 
-from ..model.kinematics import cross, rotate, skew
+from ..model.kinematics import cross, matmul, rotate, skew
 
 __all__ = ["inverse_dynamics", "Dynamics", "coupled_derivatives", "BodyLoads", "mass_matrix", "fold_generalized"]
 
@@ -166,7 +166,7 @@ def inverse_dynamics(model, q: torch.Tensor, qd: torch.Tensor, qdd: torch.Tensor
     c = p + r
     a_c = a_o + cross(al, r) + cross(w, cross(w, r))
     force = model.body_mass[:, None] * a_c
-    I_w = R @ model.body_inertia @ R.transpose(-1, -2)
+    I_w = matmul(R, model.body_inertia) @ R.transpose(-1, -2)
     moment = rotate(I_w, al) + cross(w, rotate(I_w, w)) + cross(c, force)
     if loads is not None:  # external loads, subtracted from the bodies they act on
         if bool((loads.body == 0).any()):
@@ -179,7 +179,7 @@ def inverse_dynamics(model, q: torch.Tensor, qd: torch.Tensor, qdd: torch.Tensor
     total_f, total_n = force.sum(-2), moment.sum(-2)
     n_M = n_sub - cross(oM, f_sub)                                              # about o_M
     axes_w = R_WF @ torch.stack([u0, u1, u2], -1)                               # rotation axes in ground
-    axes_t = R_WF @ a[:, 3:].transpose(-1, -2)
+    axes_t = matmul(R_WF, a[:, 3:].transpose(-1, -2))
     tau_r = (axes_w * n_M[..., :, None]).sum(-2) * d1[..., :3]
     tau_t = (axes_t * f_sub[..., :, None]).sum(-2) * d1[..., 3:]
     out = q.new_zeros(lead + (nj * (nq + 1),))
@@ -199,6 +199,6 @@ def mass_matrix(model, q: torch.Tensor) -> torch.Tensor:
     kin = model.kinematics(q, jacobians=True)
     r = rotate(kin.R, model.body_com)
     Jc = kin.Jv - skew(r) @ kin.Jw
-    I_w = kin.R @ model.body_inertia @ kin.R.transpose(-1, -2)
+    I_w = matmul(kin.R, model.body_inertia) @ kin.R.transpose(-1, -2)
     M = (model.body_mass[:, None, None] * Jc.transpose(-1, -2) @ Jc).sum(-3)
     return M + (kin.Jw.transpose(-1, -2) @ I_w @ kin.Jw).sum(-3)

@@ -25,7 +25,7 @@ from torch import nn
 
 from ..errors import ModelError, MotionError
 from .functions import FunctionBank
-from .kinematics import apply, compose, cross, rotate, skew
+from .kinematics import apply, compose, cross, matmul, rotate, skew
 from .osim import read_osim
 from .paths import MusclePaths
 from .spec import ModelSpec
@@ -100,6 +100,7 @@ class Model(nn.Module):
         K = skew(self.joint_axes[:, :3])                                    # (nj, 3, 3, 3)
         self.register_buffer("_axis_K", K)
         self.register_buffer("_axis_KK", K @ K)
+        self.register_buffer("_eye3", torch.eye(3, dtype=f64))
         self.register_buffer("parent_R", torch.tensor(parent_R, dtype=f64))
         self.register_buffer("parent_p", torch.tensor(parent_p, dtype=f64))
         self.register_buffer("child_R", torch.tensor(child_R, dtype=f64))
@@ -282,8 +283,7 @@ class Model(nn.Module):
         rotation axes: ``R1``, ``R1 R2`` and ``R1 R2 R3`` ``(..., nj, 3, 3)`` (Rodrigues)."""
         s = torch.sin(angles)[..., None, None]
         c = torch.cos(angles)[..., None, None]
-        eye = torch.eye(3, dtype=angles.dtype, device=angles.device)
-        Rk = eye + s * self._axis_K + (1.0 - c) * self._axis_KK            # (..., nj, 3, 3, 3)
+        Rk = self._eye3 + s * self._axis_K + (1.0 - c) * self._axis_KK      # (..., nj, 3, 3, 3)
         R1 = Rk[..., 0, :, :]
         R12 = R1 @ Rk[..., 1, :, :]
         return R1, R12, R12 @ Rk[..., 2, :, :]
@@ -356,7 +356,7 @@ class Model(nn.Module):
         R_FC, p_FC = compose(R_FM, p_FM, self.child_R, self.child_p)
         R_PC, p_PC = compose(self.parent_R, self.parent_p, R_FC, p_FC)
         lead = R_FM.shape[:-3]
-        Rs = [torch.eye(3, dtype=R_FM.dtype, device=R_FM.device).expand(lead + (1, 3, 3))]
+        Rs = [self._eye3.to(R_FM.dtype).expand(lead + (1, 3, 3))]
         ps = [p_FM.new_zeros(lead + (1, 3))]
         sizes = [len(level) for level in self._levels]
         R_lv = R_PC.index_select(-3, self._joints_by_level).split(sizes, -3)
@@ -373,7 +373,7 @@ class Model(nn.Module):
         """Every joint's parent frame F orientation in ground ``(..., nj, 3, 3)`` and its child
         frame M's origin ``(..., nj, 3)`` (where the joint's rotations are centred)."""
         Rp = R.index_select(-3, self.joint_parent)
-        R_WF = Rp @ self.parent_R
+        R_WF = matmul(Rp, self.parent_R)
         o_M = p.index_select(-2, self.joint_parent) + rotate(Rp, rotate(self.parent_R, p_FM) + self.parent_p)
         return R_WF, o_M
 

@@ -14,7 +14,7 @@ from torch import nn
 
 from . import wrap as W
 from .functions import FunctionBank
-from .kinematics import apply, cross
+from .kinematics import apply, cross, matmul
 from .spec import ModelSpec
 
 __all__ = ["MusclePaths", "CONDITIONAL_TOLERANCE"]
@@ -251,7 +251,7 @@ class MusclePaths(nn.Module):
               + torch.einsum("...mbc,...bcq->...mq", b, kin.Jw))
         if len(self.moving_rows):
             d = self.moving(q, order=1)[1].unflatten(-1, (-1, 3))             # (..., n_mov, 3 axes)
-            Rb = kin.R.index_select(-3, self.point_body[self.moving_rows]) @ self.moving_R
+            Rb = matmul(kin.R.index_select(-3, self.point_body[self.moving_rows]), self.moving_R)
             dx = Rb * d[..., None, :]                                         # columns: axis motion
             gm = g.flatten(-3, -2).index_select(-2, self.moving_slot)         # (..., n_mov, 3)
             contrib = (gm[..., :, None] * dx).sum(-2).flatten(-2)             # (..., n_mov*3)
