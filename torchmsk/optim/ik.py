@@ -350,7 +350,7 @@ def solve_ik(model, targets: torch.Tensor, body: torch.Tensor, local: torch.Tens
              weights: torch.Tensor | None = None, *, coordinates: CoordinateTargets | None = None,
              q0: torch.Tensor | None = None, fixed: list[str] | tuple[str, ...] = (),
              bounds: str = "clamped", smoothness: float = 0.0, max_iterations: int = 40,
-             tolerance: float = 1e-6, warm_start: bool = True, repair_sweeps: int = 6
+             tolerance: float = 1e-5, warm_start: bool = True, repair_sweeps: int = 6
              ) -> IKResult:
     """Fit model coordinates to point targets in every frame (see the module docstring).
 
@@ -480,12 +480,23 @@ def _starts(q: torch.Tensor, prob: _Problem, free: torch.Tensor, heading: int | 
 
 def _interpolate_frames(q: torch.Tensor, rows: torch.Tensor, T: int) -> torch.Tensor:
     """Coordinates ``q (R, n)`` known at increasing frame indices ``rows (R,)`` (first 0, last
-    ``T - 1``), linearly interpolated to every frame: ``(T, n)``."""
-    t = torch.arange(T, device=q.device)
-    hi = torch.searchsorted(rows, t).clamp(1, len(rows) - 1)
+    ``T - 1``), interpolated to every frame by cubic Hermite segments with finite-difference
+    slopes (Catmull–Rom on the non-uniform rows; linear with two rows): ``(T, n)``."""
+    t = torch.arange(T, device=q.device).to(q.dtype)
+    r = rows.to(q.dtype)
+    hi = torch.searchsorted(rows, torch.arange(T, device=q.device)).clamp(1, len(rows) - 1)
     lo = hi - 1
-    u = ((t - rows[lo]).to(q.dtype) / (rows[hi] - rows[lo]).to(q.dtype))[:, None]
-    return q[lo] + u * (q[hi] - q[lo])
+    h = (r[hi] - r[lo])[:, None]
+    u = (t[:, None] - r[lo][:, None]) / h
+    if len(rows) < 3:
+        return q[lo] + u * (q[hi] - q[lo])
+    slope = torch.empty_like(q)                                             # dq / d(frame)
+    slope[1:-1] = (q[2:] - q[:-2]) / (r[2:] - r[:-2])[:, None]
+    slope[0] = (q[1] - q[0]) / (r[1] - r[0])
+    slope[-1] = (q[-1] - q[-2]) / (r[-1] - r[-2])
+    u2, u3 = u * u, u * u * u
+    return ((2 * u3 - 3 * u2 + 1) * q[lo] + (u3 - 2 * u2 + u) * h * slope[lo]
+            + (-2 * u3 + 3 * u2) * q[hi] + (u3 - u2) * h * slope[hi])
 
 
 def _warm_start(model, q: torch.Tensor, prob: _Problem, free: torch.Tensor, n_random: int = 12,
