@@ -25,8 +25,9 @@ per-frame blocks (still batched over frames), steps accepted on the total object
 
 Warm starts (``warm_start=True``), instead of OpenSim's frame-after-frame sequence: the first frame
 is solved from several headings of the root (the model may face any way in the lab) and random
-poses; every eighth frame is then solved from that solution (the root's six coordinates alone
-for a few iterations, then all), and all frames from those solutions interpolated in time; finally frames whose error stands out (against the running median, or against both
+poses; every eighth frame is then solved from that solution (the root's translation by one
+Gauss–Newton step, then all coordinates), and all frames from those solutions interpolated in time
+(cubic Hermite); finally frames whose error stands out (against the running median, or against both
 neighbours) are re-solved from the nearest trusted frame's solution on either side, sweep after
 sweep (local minima left by the batched start).
 """
@@ -317,6 +318,12 @@ def _root_coordinates(model) -> tuple[list[int], int | None]:
     return idx, heading
 
 
+def _root_translations(model) -> list[int]:
+    """The coordinates that translate the root body (the ground joints' translation axes)."""
+    return sorted({model.coordinate_index[ax.coordinate] for j in model.spec.joints
+                   if j.parent.body == "ground" for ax in j.axes[3:] if ax.coordinate is not None})
+
+
 def _angles(model) -> torch.Tensor:
     """``(n_q,)`` True for coordinates that drive a rotation axis of their joint directly."""
     out = torch.zeros(model.n_q, dtype=torch.bool, device=model.device)
@@ -502,8 +509,7 @@ def _interpolate_frames(q: torch.Tensor, rows: torch.Tensor, T: int) -> torch.Te
 
 
 def _warm_start(model, q: torch.Tensor, prob: _Problem, free: torch.Tensor, n_random: int = 12,
-                root_iterations: int = 4, stride: int = 8, iterations: int = 40,
-                tolerance: float = 1e-8):
+                stride: int = 8, iterations: int = 40, tolerance: float = 1e-8):
     root, heading = _root_coordinates(model)
     root_free = torch.zeros_like(free)
     root_free[root] = True
@@ -525,13 +531,16 @@ def _warm_start(model, q: torch.Tensor, prob: _Problem, free: torch.Tensor, n_ra
     _, _, _, H = _evaluate(model, best[None], prob, rows1)
     blind = torch.diagonal(H[0]) <= 1e-14
     best = torch.where(blind, q[t0], best)
-    # every stride-th frame (and the last) from that solution: the root alone first, then all;
-    # the other frames start from these solutions interpolated
+    # every stride-th frame (and the last) from that solution: the root's translation first (one
+    # Gauss–Newton step: the markers move linearly with it), then all coordinates; the other
+    # frames start from these solutions interpolated
     T = q.shape[0]
     rows = torch.unique(torch.cat([torch.arange(0, T, stride, device=q.device),
                                    torch.tensor([T - 1], device=q.device)]))
     qc = best.expand(len(rows), -1).clone()
-    qc, _, _, i3 = _lm(model, qc, prob, root_free, root_iterations, 1e-6, rows)
+    shift = torch.zeros_like(free)
+    shift[_root_translations(model)] = True
+    qc, _, _, i3 = _lm(model, qc, prob, shift & free, 1, 1e-6, rows)
     qc, _, _, i4 = _lm(model, qc, prob, free, iterations, max(tolerance, 1e-4), rows)
     q = _interpolate_frames(qc, rows, T) if T > 1 else qc
     q = model.enforce_couplers(torch.minimum(torch.maximum(q, prob.lo), prob.hi))
