@@ -511,13 +511,14 @@ def _interpolate_frames(q: torch.Tensor, rows: torch.Tensor, T: int) -> torch.Te
 def _warm_start(model, q: torch.Tensor, prob: _Problem, free: torch.Tensor, n_random: int = 12,
                 stride: int = 8, iterations: int = 40, tolerance: float = 1e-8):
     root, heading = _root_coordinates(model)
-    root_free = torch.zeros_like(free)
-    root_free[root] = True
-    root_free &= free
+    # the root's translation: one Gauss–Newton step puts it in place (markers move linearly with it)
+    shift = torch.zeros_like(free)
+    shift[_root_translations(model)] = True
+    shift &= free
     t0 = _first_frame(prob)
     starts = _starts(q[t0], prob, free, heading, n_random, root)
     rows = torch.full((len(starts),), t0, dtype=torch.long, device=q.device)
-    starts, _, _, i1 = _lm(model, starts, prob, root_free, 4, 1e-6, rows)
+    starts, _, _, i1 = _lm(model, starts, prob, shift, 1, 1e-6, rows)
     starts, cost, _, i2 = _lm(model, starts, prob, free, 8, 1e-6, rows)
     best = starts[int(torch.argmin(cost))].clone()
     # a start may land whole turns away: take the angle equivalent nearest the initial guess
@@ -538,9 +539,7 @@ def _warm_start(model, q: torch.Tensor, prob: _Problem, free: torch.Tensor, n_ra
     rows = torch.unique(torch.cat([torch.arange(0, T, stride, device=q.device),
                                    torch.tensor([T - 1], device=q.device)]))
     qc = best.expand(len(rows), -1).clone()
-    shift = torch.zeros_like(free)
-    shift[_root_translations(model)] = True
-    qc, _, _, i3 = _lm(model, qc, prob, shift & free, 1, 1e-6, rows)
+    qc, _, _, i3 = _lm(model, qc, prob, shift, 1, 1e-6, rows)
     qc, _, _, i4 = _lm(model, qc, prob, free, iterations, max(tolerance, 1e-4), rows)
     q = _interpolate_frames(qc, rows, T) if T > 1 else qc
     q = model.enforce_couplers(torch.minimum(torch.maximum(q, prob.lo), prob.hi))
