@@ -20,6 +20,7 @@ from torchmsk.dynamics.filtering import (
     lowpass_opensim,
     opensim_butterworth3,
     opensim_lowpass_storage,
+    opensim_storage_grid,
     prepare_coordinates,
     spline_derivatives,
 )
@@ -75,6 +76,7 @@ def test_filtered_storage_matches_opensim_gait(walk, reference):
     assert grid.shape == ref_grid.shape == (times.size + 2 * ref["pad"],)
     assert abs(grid[ref["pad"]] - times[0]) > 1e-7
     np.testing.assert_allclose(grid, ref_grid, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(opensim_storage_grid(times, ref["cutoff_hz"]), ref_grid, rtol=0, atol=1e-12)
     assert _relative_error(filtered, _columns(ref["values"], ref["columns"])).max() < VALUE_TOL
 
 

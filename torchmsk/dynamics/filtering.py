@@ -42,6 +42,7 @@ from ..errors import ConfigError, MotionError
 __all__ = [
     "lowpass_opensim",
     "opensim_lowpass_storage",
+    "opensim_storage_grid",
     "spline_derivatives",
     "prepare_coordinates",
     "butterworth_filtfilt",
@@ -206,27 +207,44 @@ def _lowpass_iir(cols: np.ndarray, step: float, cutoff_hz: float) -> np.ndarray:
     return _iir_pass(forward[::-1], b, a)[::-1].copy()
 
 
-def _opensim_filter(times: np.ndarray, cols: np.ndarray, cutoff_hz, what: str):
-    """Storage::pad(T/2) + Storage::lowpassIIR on (T,) times and (T, m) columns.
-
-    Returns (grid (G,), filtered (G, m), resampled: bool, pad: int).
-    """
-    if cols.shape[0] < 4:
-        raise MotionError(f"{what}: {cols.shape[0]} frames; OpenSim's low-pass needs at least 4")
-    pad = cols.shape[0] // 2
+def _padded_grid(times: np.ndarray, what: str):
+    """The time part of Storage::pad(T/2) + resampling: (padded times (T + 2 pad,), grid (G,),
+    step, resampled, pad)."""
+    if times.shape[0] < 4:
+        raise MotionError(f"{what}: {times.shape[0]} frames; OpenSim's low-pass needs at least 4")
+    pad = times.shape[0] // 2
     t_pad = _pad_reflect_negate(times[:, None], pad)[:, 0]
-    v_pad = _pad_reflect_negate(cols, pad)
     step = float(np.min(np.diff(t_pad)))
     if step < SIMTK_EPS:
         raise MotionError(f"{what}: smallest time step {step!r} s; OpenSim cannot resample it")
     mean_step = (t_pad[-1] - t_pad[0]) / (t_pad.size - 1)
     resampled = bool(mean_step - step > SIMTK_EPS)
+    grid = t_pad
     if resampled:
         grid, step = _resample_grid(float(t_pad[0]), float(t_pad[-1]), step)
+    return t_pad, grid, step, resampled, pad
+
+
+def _opensim_filter(times: np.ndarray, cols: np.ndarray, cutoff_hz, what: str):
+    """Storage::pad(T/2) + Storage::lowpassIIR on (T,) times and (T, m) columns.
+
+    Returns (grid (G,), filtered (G, m), resampled: bool, pad: int).
+    """
+    t_pad, grid, step, resampled, pad = _padded_grid(times, what)
+    v_pad = _pad_reflect_negate(cols, pad)
+    if resampled:
         v_pad = _natural_quintic(t_pad, v_pad)(grid)
-        t_pad = grid
     cutoff = _check_cutoff(cutoff_hz, step, what)
-    return t_pad, _lowpass_iir(v_pad, step, cutoff), resampled, pad
+    return grid, _lowpass_iir(v_pad, step, cutoff), resampled, pad
+
+
+def opensim_storage_grid(times, cutoff_hz: float) -> np.ndarray:
+    """The time column (G,) of :func:`opensim_lowpass_storage` without filtering any values."""
+    t = _numpy64(times, "times")
+    _check_times(t)
+    _, grid, step, _, _ = _padded_grid(t, "times")
+    _check_cutoff(cutoff_hz, step, "times")
+    return grid
 
 
 # ---------------------------------------------------------------------------------------------

@@ -10,7 +10,7 @@ import numpy as np
 import torch
 
 from ..errors import MotionError
-from .filtering import opensim_lowpass_storage, prepare_coordinates
+from .filtering import opensim_storage_grid, prepare_coordinates
 
 __all__ = ["PreparedMotion", "prepare_motion", "solve_times"]
 
@@ -33,7 +33,7 @@ def solve_times(times: np.ndarray, lowpass_hz: float | None, time_range) -> np.n
         raise MotionError(f"time range {time_range} does not overlap the motion ({lo:g}..{hi:g} s)")
     if lowpass_hz is None:
         return times[(times >= start - 1e-9) & (times <= end + 1e-9)]
-    grid, _ = opensim_lowpass_storage(times, np.zeros((len(times), 1)), lowpass_hz)
+    grid = opensim_storage_grid(times, lowpass_hz)
     i0 = int(np.searchsorted(grid, start + 1e-12, side="right")) - 1
     i1 = int(np.searchsorted(grid, end + 1e-12, side="right")) - 1
     return grid[max(i0, 0):i1 + 1]

@@ -59,18 +59,23 @@ class ExternalLoads:
     def time_range(self) -> tuple[float, float]:
         return float(self.data.time[0]), float(self.data.time[-1])
 
-    def _spline(self, label: str):
-        if label not in self._splines:
-            t, y = self.data.time, self.data.column(label)
-            if not np.all(np.isfinite(y)):
-                k = int(np.argmax(~np.isfinite(y)))
-                raise MotionError(f"{self.data.file}: column {label!r} is {y[k]} at t={t[k]:g}")
-            self._splines[label] = (CubicSpline(t, y, bc_type="natural") if len(t) >= 4
-                                    else (lambda x, t=t, y=y: np.interp(x, t, y)))
-        return self._splines[label]
+    def _spline(self, labels: tuple[str, ...]):
+        """One natural cubic spline through the columns ``labels`` together."""
+        if labels not in self._splines:
+            t = self.data.time
+            y = np.stack([self.data.column(label) for label in labels], -1)
+            for label, col in zip(labels, y.T):
+                if not np.all(np.isfinite(col)):
+                    k = int(np.argmax(~np.isfinite(col)))
+                    raise MotionError(f"{self.data.file}: column {label!r} is {col[k]} at t={t[k]:g}")
+            self._splines[labels] = (
+                CubicSpline(t, y, bc_type="natural", axis=0) if len(t) >= 4
+                else (lambda x, t=t, y=y: np.stack([np.interp(x, t, c) for c in y.T], -1)))
+        return self._splines[labels]
 
     def sample(self, labels: list[str], times: np.ndarray) -> np.ndarray:
-        return np.stack([self._spline(l)(times) for l in labels], -1)
+        """The columns ``labels`` at ``times`` (T,): ``(T, len(labels))``."""
+        return self._spline(tuple(labels))(times)
 
     def check_covers(self, times: np.ndarray) -> None:
         lo, hi = self.time_range
@@ -125,9 +130,11 @@ class ExternalLoads:
             return torch.as_tensor(x, dtype=dtype, device=device)
         forces, points, torques = [], [], []
         for f in self.forces:
-            F = t(self.sample(f.force_columns, times))
-            P = t(self.sample(f.point_columns, times)) if f.point_columns else t(np.zeros((len(times), 3)))
-            M = t(self.sample(f.torque_columns, times)) if f.torque_columns else torch.zeros_like(F)
+            labels = list(f.force_columns) + list(f.point_columns or []) + list(f.torque_columns or [])
+            cols = t(self.sample(labels, times))                # one spline through all of them
+            F = cols[:, :3]
+            P = cols[:, 3:6] if f.point_columns else torch.zeros_like(F)
+            M = cols[:, -3:] if f.torque_columns else torch.zeros_like(F)
             body = model.body_index[f.body]
             for frame, which in ((f.force_frame, "force"), (f.point_frame, "point")):
                 if frame != "ground" and kin is None:
