@@ -112,3 +112,15 @@ def test_maps_found_by_name():
     assert bvh_map_path("cmu_poser_to_gait2392.yaml").is_file()
     with pytest.raises(DataNotFoundError, match="cmu_poser_to_gait2392"):
         bvh_map_path("no_such_map")
+    assert read_bvh_map("cmu_poser_to_gait2392").scale["femur_r"] == ("rThigh", "rShin")
+
+
+def test_map_scale_section_errors_name_the_key(tmp_path):
+    from torchmsk.errors import ConfigError
+    base = "markers:\n  hip: {body: pelvis}\n  rThigh: {body: femur_r}\n"
+    for bad, match in [("scale:\n  femur_r: [rThigh]\n", "scale.femur_r must be a pair"),
+                       ("scale:\n  femur_r: [rThigh, rKnee]\n", "rKnee"),
+                       ("scale: [1, 2]\n", "scale must map")]:
+        (tmp_path / "m.yaml").write_text(base + bad)
+        with pytest.raises(ConfigError, match=match):
+            read_bvh_map(tmp_path / "m.yaml")

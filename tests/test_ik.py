@@ -242,6 +242,35 @@ def test_bvh_round_trip(tmp_path, data_root):
     assert np.rad2deg(float((res.q - q)[:, rot].abs().max())) < 1.0
 
 
+def test_scale_to_bvh_recovers_known_segment_lengths(tmp_path, data_root):
+    """A BVH written from a scaled gait2392 (femur 0.9, tibia 1.1, pelvis 1.05): scale_to_bvh of
+    the generic model finds those factors from the joint centres, and IK on the scaled model
+    recovers the coordinates within 1 deg."""
+    from torchmsk.optim.ik import scale_to_bvh
+    m = torchmsk.load_model(data_root / "opensim-models/Models/Gait2392_Simbody/gait2392_thelen2003muscle.osim")
+    truth = {"femur_r": 0.9, "femur_l": 0.9, "tibia_r": 1.1, "tibia_l": 1.1, "pelvis": 1.05}
+    subject = scale_model(m, {b: (f, f, f) for b, f in truth.items()})
+    q = torchmsk.read_motion(data_root / S01 / "subject01_walk1_ik.mot").to_model(m)[::15]
+    bvh, bvh_map = model_to_bvh(subject, q, 0.25, order="YXZ", unit=0.01)
+    write_bvh(tmp_path / "walk.bvh", bvh)
+    bvh_map.scale = {"femur_r": ("femur_r", "tibia_r"), "femur_l": ("femur_l", "tibia_l"),
+                     "tibia_r": ("tibia_r", "talus_r"), "tibia_l": ("tibia_l", "talus_l"),
+                     "pelvis": ("femur_r", "femur_l")}
+    bvh = read_bvh(tmp_path / "walk.bvh")
+    # the map's model points are the subject's: put them back on the generic bodies
+    generic_map = bvh_map.scaled({b: (1 / f,) * 3 for b, f in truth.items()})
+    scaled, scaled_map, factors = scale_to_bvh(m, bvh, generic_map)
+    for b, f in truth.items():
+        assert factors[b] == pytest.approx((f, f, f), rel=1e-6), b
+    assert scaled_map.units == pytest.approx(0.01)
+    res = run_bvh_ik(scaled, bvh, scaled_map)
+    rot = [m.coordinate_index[n] for n in _rotational(m)]
+    assert np.rad2deg(float((res.q - q)[:, rot].abs().max())) < 1.0
+    with pytest.raises(ModelError, match="lacks"):
+        generic_map.scale = {"no_such_body": ("femur_r", "tibia_r")}
+        scale_to_bvh(m, bvh, generic_map)
+
+
 def test_cli_markers_and_bvh(tmp_path, data_root, s01, s01_ik):
     """The CLI: `torchmsk ik --setup` over 0.5-0.7 s gives the library's numbers (the s01 run);
     `--bvh --map` writes a .mot that read_motion maps onto the model."""

@@ -20,6 +20,22 @@ root: hip
 model: gait2392
 units: auto
 up: y
+# scale (motion.scale: true): the model bodies scaled to this skeleton before IK, each uniformly
+#   by the BVH distance between two mapped joints over the model's distance between their points
+#   (torchmsk.optim.ik.bvh_scale_factors); the foot bodies follow the ankle-to-toe length.
+scale:
+  pelvis:  [rThigh, lThigh]
+  femur_r: [rThigh, rShin]
+  femur_l: [lThigh, lShin]
+  tibia_r: [rShin, rFoot]
+  tibia_l: [lShin, lFoot]
+  talus_r: [rFoot, rFoot/End]
+  calcn_r: [rFoot, rFoot/End]
+  toes_r:  [rFoot, rFoot/End]
+  talus_l: [lFoot, lFoot/End]
+  calcn_l: [lFoot, lFoot/End]
+  toes_l:  [lFoot, lFoot/End]
+  torso:   [abdomen, neck]
 segments:
   - [rThigh, rShin]
   - [rShin, rFoot]

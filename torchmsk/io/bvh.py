@@ -16,7 +16,7 @@ Units are whatever the exporting tool used (cm, inches, CMU's ``1/0.45 in``): se
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -379,6 +379,17 @@ class BVHMap:
     root: str = ""
     model: str = ""
     file: str = ""
+    scale: dict[str, tuple[str, str]] = field(default_factory=dict)   # body -> BVH joint pair
+
+    def scaled(self, factors: dict[str, tuple[float, float, float]], units: float | None = None
+               ) -> "BVHMap":
+        """The map for a model scaled by ``factors`` (``{body: (sx, sy, sz)}``): every model point
+        scales with its body (as OpenSim's markers do); ``units`` (metres per BVH unit) replace
+        the map's if given."""
+        entries = [replace(e, location=tuple(float(v) * f for v, f in
+                                             zip(e.location, factors.get(e.body, (1.0, 1.0, 1.0)))))
+                   for e in self.entries]
+        return replace(self, entries=entries, units=self.units if units is None else float(units))
 
 
 def configs_dir():
@@ -442,6 +453,16 @@ def read_bvh_map(name: str | os.PathLike) -> BVHMap:
     segs = doc.get("segments") or []
     if any(not isinstance(s, (list, tuple)) or len(s) != 2 for s in segs):
         raise ConfigError(f"{path}: segments must be pairs of BVH joint names")
+    scale = doc.get("scale") or {}
+    if not isinstance(scale, dict):
+        raise ConfigError(f"{path}: scale must map model bodies to a pair of BVH joints")
+    joints = {e.joint for e in entries}
+    for b, pair in scale.items():
+        if not isinstance(pair, (list, tuple)) or len(pair) != 2:
+            raise ConfigError(f"{path}: scale.{b} must be a pair of BVH joints, got {pair!r}")
+        unmapped = [j for j in pair if j not in joints]
+        if unmapped:
+            raise ConfigError(f"{path}: scale.{b} names {unmapped}, which have no marker entry")
     return BVHMap(entries, units, str(doc.get("up", "y")), [tuple(s) for s in segs],
                   str(doc.get("skeleton", "")), str(doc.get("root", "")), str(doc.get("model", "")),
-                  str(path))
+                  str(path), {str(b): (str(p[0]), str(p[1])) for b, p in scale.items()})

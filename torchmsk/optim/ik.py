@@ -42,7 +42,8 @@ import torch
 from ..errors import ConfigError, ModelError, MotionError
 
 __all__ = ["IKResult", "CoordinateTargets", "model_marker_points", "solve_ik", "run_ik",
-           "bvh_targets", "run_bvh_ik", "coordinate_targets", "model_to_bvh",
+           "bvh_targets", "bvh_scale_factors", "scale_to_bvh", "run_bvh_ik", "coordinate_targets",
+           "model_to_bvh",
            "marker_errors"]
 
 
@@ -724,6 +725,60 @@ def bvh_targets(model, bvh, bvh_map) -> tuple[torch.Tensor, torch.Tensor, torch.
     weights = torch.tensor([e.weight for e in bvh_map.entries], dtype=dtype, device=device)
     return (torch.as_tensor(pts, dtype=dtype, device=device), body, local, weights,
             [e.joint for e in bvh_map.entries], scale)
+
+
+def bvh_scale_factors(model, bvh, bvh_map) -> tuple[dict[str, tuple[float, float, float]], float]:
+    """Scale factors that give ``model`` the BVH skeleton's segment lengths (the map's ``scale``).
+
+    For each ``body: [joint_a, joint_b]`` of ``bvh_map.scale``: the BVH distance between the two
+    joints' mapped points (metres, the median over frames) over the model's distance between
+    their model points at the default pose, applied uniformly to the body (x, y, z). The idea
+    of OpenSim's ScaleTool measurements, with BVH joint centres for the marker pairs.
+
+    Returns:
+        (``{body: (s, s, s)}``, metres per BVH unit).
+    Raises:
+        ModelError for a body the model lacks; MotionError where a distance is zero or unseen.
+    """
+    if not bvh_map.scale:
+        raise ConfigError(f"{bvh_map.file}: the map has no 'scale:' section (body: [joint, joint])")
+    lacking = sorted(b for b in bvh_map.scale if b not in model.body_index)
+    if lacking:
+        raise ModelError(f"{bvh_map.file}: scale names bodies {lacking} that model "
+                         f"{model.spec.name!r} lacks")
+    targets, body, local, _, names, unit = bvh_targets(model, bvh, bvh_map)
+    first = {}
+    for k, (n, e) in enumerate(zip(names, bvh_map.entries)):   # the joint centre itself if mapped
+        if n not in first or (e.offset is None and bvh_map.entries[first[n]].offset is not None):
+            first[n] = k
+    with torch.no_grad():
+        kin = model.kinematics(model.default_pose())
+        x0 = model.points_in_ground(kin.R, kin.p, body, local)
+    factors = {}
+    for b, (ja, jb) in bvh_map.scale.items():
+        a, c = first[ja], first[jb]
+        d_bvh = (targets[:, a] - targets[:, c]).norm(dim=-1)
+        d_bvh = float(d_bvh[torch.isfinite(d_bvh)].median()) if bool(torch.isfinite(d_bvh).any()) else math.nan
+        d_model = float((x0[a] - x0[c]).norm())
+        if not (d_bvh > 0 and d_model > 0):
+            raise MotionError(f"{bvh_map.file}: scale.{b}: the distance {ja}-{jb} is {d_bvh:.4g} m in "
+                              f"the BVH and {d_model:.4g} m on the model; both must be positive")
+        f = d_bvh / d_model
+        factors[b] = (f, f, f)
+    return factors, unit
+
+
+def scale_to_bvh(model, bvh, bvh_map):
+    """``model`` scaled to the BVH skeleton (:func:`bvh_scale_factors`,
+    :func:`torchmsk.optim.scale.scale_model`: muscle fibre and tendon slack lengths follow), and
+    the map for it (model points scaled with their bodies, units fixed).
+
+    Returns:
+        (scaled model, scaled :class:`~torchmsk.io.bvh.BVHMap`, ``{body: (s, s, s)}``).
+    """
+    from .scale import scale_model
+    factors, unit = bvh_scale_factors(model, bvh, bvh_map)
+    return scale_model(model, factors), bvh_map.scaled(factors, unit), factors
 
 
 def run_bvh_ik(model, bvh, bvh_map, **options) -> IKResult:
