@@ -130,12 +130,13 @@ def _evaluate(model, q, prob: _Problem, rows: torch.Tensor | None = None):
     sw = prob.sqrt_w if rows is None else prob.sqrt_w[rows]
 
     q, x, J = _points(model, q, prob.body, prob.local, True)
-    e = torch.nan_to_num(x - y) * sw[..., None]                              # (B, M, 3)
-    Jw = J * sw[..., None, None]                                            # (B, M, 3, n)
-    Jf = Jw.flatten(-3, -2)                                                 # (B, 3M, n)
+    # rows ordered (component, marker): point_kinematics' Jacobian memory is (B, 3, M, n), so
+    # the stacked Jacobian is a view, not a copy
+    e = (torch.nan_to_num(x - y) * sw[..., None]).transpose(-1, -2).flatten(-2)   # (B, 3M)
+    Jf = (J.transpose(-3, -2) * sw[..., None, :, None]).flatten(-3, -2)          # (B, 3M, n)
     H = Jf.transpose(-1, -2) @ Jf
-    g = (Jf.transpose(-1, -2) @ e.flatten(-2)[..., None])[..., 0]
-    cost = 0.5 * (e * e).sum((-1, -2))
+    g = (Jf.transpose(-1, -2) @ e[..., None])[..., 0]
+    cost = 0.5 * (e * e).sum(-1)
     c = prob.coords
     if c is not None and len(c.index):
         v = c.value if c.value.dim() == 1 or rows is None else c.value[rows]
