@@ -429,7 +429,9 @@ class Model(nn.Module):
             body: ``(n,)`` body indices; local: ``(n, 3)`` or ``(..., n, 3)`` body-frame points.
         Returns:
             ``q`` with couplers enforced, points in ground ``(..., n, 3)`` and their Jacobians
-            ``(..., n, 3, n_q)`` with respect to the independent coordinates.
+            ``(..., n, 3, n_q)`` with respect to the independent coordinates — a transposed view
+            of ``(..., 3, n, n_q)`` memory, so ``J.transpose(-3, -2).flatten(-3, -2)`` stacks
+            the rows without a copy.
         """
         self.check_q(q)
         q = self.enforce_couplers(q)
