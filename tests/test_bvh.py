@@ -120,7 +120,9 @@ def test_map_scale_section_errors_name_the_key(tmp_path):
     base = "markers:\n  hip: {body: pelvis}\n  rThigh: {body: femur_r}\n"
     for bad, match in [("scale:\n  femur_r: [rThigh]\n", "scale.femur_r must be a pair"),
                        ("scale:\n  femur_r: [rThigh, rKnee]\n", "rKnee"),
-                       ("scale: [1, 2]\n", "scale must map")]:
+                       ("scale: [1, 2]\n", "scale must map"),
+                       ("coordinates:\n  mtp_angle_r: {value: 3}\n", "coordinates.mtp_angle_r needs"),
+                       ("coordinates:\n  mtp_angle_r: {weight: -1}\n", "weight must be >= 0")]:
         (tmp_path / "m.yaml").write_text(base + bad)
         with pytest.raises(ConfigError, match=match):
             read_bvh_map(tmp_path / "m.yaml")

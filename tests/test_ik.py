@@ -242,6 +242,34 @@ def test_bvh_round_trip(tmp_path, data_root):
     assert np.rad2deg(float((res.q - q)[:, rot].abs().max())) < 1.0
 
 
+def test_bvh_map_coordinate_tasks_set_what_no_marker_sees(tmp_path, data_root):
+    """A map whose toes entries are removed leaves the mtp angles unobserved: the map's
+    coordinate task (10 deg, in degrees in the file) then sets them exactly, the observed
+    coordinates are still recovered (round trip, within 1 deg), and a task naming no
+    coordinate of the model is an error naming it."""
+    from torchmsk.io.bvh import read_bvh_map
+    m = torchmsk.load_model(data_root / "opensim-models/Models/Gait2392_Simbody/gait2392_thelen2003muscle.osim")
+    q = torchmsk.read_motion(data_root / S01 / "subject01_walk1_ik.mot").to_model(m)[::30]
+    bvh, bvh_map = model_to_bvh(m, q, 0.5, order="YXZ", unit=0.01)
+    bvh_map.entries = [e for e in bvh_map.entries if not e.body.startswith("toes")]
+    bvh_map.segments = [s for s in bvh_map.segments if not any(j.startswith("toes") for j in s)]
+    (tmp_path / "map.yaml").write_text("markers:\n  pelvis: {body: pelvis}\ncoordinates:\n"
+                                       "  mtp_angle_r: {value: 10, weight: 1.0e-3}\n"
+                                       "  mtp_angle_l: {value: -5, weight: 1.0e-3}\n")
+    parsed = read_bvh_map(tmp_path / "map.yaml")
+    assert parsed.coordinates == {"mtp_angle_r": (10.0, 1e-3), "mtp_angle_l": (-5.0, 1e-3)}
+    bvh_map.coordinates = parsed.coordinates
+    res = run_bvh_ik(m, bvh, bvh_map)
+    mtp_r, mtp_l = m.coordinate_index["mtp_angle_r"], m.coordinate_index["mtp_angle_l"]
+    assert np.allclose(np.rad2deg(res.q[:, mtp_r].numpy()), 10.0, atol=1e-3)
+    assert np.allclose(np.rad2deg(res.q[:, mtp_l].numpy()), -5.0, atol=1e-3)
+    rot = [m.coordinate_index[n] for n in _rotational(m) if not n.startswith("mtp")]
+    assert np.rad2deg(float((res.q - q)[:, rot].abs().max())) < 1.0
+    bvh_map.coordinates = {"mtp_angle_x": (0.0, 1.0)}
+    with pytest.raises(ModelError, match="mtp_angle_x"):
+        run_bvh_ik(m, bvh, bvh_map)
+
+
 def test_scale_to_bvh_recovers_known_segment_lengths(tmp_path, data_root):
     """A BVH written from a scaled gait2392 (femur 0.9, tibia 1.1, pelvis 1.05): scale_to_bvh of
     the generic model finds those factors from the joint centres, and IK on the scaled model

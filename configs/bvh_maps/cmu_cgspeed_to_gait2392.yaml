@@ -7,6 +7,19 @@ root: Hips
 model: gait2392
 units: auto
 up: y
+# coordinates: weak IK tasks toward a value (deg / m) for what the joint centres leave unobserved —
+#   this skeleton's ankle, toe and toe end lie nearly on one line, so the foot's roll (subtalar)
+#   and the toes (mtp) are free, and so is the thigh's spin (hip rotation) while the knee is
+#   straight. Weight per rad², against marker weights normalised to sum 1: 1e-3 costs a 20°
+#   deviation as much as ~1 cm of marker error. Without them the CMU 131 walks come out with
+#   subtalar/mtp/hip-rotation angles spanning the whole range and jumping 100°+ between frames.
+coordinates:
+  subtalar_angle_r: {value: 0, weight: 1.0e-3}
+  subtalar_angle_l: {value: 0, weight: 1.0e-3}
+  mtp_angle_r:      {value: 0, weight: 1.0e-3}
+  mtp_angle_l:      {value: 0, weight: 1.0e-3}
+  hip_rotation_r:   {value: 0, weight: 1.0e-3}
+  hip_rotation_l:   {value: 0, weight: 1.0e-3}
 segments:
   - [RightHip, RightKnee]
   - [RightKnee, RightAnkle]

@@ -380,6 +380,9 @@ class BVHMap:
     model: str = ""
     file: str = ""
     scale: dict[str, tuple[str, str]] = field(default_factory=dict)   # body -> BVH joint pair
+    # coordinate -> (value: deg for rotations, m for translations; weight per rad² or m²): weak
+    # IK tasks for what the joint centres do not observe (a foot's roll, the toes)
+    coordinates: dict[str, tuple[float, float]] = field(default_factory=dict)
 
     def scaled(self, factors: dict[str, tuple[float, float, float]], units: float | None = None
                ) -> "BVHMap":
@@ -463,6 +466,19 @@ def read_bvh_map(name: str | os.PathLike) -> BVHMap:
         unmapped = [j for j in pair if j not in joints]
         if unmapped:
             raise ConfigError(f"{path}: scale.{b} names {unmapped}, which have no marker entry")
+    coords = doc.get("coordinates") or {}
+    if not isinstance(coords, dict):
+        raise ConfigError(f"{path}: coordinates must map coordinate names to {{value, weight}}")
+    tasks = {}
+    for name, c in coords.items():
+        try:
+            value, weight = float(c.get("value", 0.0)), float(c["weight"])
+        except (AttributeError, KeyError, TypeError, ValueError):
+            raise ConfigError(f"{path}: coordinates.{name} needs a numeric weight (and value, "
+                              f"default 0), got {c!r}") from None
+        if weight < 0:
+            raise ConfigError(f"{path}: coordinates.{name}.weight must be >= 0, got {weight}")
+        tasks[str(name)] = (value, weight)
     return BVHMap(entries, units, str(doc.get("up", "y")), [tuple(s) for s in segs],
                   str(doc.get("skeleton", "")), str(doc.get("root", "")), str(doc.get("model", "")),
-                  str(path), {str(b): (str(p[0]), str(p[1])) for b, p in scale.items()})
+                  str(path), {str(b): (str(p[0]), str(p[1])) for b, p in scale.items()}, tasks)

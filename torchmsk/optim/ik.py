@@ -42,7 +42,8 @@ import torch
 from ..errors import ConfigError, ModelError, MotionError
 
 __all__ = ["IKResult", "CoordinateTargets", "model_marker_points", "solve_ik", "run_ik",
-           "bvh_targets", "bvh_scale_factors", "scale_to_bvh", "run_bvh_ik", "coordinate_targets",
+           "bvh_targets", "bvh_scale_factors", "scale_to_bvh", "bvh_coordinate_targets", "run_bvh_ik",
+           "coordinate_targets",
            "model_to_bvh",
            "marker_errors"]
 
@@ -782,12 +783,35 @@ def scale_to_bvh(model, bvh, bvh_map):
     return scale_model(model, factors), bvh_map.scaled(factors, unit), factors
 
 
+def bvh_coordinate_targets(model, bvh_map) -> CoordinateTargets | None:
+    """The map's ``coordinates:`` section as IK coordinate tasks (values in degrees for
+    rotational coordinates, metres otherwise; weights per rad² or m²)."""
+    if not bvh_map.coordinates:
+        return None
+    unknown = sorted(n for n in bvh_map.coordinates if n not in model.coordinate_index)
+    if unknown:
+        raise ModelError(f"{bvh_map.file}: coordinates {unknown} are not coordinates of model "
+                         f"{model.spec.name!r}")
+    names = list(bvh_map.coordinates)
+    kinds = {c.name: c.motion_type for c in model.spec.coordinates}
+    value = [math.radians(v) if kinds[n] == "rotational" else v
+             for n, (v, _) in ((n, bvh_map.coordinates[n]) for n in names)]
+    dtype, device = model.dtype, model.device
+    return CoordinateTargets(
+        torch.tensor([model.coordinate_index[n] for n in names], dtype=torch.long, device=device),
+        torch.tensor(value, dtype=dtype, device=device),
+        torch.tensor([bvh_map.coordinates[n][1] for n in names], dtype=dtype, device=device))
+
+
 def run_bvh_ik(model, bvh, bvh_map, **options) -> IKResult:
-    """IK of a BVH motion through a virtual-marker map (:func:`bvh_targets`); ``options`` go to
-    :func:`solve_ik` (``bounds="all"`` by default: a BVH skeleton has no joint limits of its own,
-    so the model's ranges keep the fit anatomical)."""
+    """IK of a BVH motion through a virtual-marker map (:func:`bvh_targets`), with the map's
+    coordinate tasks (:func:`bvh_coordinate_targets`) unless ``coordinates`` is given;
+    ``options`` go to :func:`solve_ik` (``bounds="all"`` by default: a BVH skeleton has no joint
+    limits of its own, so the model's ranges keep the fit anatomical)."""
     targets, body, local, weights, names, _ = bvh_targets(model, bvh, bvh_map)
     options.setdefault("bounds", "all")
+    if "coordinates" not in options:
+        options["coordinates"] = bvh_coordinate_targets(model, bvh_map)
     result = solve_ik(model, targets, body, local, weights, **options)
     result.time = bvh.time
     result.marker_names = names
