@@ -46,7 +46,9 @@ class FeasibilityTerms:
     f_max: torch.Tensor              # (T, M)
     balance: Balance | None          # ZMP, s, force_residual, ground loads (None: no ground model)
     extra_loads: BodyLoads | None    # springs and other external loads
-    qp_value: torch.Tensor | None = None   # (T,) ½‖τ_ext‖² + ½ε Σ (f/F0)² of the regularised QP
+    # (T,) the QP's value V/2: ½‖τ_ext‖² (+ ½ε Σ (f/F0)² when regularised). Sums of it are
+    # differentiated by the envelope theorem (no implicit differentiation through the active set)
+    qp_value: torch.Tensor | None = None
 
     def integrand(self, margin: bool = False) -> torch.Tensor:
         """Per-frame ‖τ_ext‖² + ‖s‖² + (lever·‖pulling force‖)² ``(T,)`` (eq. 11's integrand);
@@ -164,4 +166,5 @@ class Feasibility(nn.Module):
         x0 = self._x0 if (warm_start and self._x0 is not None and self._x0.shape == lo.shape) else None
         sol = solve_box_lsq(A, b, lo, hi, x0=x0, on_fail="ignore")
         self._x0 = sol.x.detach()
-        return FeasibilityTerms(kin, tau, sol.residual, sol.x[..., :M], f_min, f_max, balance, extra)
+        return FeasibilityTerms(kin, tau, sol.residual, sol.x[..., :M], f_min, f_max, balance, extra,
+                                qp_value=0.5 * sol.value)
