@@ -59,11 +59,15 @@ def _monomials(u: torch.Tensor, E: torch.Tensor) -> tuple[torch.Tensor, torch.Te
                      pw[..., :-1] * torch.arange(1, d + 1, dtype=u.dtype, device=u.device)], -1)
     var = torch.arange(k, device=u.device).expand_as(E)
     f, df = pw[:, var, E], dpw[:, var, E]                                # (N, P, k)
-    phi = f.prod(-1)
     if k == 0:
+        phi = f.new_ones(N, E.shape[0])
         return phi, phi.new_zeros(N, 0, phi.shape[-1])
-    eye = torch.eye(k, dtype=torch.bool, device=u.device)
-    dphi = torch.stack([torch.where(eye[j], df, f).prod(-1) for j in range(k)], 1)
+    # products over the k (few) variables as plain multiplications: autograd's prod backward
+    # (cumulative products, flips) costs more than the products themselves
+    factors = f.unbind(-1)
+    phi = math.prod(factors[1:], start=factors[0])
+    dphi = torch.stack([math.prod([df[..., i] if i == j else factors[i] for i in range(k)])
+                        for j in range(k)], 1)
     return phi, dphi
 
 
