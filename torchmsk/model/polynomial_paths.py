@@ -58,7 +58,9 @@ def _monomials(u: torch.Tensor, E: torch.Tensor) -> tuple[torch.Tensor, torch.Te
     dpw = torch.cat([torch.zeros_like(pw[..., :1]),
                      pw[..., :-1] * torch.arange(1, d + 1, dtype=u.dtype, device=u.device)], -1)
     var = torch.arange(k, device=u.device).expand_as(E)
-    f, df = pw[:, var, E], dpw[:, var, E]                                # (N, P, k)
+    flat = (var * (d + 1) + E).reshape(-1)          # index_select: its backward is an index_add
+    f = pw.flatten(-2).index_select(-1, flat).unflatten(-1, E.shape)       # (N, P, k)
+    df = dpw.flatten(-2).index_select(-1, flat).unflatten(-1, E.shape)
     if k == 0:
         phi = f.new_ones(N, E.shape[0])
         return phi, phi.new_zeros(N, 0, phi.shape[-1])
