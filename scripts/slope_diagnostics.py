@@ -6,7 +6,8 @@ feasibility terms in the stage's world (for stage K of n: the effect at K/n of i
 pipeline's continuation does) and prints, per frame: the contact phase (R / L single support, DS
 double support with the leading foot, flight), which sole points are in stance per foot (H heel,
 M metatarsals, T toes), the ZMP's distance outside the support polygon (cm) and its component
-along the walking direction (+: ahead of the polygon, -: behind it), |s| (N·m), the pulling-force
+along the walking direction (+: ahead of the polygon, -: behind it; "unloaded" where the normal
+ground force is <= 1 N and the ZMP is undefined), |s| (N·m), the pulling-force
 residual (N), the normal ground force (N) and the friction ratio |f_t|/f_n the ground must give.
 Then a summary by phase and by the time since the phase began.
 
@@ -24,12 +25,15 @@ import numpy as np
 import torch
 
 
+UNLOADED = 1.0   # N: a normal ground force at or below this leaves the ZMP undefined
+
+
 def load_run(run_dir: Path, stage: str):
     from omegaconf import OmegaConf
 
     from torchmsk.effects import World, apply_effects, blend, effect_list
     from torchmsk.optim.trajectory import BSplineTrajectory
-    from torchmsk.pipeline import _restore_trajectory, load_problem
+    from torchmsk.pipeline import _effect_contact, _restore_trajectory, load_problem
 
     cfg = OmegaConf.to_container(OmegaConf.load(run_dir / ".hydra" / "config.yaml"), resolve=True)
     problem = load_problem(cfg)
@@ -53,10 +57,8 @@ def load_run(run_dir: Path, stage: str):
         world, strength = blend(base, world, problem.muscles.strength, muscles.strength, k / n)
         muscles = copy.deepcopy(muscles)
         muscles.strength.copy_(strength)
-    phases = state[stage].get("phases")
-    if phases is None:
-        phases = problem.phases
-    return cfg, problem, traj, world, muscles, torch.as_tensor(phases).bool()
+        problem, _ = _effect_contact(problem, cfg["optim"], problem.footprints)   # its contact schedule
+    return cfg, problem, traj, world, muscles, problem.phases.bool()
 
 
 def evaluate(problem, traj, world, muscles, phases):
@@ -136,10 +138,12 @@ def diagnose(run_dir: Path, stage: str = "effect", plot: str | None = None, quie
         print(f"{'t':>6} {'phase':<12} {'R':>3} {'L':>3} {'out cm':>7} {'along cm':>8} {'|s|':>6} "
               f"{'pull N':>7} {'fn N':>6} {'ft/fn':>5} {'tauext':>6} {'back..front cm (zmp, com_g)':>28}")
         for t in range(len(times)):
+            out = (f"{100 * dist[t]:7.2f} {100 * along[t]:8.2f}" if fn[t] > UNLOADED else f"{'unloaded':>16}")
             print(f"{times[t]:6.3f} {labels[t]:<12} {_points_label(names, contact[t], foot, 0):>3} "
-                  f"{_points_label(names, contact[t], foot, 1):>3} {100 * dist[t]:7.2f} {100 * along[t]:8.2f} "
-                  f"{s[t]:6.2f} {pull[t]:7.1f} {fn[t]:6.0f} {ft[t] / max(fn[t], 1e-9):5.2f} {tau_ext[t]:6.2f} "
-                  f"{100 * poly_back[t]:6.1f}..{100 * poly_front[t]:6.1f} ({100 * zmp_u[t]:6.1f}, {100 * comg_u[t]:6.1f})")
+                  f"{_points_label(names, contact[t], foot, 1):>3} {out} "
+                  f"{s[t]:6.2f} {pull[t]:7.1f} {fn[t]:6.0f} {min(ft[t] / max(fn[t], 1e-9), 99.0):5.2f} {tau_ext[t]:6.2f} "
+                  f"{100 * poly_back[t]:6.1f}..{100 * poly_front[t]:6.1f} "
+                  f"({100 * zmp_u[t] if fn[t] > UNLOADED else float('nan'):6.1f}, {100 * comg_u[t]:6.1f})")
     # summary by phase kind and by position within the phase
     kinds = np.array([lab.split("(")[0].split()[-1] if lab != "flight" else "flight" for lab in labels])
     kinds = np.where(np.char.startswith(kinds, "DS"), "double", kinds)
@@ -154,23 +158,27 @@ def diagnose(run_dir: Path, stage: str = "effect", plot: str | None = None, quie
     summary = {"stage": stage, "frames": len(times), "inside_fraction": float(inside.mean()),
                "balance_rms": float(np.sqrt((s ** 2).mean())),
                "force_residual_rms": float(np.sqrt((pull ** 2).mean())),
-               "tau_ext_rms": float(np.sqrt((terms.tau_ext.detach() ** 2).mean())), "by_phase": {}}
+               "tau_ext_rms": float(terms.tau_ext.detach().pow(2).mean().sqrt()), "by_phase": {}}
     for kind in ("single", "double", "flight"):
         m = kinds == kind
         if not m.any():
             continue
         fail = m & ~inside
+        loaded = fail & (fn > UNLOADED)
         summary["by_phase"][kind] = {
             "frames": int(m.sum()), "outside": int(fail.sum()),
-            "mean_out_cm": float(100 * dist[fail].mean()) if fail.any() else 0.0,
-            "max_out_cm": float(100 * dist[m].max()),
+            "unloaded": int((fail & (fn <= UNLOADED)).sum()),   # ZMP undefined: the ground would pull
+            "mean_out_cm_loaded": float(100 * dist[loaded].mean()) if loaded.any() else 0.0,
+            "max_out_cm_loaded": float(100 * dist[loaded].max()) if loaded.any() else 0.0,
             "ahead": int((fail & (along > 0)).sum()), "behind": int((fail & (along < 0)).sum()),
             "outside_early_third": int((fail & (frac < 1 / 3)).sum()),
             "outside_mid_third": int((fail & (frac >= 1 / 3) & (frac <= 2 / 3)).sum()),
             "outside_late_third": int((fail & (frac > 2 / 3)).sum()),
             "s_sq_share": float((s[m] ** 2).sum() / max((s ** 2).sum(), 1e-30)),
             "pull_frames": int((m & (pull > 1.0)).sum())}
-    summary["friction_ratio_max"] = float(np.max(ft / np.maximum(fn, 1e-9)))
+    summary["normal_force_N"] = {"min": float(fn.min()), "max": float(fn.max()), "mean": float(fn.mean())}
+    loaded = fn > 0.2 * np.abs(fn).mean()
+    summary["friction_ratio_max_loaded"] = float(np.max(ft[loaded] / fn[loaded])) if loaded.any() else 0.0
     if not quiet:
         import json
         print(json.dumps(summary, indent=1))
@@ -180,11 +188,11 @@ def diagnose(run_dir: Path, stage: str = "effect", plot: str | None = None, quie
         import matplotlib.pyplot as plt
         fig, ax = plt.subplots(3, 1, figsize=(10, 8), sharex=True)
         ax[0].fill_between(times, poly_back, poly_front, alpha=0.3, label="support polygon (along walk)")
-        ax[0].plot(times, zmp_u, label="ZMP")
+        ax[0].plot(times, np.where(fn > UNLOADED, zmp_u, np.nan), label="ZMP")
         ax[0].plot(times, comg_u, "--", label="COM along gravity")
         ax[0].set_ylabel("m along walk")
         ax[0].legend(fontsize=8)
-        ax[1].plot(times, 100 * dist, label="ZMP outside (cm)")
+        ax[1].plot(times, np.where(fn > UNLOADED, 100 * dist, np.nan), label="ZMP outside (cm)")
         ax[1].plot(times, s, label="|s| (N m)")
         ax[1].legend(fontsize=8)
         ax[2].plot(times, pull, label="pull residual (N)")

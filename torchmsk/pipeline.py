@@ -14,6 +14,7 @@ same result as an uninterrupted run.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import hashlib
 import json
 import logging
@@ -27,7 +28,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .dynamics.contact import GroundContact
+from .dynamics.contact import GroundContact, extend_stance, limit_heel_stance
 from .dynamics.tool import PreparedMotion
 from .effects import World, apply_effects, blend, effect_list
 from .errors import ConfigError, MotionError
@@ -44,7 +45,8 @@ __all__ = ["run", "Problem", "load_problem", "SETTINGS_KEYS"]
 
 log = logging.getLogger("torchmsk.convert")
 SETTINGS_KEYS = set(ConvertSettings.__dataclass_fields__)
-_PIPELINE_OPTIM = {"knot_spacing", "effect", "repetition", "effect_stages", "paths"}
+_PIPELINE_OPTIM = {"knot_spacing", "effect", "repetition", "effect_stages", "paths", "effect_contact"}
+_EFFECT_CONTACT = {"double_support_extension": 0.0, "extension_points": "last", "heel_stance_fraction": 1.0}
 
 
 def _plain(cfg) -> dict:
@@ -318,6 +320,13 @@ def _report(conv: Conversion) -> dict:
 def _config_hash(cfg: dict) -> str:
     keep = {k: v for k, v in cfg.items() if k not in ("render", "resume", "threads", "hydra")}
     keep["optim"] = {k: v for k, v in (keep.get("optim") or {}).items() if k != "progress"}
+    # options added later hash only when set: runs checkpointed before them still resume
+    if all(v is None or v == _EFFECT_CONTACT[k] for k, v in (keep["optim"].get("effect_contact") or {}).items()
+           if k in _EFFECT_CONTACT):
+        keep["optim"].pop("effect_contact", None)
+    for group in [keep["optim"]] + [keep["optim"].get(g) for g in ("effect", "repetition")]:
+        if isinstance(group, dict) and group.get("friction_coefficient") in (None, 0, 0.0):
+            group.pop("friction_coefficient", None)
     return hashlib.sha256(json.dumps(keep, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
@@ -522,6 +531,7 @@ def _effect(problem, muscles, world, base_world, optim, retarget, q_ref, foot, k
     stages = int(optim.get("effect_stages", 1))
     if stages < 1:
         raise ConfigError(f"optim.effect_stages must be >= 1, got {stages}")
+    problem, foot = _effect_contact(problem, optim, foot)
     done = ckpt.get("effect")
     if done is not None:
         final = _evaluate(problem, muscles, world, s, _restore_trajectory(done, retarget.trajectory))
@@ -553,6 +563,35 @@ def _effect(problem, muscles, world, base_world, optim, retarget, q_ref, foot, k
                         "objective_initial": final.objective_initial})
     log.info("effect: %s", _summary(final))
     return final
+
+
+def _effect_contact(problem: Problem, optim: Mapping, footprints: torch.Tensor) -> tuple[Problem, torch.Tensor]:
+    """The contact schedule and footprints of the conversion after an effect
+    (``optim.effect_contact``; default: the captured ones). ``double_support_extension`` (s)
+    keeps the trailing foot's last contact points on the ground that much longer after each
+    captured lift-off (a steep ascent is walked with a longer double support; with
+    ``extension_points: all`` every point's lift-off is delayed so);
+    ``heel_stance_fraction`` (0..1) lifts the heel points after that fraction of each stance (toe
+    support; 0: forefoot only)."""
+    cfg = dict(optim.get("effect_contact") or {})
+    unknown = set(cfg) - set(_EFFECT_CONTACT)
+    if unknown:
+        raise ConfigError(f"optim.effect_contact has unknown keys {sorted(unknown)}; it takes "
+                          f"{sorted(_EFFECT_CONTACT)}")
+    cfg = {**_EFFECT_CONTACT, **{k: v for k, v in cfg.items() if v is not None}}
+    ext, heel = float(cfg["double_support_extension"]), float(cfg["heel_stance_fraction"])
+    if ext == 0.0 and heel == 1.0:
+        return problem, footprints
+    foot = problem.contact.foot
+    phases = limit_heel_stance(problem.phases, problem.contact.names, foot, heel)
+    phases, footprints = extend_stance(phases, footprints, problem.times, foot, ext,
+                                       _ground_velocity(problem.contact), points=str(cfg["extension_points"]))
+    def double(p):
+        return int((p[:, foot == 0].any(-1) & p[:, foot == 1].any(-1)).sum())
+    log.info("effect contact schedule: double support %d -> %d frames (trailing toes held %.3g s longer), "
+             "stance points %d -> %d (heels down for %.3g of each stance)", double(problem.phases),
+             double(phases), ext, int(problem.phases.sum()), int(phases.sum()), heel)
+    return dataclasses.replace(problem, phases=phases), footprints
 
 
 def _fatigue(problem, muscles, world, optim, settings, retarget, effect, ckpt, run_dir, knot_spacing, foot):

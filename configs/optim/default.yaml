@@ -18,11 +18,21 @@ target_tau_ext_rms: 0.5   # stop early once these are met (N m)
 target_balance_rms: 0.5
 target_inside: 0.995
 inside_tolerance: 0.001   # m
+friction_coefficient: 0.0 # μ > 0: ground forces outside the friction cone |f_t| <= μ f_n cost like a pulling
+                          # force (0: no friction limit, the paper's ground model)
 progress: true
 paths: exact              # muscle paths inside the optimisation: exact, or polynomial (PolynomialPaths fitted around
                           # the captured motion: smooth where conditional path points make lengths jump, and
                           # faster); the reported numbers always come from the exact paths
 effect_stages: 1          # apply an effect by continuation in this many steps (e.g. 3 for a 30° slope)
+effect_contact:           # the contact schedule of the conversions after an effect (default: the captured one)
+  double_support_extension: 0.0   # s: at each lift-off the foot's last contact points (the trailing toes)
+                                  # stay on the ground this much longer, riding with the ground from their
+                                  # last footprint (a steep ascent is walked with a longer double support)
+  extension_points: last          # last: only the foot's last points (trailing toes); all: every point's own
+                                  # lift-off is delayed by the extension (heels and metatarsals too)
+  heel_stance_fraction: 1.0       # the heel points leave the ground after this fraction of each stance of
+                                  # their foot (toe support on a steep ascent; 0: forefoot only; 1: as captured)
 # overrides for the conversion after an effect and for each fatigue repetition (null: as above;
 # any other setting with a +, e.g. +optim.effect.tracking_weight=1)
 effect:

@@ -22,6 +22,7 @@ piecewise constant; distances and moments are smooth inside each piece).
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -33,7 +34,7 @@ from ..model.kinematics import cross
 from .rnea import BodyLoads
 
 __all__ = ["ContactPoint", "GroundPlane", "GroundContact", "Balance", "default_contact_points",
-           "zero_moment_point", "closest_point_in_hull"]
+           "zero_moment_point", "closest_point_in_hull", "extend_stance", "limit_heel_stance"]
 
 
 @dataclass(frozen=True)
@@ -198,6 +199,76 @@ def _fill_short_gaps(on: torch.Tensor, low: torch.Tensor, times: np.ndarray, min
                 out[t:end, k] = True
             t = end
     return out
+
+
+def extend_stance(phases: torch.Tensor, footprints: torch.Tensor, times, foot: torch.Tensor,
+                  duration: float, ground_velocity=None, points: str = "last") -> tuple[torch.Tensor, torch.Tensor]:
+    """A longer double support: at each lift-off of a foot, the contact points that were the
+    last on the ground (the trailing toes at push-off) stay on it ``duration`` seconds longer,
+    riding with the ground (a treadmill's belt moves them at ``ground_velocity`` (3,); None: at
+    rest) from where they last were. With ``points="all"`` every point's own lift-off is delayed
+    so (heel and metatarsals too). Phases are data (a schedule held fixed in an optimisation).
+
+    Args:
+        phases: ``(T, K)`` bool contact; footprints: ``(T, K, 3)`` where each point must be while
+            in contact; times: ``(T,)``; foot: ``(K,)`` 0 right / 1 left; duration: s (>= 0);
+            points: ``"last"`` or ``"all"``.
+    Returns:
+        (phases, footprints) with the extensions (copies; unchanged where ``duration`` is 0).
+    """
+    if duration < 0:
+        raise ConfigError(f"double_support_extension must be >= 0 s, got {duration}")
+    if points not in ("last", "all"):
+        raise ConfigError(f"extension_points must be 'last' (the foot's last points) or 'all', got {points!r}")
+    on, prints = phases.clone().bool(), footprints.clone()
+    t = torch.as_tensor(np.asarray(times, float), dtype=footprints.dtype, device=footprints.device)
+    v = (torch.zeros(3, dtype=footprints.dtype, device=footprints.device) if ground_velocity is None
+         else torch.as_tensor(ground_velocity, dtype=footprints.dtype, device=footprints.device))
+    if duration == 0 or len(t) < 2:
+        return on, prints
+    K = phases.shape[1]
+    # a lift-off of each member set (a foot, or with "all" each point alone) holds the points
+    # of the set that were down just before it
+    members = ([torch.arange(K, device=phases.device) == k for k in range(K)] if points == "all"
+               else [foot == f for f in (0, 1)])
+    for member in members:
+        col = phases[:, member].any(-1).tolist()
+        for i in range(1, len(col)):
+            if not (col[i - 1] and not col[i]):
+                continue
+            held = phases[i - 1] & member                                            # (K,)
+            j = i
+            while j < len(col) and not col[j] and float(t[j] - t[i - 1]) <= duration + 1e-9:
+                on[j] |= held
+                prints[j, held] = footprints[i - 1, held] + (t[j] - t[i - 1]) * v
+                j += 1
+    return on, prints
+
+
+def limit_heel_stance(phases: torch.Tensor, names: list[str], foot: torch.Tensor,
+                      fraction: float) -> torch.Tensor:
+    """Toe support: the heel points (names starting with ``heel``) leave the ground once
+    ``fraction`` of each stance of their foot (a run of frames with any of its points down) has
+    passed — 0 walks on the forefoot, 1 keeps the schedule. Returns ``(T, K)`` bool (a copy)."""
+    if not 0.0 <= fraction <= 1.0:
+        raise ConfigError(f"heel_stance_fraction must be within [0, 1], got {fraction}")
+    on = phases.clone().bool()
+    heel = torch.tensor([n.startswith("heel") for n in names], device=phases.device)
+    T = phases.shape[0]
+    for f in (0, 1):
+        col = phases[:, foot == f].any(-1).tolist()
+        i = 0
+        while i < T:
+            if not col[i]:
+                i += 1
+                continue
+            j = i
+            while j < T and col[j]:
+                j += 1
+            cut = i + int(math.floor(fraction * (j - i) + 1e-9))     # first frame without the heel
+            on[cut:j] &= ~(heel & (foot == f))
+            i = j
+    return on
 
 
 class GroundContact(nn.Module):

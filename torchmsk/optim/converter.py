@@ -50,6 +50,8 @@ class ConvertSettings:
     target_balance_rms: float = 0.5
     target_inside: float = 0.995
     inside_tolerance: float = 1e-3      # m: a ZMP this close to the support polygon counts as inside
+    friction_coefficient: float = 0.0   # μ > 0: a ground force outside the friction cone |f_t| <= μ f_n costs
+                                        # like a pulling force (0: no friction limit, the paper's ground)
     progress: bool = True
 
 
@@ -116,8 +118,8 @@ class MotionConverter:
     def residuals(self, q, qd, qdd, q_ref, contact, footprints, qdd_ref=None):
         """Per-frame residuals ``ρ (T, R)`` whose weighted squares make the objective:
         Σ_t w_t ‖ρ_t‖² with trapezoid weights w_t (s). Each frame's ρ_t depends on that frame's
-        q, q̇, q̈ only. Columns: τ_ext (N·m), s with the margin (N·m), lever × pulling force,
-        then √weight × footprint drift (stance contact points) and depth below the ground (the
+        q, q̇, q̈ only. Columns: τ_ext (N·m), s with the margin (N·m), lever × pulling force (and,
+        with ``friction_coefficient`` > 0, lever × the force outside the friction cone), then √weight × footprint drift (stance contact points) and depth below the ground (the
         others: a swing foot may not pass through the floor), range violation, distance to the
         reference and acceleration change. Returns (ρ, terms)."""
         blocks, terms = self.residual_blocks(q, qd, qdd, q_ref, contact, footprints, qdd_ref)
@@ -130,6 +132,8 @@ class MotionConverter:
         terms = self.feasibility(q, qd, qdd, contact)
         b = terms.balance
         cols = [terms.tau_ext, b.s_margin, PULL_LEVER * b.force_residual]
+        if s.friction_coefficient > 0:
+            cols.append(PULL_LEVER * self.friction_excess(b, contact)[..., None])
         x = self.feasibility.contact.positions(terms.kin)
         stance = contact[..., None].to(x.dtype)
         below = torch.relu(-self.feasibility.contact.plane.height(x)) * (1.0 - stance[..., 0])
@@ -140,6 +144,16 @@ class MotionConverter:
         if s.acceleration_weight and qdd_ref is not None:  # keeps the motion as smooth as its reference
             cols.append(math.sqrt(s.acceleration_weight) * (qdd - qdd_ref)[:, self._free])
         return [torch.cat(cols[:3], -1)] + cols[3:], terms
+
+    def friction_excess(self, balance, contact: torch.Tensor) -> torch.Tensor:
+        """Tangential ground force beyond the friction cone, ``max(0, |f_t| − μ f_n)`` (N) per
+        frame ``(T,)`` (frames with contact; in flight the whole force is already infeasible)."""
+        n = self.feasibility.contact.plane.normal
+        f = balance.loads.force.sum(-2)
+        fn = f @ n
+        ft = ((f - fn[..., None] * n) ** 2).sum(-1).add(1e-12).sqrt()
+        excess = torch.relu(ft - self.settings.friction_coefficient * torch.clamp(fn, min=0.0))
+        return excess * contact.any(-1).to(f.dtype)
 
     @staticmethod
     def _frame_weights(times: torch.Tensor) -> torch.Tensor:
