@@ -38,8 +38,13 @@ LONG = ["optim.effect.lm_steps=120", "+optim.effect.lbfgs_steps=100"]  # an effe
 # further than retargeting does; L-BFGS continues where Levenberg–Marquardt stops at a kink
 EXPERIMENTS = {
     "limp": ["effect=injury", "effect.strength=0.2", "effect.side=right", *LONG],
-    # 30° from a level walk in one go ends in a local minimum: continuation in 5° stages
-    "slope": ["effect=slope", "effect.angle_deg=30", "optim.effect_stages=6", *LONG],
+    # 30° from a level walk in one go ends in a local minimum: continuation in 3° stages, every
+    # contact point's lift-off held 0.1 s longer (support further back on the trailing foot), a
+    # friction cone μ = 1 (scripts/slope_diagnostics.py shows the failing frames); L-BFGS only
+    # diverges here, so LM alone, on polynomial paths
+    "slope": ["effect=slope", "effect.angle_deg=30", "optim.effect_stages=10", "optim.paths=polynomial",
+              "optim.effect_contact.double_support_extension=0.1", "optim.effect_contact.extension_points=all",
+              "+optim.effect.friction_coefficient=1.0"],
     # a 100 N/m band, in four continuation stages, on smooth polynomial muscle paths (with the exact
     # ones, or in two stages, Levenberg–Marquardt stalls at τ_ext RMS 1.7 N·m; 300 N/m: 5 N·m)
     "spring": [*KICK, "effect=spring", "effect.stiffness=100", "optim.effect_stages=4", "optim.paths=polynomial", *LONG],
