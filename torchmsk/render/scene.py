@@ -221,7 +221,8 @@ class SceneStyle:
     """Colours (RGB in [0, 1]) and sizes of what a scene draws."""
     background: tuple = (0.93, 0.94, 0.96)
     bone: tuple = (0.90, 0.87, 0.80)
-    muscle: tuple = (0.75, 0.15, 0.15)           # muscles without an activation to show
+    muscle: tuple = (0.55, 0.55, 0.58)           # muscles without an activation to show: grey, off
+                                                  # the blue-red activation scale
     ghost_alpha: float = 0.3
     ghost_tint: tuple = (0.55, 0.65, 0.95)
     ground: tuple = ((0.80, 0.80, 0.78), (0.70, 0.70, 0.68))   # the two checker colours
