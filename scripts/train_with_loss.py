@@ -48,10 +48,10 @@ TRIALS = {
     "subject01_walk": ("mot", "opensim-models/Pipelines/Gait2392_Simbody/subject01_walk1_ik.mot"),
     "hamner_run": ("mot", "opensim-models/Pipelines/Hamner/outputReference/ResultsIK/subject02_running_ik.mot"),
 }
-# Left out: the CMU start-walk-stop clips 131_01/02 (cgspeed skeleton). Their BVH IK onto gait2392
-# gives implausible subtalar, mtp and hip-rotation angles (ranges up to 3 rad, frame-to-frame jumps
-# of 0.7 rad after the 8 Hz low-pass): BVH joints do not observe those coordinates. Add them back
-# with "--bvh" once the cgspeed map constrains them.
+# Left out of the measured run: the CMU start-walk-stop clips 131_01/02 (cgspeed skeleton). Their
+# BVH IK onto gait2392 then gave implausible subtalar, mtp and hip-rotation angles (the BVH joints
+# do not observe them; the cgspeed map now holds them with weak coordinate tasks), and the clips
+# are crouched in the capture itself (median knee flexion 40-50°). "--bvh" adds them.
 BVH_TRIALS = {
     "cmu_131_01_walk": ("bvh", "cmu-mocap/cmu_131_01_start_walk_stop.bvh"),
     "cmu_131_02_walk": ("bvh", "cmu-mocap/cmu_131_02_start_walk_stop.bvh"),

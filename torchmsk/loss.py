@@ -220,8 +220,7 @@ class PhysiologicalLoss(nn.Module):
         return self._combine(parts, return_parts)
 
     def _tau_ext(self, terms, B: int, T: int) -> torch.Tensor:
-        sq = (terms.tau_ext ** 2).sum(-1) if terms.qp_value is None else 2.0 * terms.qp_value
-        return sq.reshape(B, T) / self.mass ** 2
+        return (2.0 * terms.qp_value).reshape(B, T) / self.mass ** 2
 
     def _combine(self, parts: LossParts, return_parts: bool):
         w = self.weights

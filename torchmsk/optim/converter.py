@@ -119,9 +119,10 @@ class MotionConverter:
         """Per-frame residuals ``ρ (T, R)`` whose weighted squares make the objective:
         Σ_t w_t ‖ρ_t‖² with trapezoid weights w_t (s). Each frame's ρ_t depends on that frame's
         q, q̇, q̈ only. Columns: τ_ext (N·m), s with the margin (N·m), lever × pulling force (and,
-        with ``friction_coefficient`` > 0, lever × the force outside the friction cone), then √weight × footprint drift (stance contact points) and depth below the ground (the
-        others: a swing foot may not pass through the floor), range violation, distance to the
-        reference and acceleration change. Returns (ρ, terms)."""
+        with ``friction_coefficient`` > 0, lever × the force outside the friction cone), then
+        √weight × footprint drift (stance contact points) and depth below the ground (the others:
+        a swing foot may not pass through the floor), range violation, distance to the reference
+        and acceleration change. Returns (ρ, terms)."""
         blocks, terms = self.residual_blocks(q, qd, qdd, q_ref, contact, footprints, qdd_ref)
         return torch.cat(blocks, -1), terms
 

@@ -13,7 +13,8 @@ For coordinates q, q̇, q̈ over T frames and the frames' ground contact:
 With ``regularization`` ε > 0 the QP gains the term ½ ε Σ (f/F0)² (Tikhonov; see
 :func:`~torchmsk.optim.minnorm.regularized_feasibility`): its value is then continuously
 differentiable even where muscles share a moment arm (arm26's triceps heads), which a loss inside
-a learning loop wants; ``FeasibilityTerms.qp_value`` carries it and the integrand uses it.
+a learning loop wants. ``FeasibilityTerms.qp_value`` carries the QP's value either way and the
+integrand uses it, so J is differentiated by the envelope theorem.
 
 Everything is differentiable with respect to q, q̇, q̈ (moment arms with their second derivatives,
 implicit gradients through the muscle equilibrium, envelope gradients through the QP).
@@ -48,12 +49,12 @@ class FeasibilityTerms:
     extra_loads: BodyLoads | None    # springs and other external loads
     # (T,) the QP's value V/2: ½‖τ_ext‖² (+ ½ε Σ (f/F0)² when regularised). Sums of it are
     # differentiated by the envelope theorem (no implicit differentiation through the active set)
-    qp_value: torch.Tensor | None = None
+    qp_value: torch.Tensor
 
     def integrand(self, margin: bool = False) -> torch.Tensor:
         """Per-frame ‖τ_ext‖² + ‖s‖² + (lever·‖pulling force‖)² ``(T,)`` (eq. 11's integrand);
         with ``margin`` the balance violation is measured against the shrunk support polygon."""
-        out = (self.tau_ext ** 2).sum(-1) if self.qp_value is None else 2.0 * self.qp_value
+        out = 2.0 * self.qp_value
         if self.balance is None:
             return out
         s = self.balance.s_margin if margin else self.balance.s
@@ -84,7 +85,7 @@ class Feasibility(nn.Module):
         actuators: the model's ideal coordinate actuators (name -> (coordinate index, min force,
             max force)) that share the QP with the muscles (e.g. torque-driven arms).
         regularization: ε (N·m)² of the Tikhonov term on normalised forces; 0 (default) solves the
-            paper's QP exactly; with ε > 0 ``qp_value`` carries the objective V.
+            paper's QP exactly; ``qp_value`` carries its objective V/2.
         paths: where lengths and moment arms come from: None (default) the model's exact paths, or
             a :class:`~torchmsk.model.polynomial_paths.PolynomialPaths` fitted to them.
     """

@@ -785,22 +785,14 @@ def scale_to_bvh(model, bvh, bvh_map):
 
 def bvh_coordinate_targets(model, bvh_map) -> CoordinateTargets | None:
     """The map's ``coordinates:`` section as IK coordinate tasks (values in degrees for
-    rotational coordinates, metres otherwise; weights per rad² or m²)."""
-    if not bvh_map.coordinates:
-        return None
-    unknown = sorted(n for n in bvh_map.coordinates if n not in model.coordinate_index)
-    if unknown:
-        raise ModelError(f"{bvh_map.file}: coordinates {unknown} are not coordinates of model "
-                         f"{model.spec.name!r}")
-    names = list(bvh_map.coordinates)
+    rotational coordinates, metres otherwise; weights per rad² or m²), through
+    :func:`coordinate_targets` (unknown names are an error, locked coordinates dropped)."""
+    from ..io.ik_setup import CoordinateTask
     kinds = {c.name: c.motion_type for c in model.spec.coordinates}
-    value = [math.radians(v) if kinds[n] == "rotational" else v
-             for n, (v, _) in ((n, bvh_map.coordinates[n]) for n in names)]
-    dtype, device = model.dtype, model.device
-    return CoordinateTargets(
-        torch.tensor([model.coordinate_index[n] for n in names], dtype=torch.long, device=device),
-        torch.tensor(value, dtype=dtype, device=device),
-        torch.tensor([bvh_map.coordinates[n][1] for n in names], dtype=dtype, device=device))
+    tasks = [CoordinateTask(n, w, "manual_value", math.radians(v) if kinds.get(n) == "rotational" else v)
+             for n, (v, w) in bvh_map.coordinates.items()]
+    t = coordinate_targets(model, tasks, np.zeros(1))        # constant values: one row, kept (K,)
+    return None if t is None else CoordinateTargets(t.index, t.value[0], t.weight)
 
 
 def run_bvh_ik(model, bvh, bvh_map, **options) -> IKResult:
