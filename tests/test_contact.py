@@ -155,3 +155,27 @@ def test_estimated_ground_reactions_vs_force_plates(walk):
         assert dist < 0.05
     assert (results["zmp"] < 0.07).all()
     assert (results["com"] < 0.20).all()
+
+
+def test_closest_point_in_hull_edge_cases():
+    """Analytic: a unit square's edge, vertex and centre are inside; points on a line have no area;
+    a point outside maps to its orthogonal foot on the nearest edge; inactive points are ignored."""
+    sq = torch.tensor([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0], [5.0, 5.0]], dtype=f64)
+    mask = torch.tensor([True, True, True, True, False])
+    p = torch.tensor([[0.5, 0.0], [1.0, 1.0], [0.5, 0.5], [0.5, -2.0], [3.0, 3.0]], dtype=f64)
+    c, inside = closest_point_in_hull(p, sq.expand(5, 5, 2), mask.expand(5, 5))
+    assert inside.tolist() == [True, True, True, False, False]
+    assert torch.allclose(c, torch.tensor([[0.5, 0.0], [1.0, 1.0], [0.5, 0.5], [0.5, 0.0], [1.0, 1.0]], dtype=f64))
+    line = torch.tensor([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0]], dtype=f64)
+    c, inside = closest_point_in_hull(torch.tensor([[1.0, 0.0], [1.0, 1.0]], dtype=f64), line.expand(2, 3, 2),
+                                      torch.ones(2, 3, dtype=torch.bool))
+    assert inside.tolist() == [False, False]
+    assert torch.allclose(c, torch.tensor([[1.0, 0.0], [1.0, 0.0]], dtype=f64))
+
+
+def test_closest_point_in_hull_gradient():
+    """Finite differences (gradcheck): the closest point outside is differentiable in p and the points."""
+    pts = torch.tensor([[[0.0, 0.0], [1.0, 0.1], [0.9, 1.0], [0.1, 0.8]]], dtype=f64, requires_grad=True)
+    p = torch.tensor([[0.4, -0.7]], dtype=f64, requires_grad=True)
+    mask = torch.ones(1, 4, dtype=torch.bool)
+    assert torch.autograd.gradcheck(lambda p, x: closest_point_in_hull(p, x, mask)[0], (p, pts))

@@ -14,7 +14,7 @@ import torch
 from scipy.optimize import lsq_linear
 
 from torchmsk.errors import ConfigError, ModelError, MotionError
-from torchmsk.optim.qp import BoxLSQConvergenceWarning, _box_lsq_naive, solve_box_lsq
+from torchmsk.optim.qp import BoxLSQConvergenceWarning, _box_lsq_naive, independent_blocks, solve_box_lsq
 
 
 F64 = torch.float64
@@ -131,6 +131,35 @@ def test_value_matches_scipy_bvls_on_1000_instances():
         assert_values_close(res.value, scipy_values(A, tau, lower, upper), tau)
         n_small += len(tau)
     assert n_small == 700
+
+
+def test_independent_blocks_of_a_pattern():
+    """Analytic: rows and columns joined through non-zeros; empty rows / columns in no block."""
+    P = torch.zeros(5, 7, dtype=torch.bool)
+    P[0, [0, 3]] = P[2, [3]] = True          # rows 0, 2 with columns 0, 3
+    P[1, [1, 4]] = P[3, [4, 6]] = True       # rows 1, 3 with columns 1, 4, 6 (row 4, column 2, 5 empty)
+    assert independent_blocks(P) == [([0, 2], [0, 3]), ([1, 3], [1, 4, 6])]
+    assert independent_blocks(torch.ones(2, 3, dtype=torch.bool)) == [([0, 1], [0, 1, 2])]
+
+
+def test_block_structured_problems_match_scipy():
+    """Two legs and a trunk apart (block-diagonal A, one muscle with no moment arm, one coordinate
+    with no muscle), solved block by block, vs scipy's BVLS on the whole problem; the forces stay
+    in their bounds and the muscle with no moment arm sits at f_min."""
+    A, tau, lower, upper = realistic(120, seed=21, n_q=17, n_m=92)
+    rows = [range(0, 7), range(7, 14), range(14, 16)]
+    cols = [range(0, 43), range(43, 86), range(86, 91)]
+    mask = torch.zeros(17, 92, dtype=torch.bool)
+    for r, c in zip(rows, cols):
+        mask[torch.tensor(list(r))[:, None], torch.tensor(list(c))] = True
+    A = torch.where(mask, A + 0.01 * torch.randn(A.shape, dtype=F64, generator=torch.Generator().manual_seed(3)), 0.0)
+    tau[40:80] = feasible_tau(A[40:80], lower[40:80], upper[40:80], seed=4)
+    assert len(independent_blocks((A != 0).any(0))) == 3
+    res = solve_box_lsq(A, tau, lower, upper)
+    assert bool(res.converged.all())
+    assert_values_close(res.value, scipy_values(A, tau, lower, upper), tau)
+    assert bool(((res.x >= lower) & (res.x <= upper)).all())
+    assert torch.equal(res.x[:, 91], lower[:, 91]) and bool(res.active_lower[:, 91].all())
 
 
 def test_solution_satisfies_kkt_and_bounds():

@@ -132,37 +132,56 @@ def closest_point_in_hull(p: torch.Tensor, pts: torch.Tensor, mask: torch.Tensor
         p: ``(..., 2)``; pts: ``(..., K, 2)``; mask: ``(..., K)`` bool (at least one True where
             the result is used).
     Returns:
-        (closest ``(..., 2)``, inside ``(...,)`` bool). For p outside the hull the closest point
-        lies on a hull edge, hence on the nearest of all segments between active points (every
-        segment lies inside the hull), so the search over all pairs is exact for small K.
+        (closest ``(..., 2)``, inside ``(...,)`` bool: p in the closed hull, which has an area).
+        Inside, the closest point is p itself. Outside, it lies on a hull edge, hence on the
+        nearest of all segments between active points (every segment lies inside the hull), so
+        the search over all pairs is exact; it runs on the outside points only.
     """
+    inside = _inside_hull(p.detach(), pts.detach(), mask)
+    out = (~inside).flatten().nonzero().squeeze(-1)
+    lead = p.shape[:-1]
+    if out.numel() == 0:
+        return p, inside
     K = pts.shape[-2]
-    a = pts[..., :, None, :].expand(pts.shape[:-2] + (K, K, 2))          # segment starts i
-    b = pts[..., None, :, :].expand(pts.shape[:-2] + (K, K, 2))          # segment ends j
-    ab = b - a
+    i, j = torch.triu_indices(K, K, device=pts.device)                 # segments i ≤ j
+    pts_o = pts.expand(lead + pts.shape[-2:]).reshape(-1, K, 2).index_select(0, out)
+    mask_o = mask.expand(lead + (K,)).reshape(-1, K).index_select(0, out)
+    p_o = p.reshape(-1, 2).index_select(0, out)
+    a, ab = pts_o[:, i], pts_o[:, j] - pts_o[:, i]                       # (n, S, 2)
     L2 = (ab * ab).sum(-1)
-    t = ((p[..., None, None, :] - a) * ab).sum(-1) / torch.where(L2 > 0, L2, torch.ones_like(L2))
-    t = t.clamp(0.0, 1.0)
+    t = (((p_o[:, None] - a) * ab).sum(-1) / torch.where(L2 > 0, L2, torch.ones_like(L2))).clamp(0.0, 1.0)
     c = a + t[..., None] * ab
-    d2 = ((p[..., None, None, :] - c) ** 2).sum(-1)
+    d2 = ((p_o[:, None] - c) ** 2).sum(-1)
+    d2 = torch.where(mask_o[:, i] & mask_o[:, j], d2, torch.full_like(d2, torch.inf))
+    best = d2.argmin(-1)
+    closest = torch.gather(c, 1, best[:, None, None].expand(-1, 1, 2))[:, 0]
+    return p.reshape(-1, 2).index_copy(0, out, closest).reshape(p.shape), inside
+
+
+def _inside_hull(p: torch.Tensor, pts: torch.Tensor, mask: torch.Tensor, tol: float = 1e-6) -> torch.Tensor:
+    """``(...,)`` bool: p in the closed convex hull of the active points, which has an area.
+
+    p is outside exactly when some line through it has every point strictly on one side, i.e.
+    when the directions from p to the points leave an angular gap above π; p on a point counts
+    as inside. O(K log K) per frame (a sort of K angles); ``tol`` in radians.
+    """
+    v = pts - p[..., None, :]
+    ang = torch.atan2(v[..., 1], v[..., 0])
+    ang = torch.where(mask, ang, torch.full_like(ang, torch.inf)).sort(-1).values
+    n = mask.sum(-1)
+    last = ang.gather(-1, (n - 1).clamp(min=0)[..., None])[..., 0]
+    gaps = torch.diff(ang, dim=-1)
+    gaps = torch.where(torch.arange(1, ang.shape[-1], device=ang.device) < n[..., None], gaps, 0.0)
+    widest = torch.maximum(gaps.amax(-1), ang[..., 0] + 2 * math.pi - last)
+    on_point = ((v * v).sum(-1) <= 1e-24) & mask
+    # an area: two active points not parallel as seen from a third (the first active one)
+    first = mask.to(torch.uint8).argmax(-1)
+    d = pts - pts.gather(-2, first[..., None, None].expand(first.shape + (1, 2)))
+    cr = d[..., :, None, 0] * d[..., None, :, 1] - d[..., :, None, 1] * d[..., None, :, 0]
+    scale = (d * d).sum(-1).amax(-1)
     pair = mask[..., :, None] & mask[..., None, :]
-    d2 = torch.where(pair, d2, torch.full_like(d2, torch.inf))
-    best = d2.flatten(-2).argmin(-1)
-    closest = torch.gather(c.flatten(-3, -2), -2, best[..., None, None].expand(best.shape + (1, 2)))[..., 0, :]
-    # inside: no hull edge has p strictly outside. Edge (i, j) is a hull edge when every active
-    # point lies on its left (cross >= 0); p is outside it when cross(ab, p - a) < 0.
-    tol = 1e-12
-    with torch.no_grad():   # a boolean test: no graph for the O(K³) part
-        rel = pts[..., :, None, None, :] - a[..., None, :, :, :]           # (..., K(pt), K, K, 2)
-        cr = ab[..., None, :, :, 0] * rel[..., 1] - ab[..., None, :, :, 1] * rel[..., 0]
-        all_left = ((cr >= -tol) | ~mask[..., :, None, None]).all(-3)    # (..., K, K)
-        edge = pair & (L2 > 0) & all_left
-        cp = ab[..., 0] * (p[..., None, None, 1] - a[..., 1]) - ab[..., 1] * (p[..., None, None, 0] - a[..., 0])
-        outside_edge = edge & (cp < -tol)
-    n_active = mask.sum(-1)
-    has_area = edge.any(-1).any(-1) & (n_active >= 3)
-    inside = has_area & ~outside_edge.any(-1).any(-1)
-    return torch.where(inside[..., None], p, closest), inside
+    has_area = (torch.where(pair, cr.abs(), 0.0).flatten(-2).amax(-1) > 1e-9 * scale) & (n >= 3)
+    return has_area & ((widest <= math.pi + tol) | on_point.any(-1))
 
 
 @dataclass

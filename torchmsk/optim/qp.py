@@ -194,8 +194,8 @@ def solve_box_lsq(
         flat = [t.detach().reshape(-1, *t.shape[len(batch):]).to(work_dtype)
                 for t in (A, tau, lower, upper)]
         x0_flat = None if x0 is None else x0.detach().reshape(-1, n_m).to(work_dtype)
-        sol = _solve_flat(*flat, x0_flat, max_iter=max_iter, tol=tol, max_ipm_iter=max_ipm_iter,
-                          max_warm_iter=max_warm_iter)
+        sol = _solve_blocks(*flat, x0_flat, max_iter=max_iter, tol=tol, max_ipm_iter=max_ipm_iter,
+                            max_warm_iter=max_warm_iter)
         x_flat, at_lower, at_upper, iterations, converged, kkt = sol
 
     unconverged = int((~converged).sum())
@@ -289,6 +289,74 @@ def _broadcast_inputs(A, tau, lower, upper, x0):
 
 # --------------------------------------------------------------------------------------------
 # the solver on flattened, detached tensors
+
+
+def independent_blocks(pattern: Tensor) -> list[tuple[list[int], list[int]]]:
+    """Independent sub-problems of a box least squares with sparsity ``pattern (n_q, n_m)`` bool.
+
+    Rows (coordinates) and columns (muscles) joined by a non-zero entry belong together; each
+    connected component ``(rows, columns)`` is a problem of its own (a model's legs and trunk
+    share no muscle), so ``min ‖A x − τ‖²`` is the sum of the components' minima. Columns with no
+    non-zero entry and rows with none are in no component. Sorted by first column.
+    """
+    n_q, n_m = pattern.shape
+    parent = list(range(n_q + n_m))          # union–find over rows 0..n_q-1, columns n_q..
+
+    def find(i):
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    for i, j in pattern.nonzero().tolist():
+        a, b = find(i), find(n_q + j)
+        if a != b:
+            parent[b] = a
+    groups: dict[int, tuple[list[int], list[int]]] = {}
+    for j in range(n_m):
+        if bool(pattern[:, j].any()):
+            groups.setdefault(find(n_q + j), ([], []))[1].append(j)
+    for i in range(n_q):
+        if find(i) in groups:
+            groups[find(i)][0].append(i)
+    return sorted(groups.values(), key=lambda g: g[1][0])
+
+
+def _solve_blocks(A, tau, lower, upper, x0, **options):
+    """:func:`_solve_flat` on each independent block of the frames ``(B, n_q, n_m)``
+    (:func:`independent_blocks` of their common sparsity pattern); blocks of one shape are solved
+    as one batch. The cost of a solve grows with n_q² n_m, so two legs apart are about four
+    times cheaper than together. Same returns as :func:`_solve_flat`; ``iterations`` is the most
+    any block of the frame took."""
+    blocks = independent_blocks((A != 0).any(0))
+    if len(blocks) <= 1:
+        return _solve_flat(A, tau, lower, upper, x0, **options)
+    n_batch, n_q, n_m = A.shape
+    x = lower.clone()                          # columns in no block cannot move the residual:
+    at_lo = torch.ones_like(lower, dtype=torch.bool)       # they sit at f_min, as dead ones do
+    at_up = upper <= lower
+    iterations = torch.zeros(n_batch, dtype=torch.long, device=A.device)
+    converged = torch.ones(n_batch, dtype=torch.bool, device=A.device)
+    kkt = torch.zeros(n_batch, dtype=A.dtype, device=A.device)
+    shapes: dict[tuple[int, int], list[tuple[list[int], list[int]]]] = {}
+    for rows, cols in blocks:
+        shapes.setdefault((len(rows), len(cols)), []).append((rows, cols))
+    for group in shapes.values():
+        rows = torch.tensor([r for r, _ in group], device=A.device)              # (C, r)
+        cols = torch.tensor([c for _, c in group], device=A.device)              # (C, k)
+        C, k = cols.shape
+        sub_A = A[:, rows[:, :, None], cols[:, None, :]].flatten(0, 1)          # (B·C, r, k)
+        sub = [t[:, idx].flatten(0, 1) for t, idx in ((tau, rows), (lower, cols), (upper, cols))]
+        sub_x0 = None if x0 is None else x0[:, cols].flatten(0, 1)
+        xs, lo, up, it, conv, viol = _solve_flat(sub_A, *sub, sub_x0, **options)
+        flat = cols.flatten()
+        x[:, flat] = xs.reshape(n_batch, C * k)
+        at_lo[:, flat] = lo.reshape(n_batch, C * k)
+        at_up[:, flat] = up.reshape(n_batch, C * k)
+        iterations = torch.maximum(iterations, it.reshape(n_batch, C).amax(-1))
+        converged &= conv.reshape(n_batch, C).all(-1)
+        kkt = torch.maximum(kkt, viol.reshape(n_batch, C).amax(-1))
+    return x, at_lo, at_up, iterations, converged, kkt
 
 
 def _solve_flat(A, tau, lower, upper, x0, *, max_iter, tol, max_ipm_iter, max_warm_iter):
