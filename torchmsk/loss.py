@@ -207,7 +207,7 @@ class PhysiologicalLoss(nn.Module):
             raise MotionError(f"contact must be a bool tensor of shape {tuple(x.shape[:-1])} "
                               f"(B, T, contact points {self.contact.names})")
         terms = self.feasibility(q.reshape(flat), qd.reshape(flat), qdd.reshape(flat),
-                                 contact.reshape(B * T, -1), warm_start=False)
+                                 contact.reshape(B * T, -1), warm_start=False, kin=kin)
         m2 = self.mass ** 2
         parts = LossParts(
             tau_ext=self._tau_ext(terms, B, T),

@@ -26,7 +26,7 @@ import torch
 
 from ..model.kinematics import cross, matmul, rotate, skew
 
-__all__ = ["inverse_dynamics", "Dynamics", "coupled_derivatives", "BodyLoads", "mass_matrix", "fold_generalized"]
+__all__ = ["inverse_dynamics", "body_wrenches", "generalized_forces", "BodyWrenches", "Dynamics", "coupled_derivatives", "BodyLoads", "mass_matrix", "fold_generalized"]
 
 
 @dataclass
@@ -99,18 +99,45 @@ class Dynamics:
     moment: torch.Tensor
 
 
-def inverse_dynamics(model, q: torch.Tensor, qd: torch.Tensor, qdd: torch.Tensor, *,
-                     gravity: torch.Tensor | None = None, loads: BodyLoads | None = None,
-                     fold: bool = False, full: bool = False):
-    """Generalized forces τ ``(..., n_q)`` for ``q, qd, qdd (..., n_q)``.
+@dataclass
+class BodyWrenches:
+    """The forward pass of inverse dynamics (:func:`body_wrenches`): each body's Newton–Euler
+    wrench and the joint geometry the backward pass projects it with.
 
-    Args:
-        model: a :class:`torchmsk.Model`.
-        gravity: ``(3,)`` or ``(..., 3)`` in ground; default the model's.
-        loads: external loads (e.g. measured ground reactions, springs) acting on the bodies.
-        fold: fold coupled coordinates' forces into their independent coordinates.
-        full: return a :class:`Dynamics` with the net external wrench as well.
+    ``force``, ``moment`` ``(..., n_bodies, 3)`` are each body's m a_c − m g and its rate of change
+    of angular momentum about the ground origin (ground's row zero); ``q`` has the couplers
+    enforced; ``R``, ``p`` are the body poses (as in :class:`~torchmsk.model.model.Kinematics`).
     """
+    q: torch.Tensor
+    R: torch.Tensor
+    p: torch.Tensor
+    force: torch.Tensor
+    moment: torch.Tensor
+    joint_origin: torch.Tensor      # (..., nj, 3) o_M in ground
+    rotation_axes: torch.Tensor     # (..., nj, 3, 3) each joint's rotation axes (columns) in ground
+    translation_axes: torch.Tensor  # (..., nj, 3, 3) its translation axes
+    axis_rates: torch.Tensor        # (..., nj, 6) d(axis value)/d(coordinate) of each axis
+
+    def kinematics(self):
+        """The body poses as :class:`~torchmsk.model.model.Kinematics` (no Jacobians)."""
+        from ..model.model import Kinematics
+        return Kinematics(self.q, self.R, self.p)
+
+    def net_wrench(self, loads: BodyLoads | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """The wrench the surroundings must supply beyond ``loads``: force, moment about the
+        ground origin ``(..., 3)`` (what :func:`inverse_dynamics` with ``full=True`` reports)."""
+        force, moment = self.force.sum(-2), self.moment.sum(-2)
+        if loads is not None:
+            force = force - loads.force.sum(-2)
+            moment = moment - (cross(loads.point, loads.force) + loads.torque).sum(-2)
+        return force, moment
+
+
+def body_wrenches(model, q: torch.Tensor, qd: torch.Tensor, qdd: torch.Tensor, *,
+                  gravity: torch.Tensor | None = None, kin=None) -> BodyWrenches:
+    """Forward pass of the recursive Newton–Euler algorithm: body velocities and accelerations
+    from ground to the leaves, then each body's wrench. ``kin`` (the
+    :meth:`~torchmsk.Model.kinematics` of the same q) saves composing the tree again."""
     model.check_q(q)
     q, qd, qdd = coupled_derivatives(model, q, qd, qdd)
     g = model.gravity if gravity is None else gravity
@@ -141,10 +168,8 @@ def inverse_dynamics(model, q: torch.Tensor, qd: torch.Tensor, qdd: torch.Tensor
            + u2 * th_dd[..., 2:3] + cross(w12, u2) * th_d[..., 2:3])
     tJ = (a[:, 3:] * th_d[..., 3:, None]).sum(-2)
     dtJ = (a[:, 3:] * th_dd[..., 3:, None]).sum(-2)
-    lead = q.shape[:-1]
-    nj = len(model.joint_names)
     g = g.unsqueeze(-2) if g.dim() > 1 else g
-    R, p = model.compose_tree(R_FM, p_FM)
+    R, p = model.compose_tree(R_FM, p_FM) if kin is None else (kin.R, kin.p)
     R_WF, oM = model.joint_frames(R, p, p_FM)                                # (..., nj, 3, 3), (..., nj, 3)
     par, ch = model.joint_parent, model.joint_child
     pp, pc = p.index_select(-2, par), p.index_select(-2, ch)
@@ -168,6 +193,17 @@ def inverse_dynamics(model, q: torch.Tensor, qd: torch.Tensor, qdd: torch.Tensor
     force = model.body_mass[:, None] * a_c
     I_w = matmul(R, model.body_inertia) @ R.transpose(-1, -2)
     moment = rotate(I_w, al) + cross(w, rotate(I_w, w)) + cross(c, force)
+    return BodyWrenches(q, R, p, force, moment, oM, R_WF @ torch.stack([u0, u1, u2], -1),
+                        matmul(R_WF, a[:, 3:].transpose(-1, -2)), d1)
+
+
+def generalized_forces(model, wrenches: BodyWrenches, *, loads: BodyLoads | None = None,
+                       fold: bool = False) -> torch.Tensor:
+    """Backward pass of the recursive Newton–Euler algorithm: τ ``(..., n_q)`` from the bodies'
+    wrenches less the external ``loads`` — each joint's subtree wrench projected onto its axes.
+    Loads enter linearly, so one forward pass serves any number of load sets."""
+    force, moment = wrenches.force, wrenches.moment
+    lead = force.shape[:-2]
     if loads is not None:  # external loads, subtracted from the bodies they act on
         if bool((loads.body == 0).any()):
             raise ValueError("external loads cannot act on ground")
@@ -176,19 +212,34 @@ def inverse_dynamics(model, q: torch.Tensor, qd: torch.Tensor, qdd: torch.Tensor
         moment = moment.index_add(-2, loads.body, -m_ext.expand(lead + m_ext.shape[-2:]))
     # backward pass as sums over each joint's subtree
     f_sub, n_sub = model.over_subtrees(force), model.over_subtrees(moment)
-    total_f, total_n = force.sum(-2), moment.sum(-2)
+    oM, d1 = wrenches.joint_origin, wrenches.axis_rates
     n_M = n_sub - cross(oM, f_sub)                                              # about o_M
-    axes_w = R_WF @ torch.stack([u0, u1, u2], -1)                               # rotation axes in ground
-    axes_t = matmul(R_WF, a[:, 3:].transpose(-1, -2))
-    tau_r = (axes_w * n_M[..., :, None]).sum(-2) * d1[..., :3]
-    tau_t = (axes_t * f_sub[..., :, None]).sum(-2) * d1[..., 3:]
-    out = q.new_zeros(lead + (nj * (nq + 1),))
+    tau_r = (wrenches.rotation_axes * n_M[..., :, None]).sum(-2) * d1[..., :3]
+    tau_t = (wrenches.translation_axes * f_sub[..., :, None]).sum(-2) * d1[..., 3:]
+    nj, nq = len(model.joint_names), model.n_q
+    out = force.new_zeros(lead + (nj * (nq + 1),))
     out = out.index_add(-1, model._rot_column, tau_r.flatten(-2)).index_add(-1, model._lin_column, tau_t.flatten(-2))
     tau = out.unflatten(-1, (nj, nq + 1))[..., :nq].sum(-2)
-    if fold:
-        tau = fold_generalized(model, q, tau)
+    return fold_generalized(model, wrenches.q, tau) if fold else tau
+
+
+def inverse_dynamics(model, q: torch.Tensor, qd: torch.Tensor, qdd: torch.Tensor, *,
+                     gravity: torch.Tensor | None = None, loads: BodyLoads | None = None,
+                     fold: bool = False, full: bool = False):
+    """Generalized forces τ ``(..., n_q)`` for ``q, qd, qdd (..., n_q)``: :func:`body_wrenches`
+    then :func:`generalized_forces`.
+
+    Args:
+        model: a :class:`torchmsk.Model`.
+        gravity: ``(3,)`` or ``(..., 3)`` in ground; default the model's.
+        loads: external loads (e.g. measured ground reactions, springs) acting on the bodies.
+        fold: fold coupled coordinates' forces into their independent coordinates.
+        full: return a :class:`Dynamics` with the net external wrench as well.
+    """
+    wrenches = body_wrenches(model, q, qd, qdd, gravity=gravity)
+    tau = generalized_forces(model, wrenches, loads=loads, fold=fold)
     if full:  # the sum of every body's wrench: what the surroundings must supply
-        return Dynamics(tau, total_f, total_n)
+        return Dynamics(tau, *wrenches.net_wrench(loads))
     return tau
 
 

@@ -80,23 +80,23 @@ def run_inverse_dynamics(model, prepared: PreparedMotion, *, external_loads=None
     ``extra_loads``: further :class:`BodyLoads` (springs, ...) applied in both cases.
     """
     from .contact import GroundContact
-    from .rnea import BodyLoads, inverse_dynamics
+    from .rnea import BodyLoads, body_wrenches, generalized_forces, inverse_dynamics
     g = model.gravity if gravity is None else torch.as_tensor(gravity, dtype=model.dtype, device=model.device)
     if external_loads is not None:
         measured = external_loads.body_loads(model, prepared.time, q=prepared.q)
         loads = BodyLoads.cat([measured, extra_loads])
         tau = inverse_dynamics(model, prepared.q, prepared.qd, prepared.qdd, gravity=g, loads=loads)
         return InverseDynamicsResult(prepared.time, tau, None, measured)
-    kin = model.kinematics(prepared.q)
-    need = inverse_dynamics(model, prepared.q, prepared.qd, prepared.qdd, gravity=g,
-                            loads=extra_loads, full=True)
+    wrenches = body_wrenches(model, prepared.q, prepared.qd, prepared.qdd, gravity=g)
+    kin = wrenches.kinematics()
+    force, moment = wrenches.net_wrench(extra_loads)
     if contact is None:
         contact = GroundContact(model).to(dtype=model.dtype, device=model.device)
         x = contact.positions(kin)
         contact.fit_plane_height(x)
     x = contact.positions(kin)
     phases = contact.phases_from_motion(x, prepared.time)
-    balance = contact.balance(kin, need.force, need.moment, phases, model.center_of_mass(prepared.q), g)
+    balance = contact.balance(kin, force, moment, phases, model.center_of_mass(prepared.q, kin=kin), g)
     loads = BodyLoads.cat([balance.loads, extra_loads])
-    tau = inverse_dynamics(model, prepared.q, prepared.qd, prepared.qdd, gravity=g, loads=loads)
+    tau = generalized_forces(model, wrenches, loads=loads)
     return InverseDynamicsResult(prepared.time, tau, balance, balance.loads)

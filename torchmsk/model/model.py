@@ -468,14 +468,15 @@ class Model(nn.Module):
         R, p = self.body_poses(q)
         return self.points_in_ground(R, p, self.marker_body, self.marker_local)
 
-    def body_coms(self, q: torch.Tensor) -> torch.Tensor:
-        """Each body's centre of mass in ground ``(..., n_bodies, 3)`` (ground's is its origin)."""
-        R, p = self.body_poses(q)
+    def body_coms(self, q: torch.Tensor, kin: "Kinematics | None" = None) -> torch.Tensor:
+        """Each body's centre of mass in ground ``(..., n_bodies, 3)`` (ground's is its origin);
+        ``kin``: the :meth:`kinematics` of ``q`` if already computed."""
+        R, p = self.body_poses(q) if kin is None else (kin.R, kin.p)
         return apply(R, p, self.body_com)
 
-    def center_of_mass(self, q: torch.Tensor) -> torch.Tensor:
-        """The whole model's centre of mass in ground ``(..., 3)``."""
-        coms = self.body_coms(q)
+    def center_of_mass(self, q: torch.Tensor, kin: "Kinematics | None" = None) -> torch.Tensor:
+        """The whole model's centre of mass in ground ``(..., 3)`` (``kin`` as in :meth:`body_coms`)."""
+        coms = self.body_coms(q, kin)
         return (coms * self.body_mass[:, None]).sum(-2) / self.body_mass.sum()
 
     @property

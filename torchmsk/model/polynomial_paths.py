@@ -94,6 +94,13 @@ class PolynomialPaths(nn.Module):
                 self.register_buffer(f"g{g}_{key}", grp[key])
         order = torch.cat([grp["muscles"].cpu() for grp in groups]) if groups else torch.zeros(0, dtype=torch.long)
         self.register_buffer("order", torch.argsort(order))
+        # where each group's moment arms (muscle-major, its coordinates minor) go in the flattened
+        # (M, n_q) matrix: one scatter for all groups (per-group zero blocks, a concatenation and a
+        # reordering cost several times the polynomials themselves, forwards and backwards)
+        slots = [(grp["muscles"].cpu()[:, None] * self.n_q + grp["coordinates"].cpu()[None, :]).flatten()
+                 for grp in groups]
+        self.register_buffer("moment_arm_slot", torch.cat(slots) if slots else torch.zeros(0, dtype=torch.long))
+        self.n_muscles = len(self.names)
 
     def _group(self, g: int) -> tuple[torch.Tensor, ...]:
         return tuple(getattr(self, f"g{g}_{k}") for k in _GROUP_KEYS)
@@ -117,11 +124,10 @@ class PolynomialPaths(nn.Module):
             held = (l < bounds[0]) | (l > bounds[1])   # far out: the length held, no moment arm
             ls.append(torch.minimum(torch.maximum(l, bounds[0]), bounds[1]))
             dl = torch.where(held[:, None, :], torch.zeros_like(slope), slope) / half[:, None]
-            r = qf.new_zeros(N, C.shape[1], self.n_q)
-            rs.append(r.index_copy(-1, coords, -dl.transpose(-1, -2)))
+            rs.append(-dl.transpose(-1, -2).flatten(-2))                   # (N, M_g * k)
         l = torch.cat(ls, -1).index_select(-1, self.order)
-        r = torch.cat(rs, -2).index_select(-2, self.order)
-        return l.reshape(lead + l.shape[-1:]), r.reshape(lead + r.shape[-2:])
+        r = qf.new_zeros(N, self.n_muscles * self.n_q).index_copy(-1, self.moment_arm_slot, torch.cat(rs, -1))
+        return l.reshape(lead + l.shape[-1:]), r.reshape(lead + (self.n_muscles, self.n_q))
 
     @property
     def worst(self) -> dict:

@@ -27,7 +27,7 @@ import torch
 from torch import nn
 
 from ..dynamics.contact import Balance, GroundContact
-from ..dynamics.rnea import BodyLoads, inverse_dynamics
+from ..dynamics.rnea import BodyLoads, body_wrenches, generalized_forces
 from ..muscle.hill import HillMuscles
 from .minnorm import regularized_feasibility
 from .qp import solve_box_lsq
@@ -125,21 +125,23 @@ class Feasibility(nn.Module):
         return BodyLoads.cat([f(kin) for f in self.loads])
 
     def forward(self, q: torch.Tensor, qd: torch.Tensor, qdd: torch.Tensor, contact: torch.Tensor,
-                warm_start: bool = True) -> FeasibilityTerms:
-        """Feasibility terms of the motion ``q, qd, qdd (T, n_q)`` with contact ``(T, K)`` bool."""
+                warm_start: bool = True, kin=None) -> FeasibilityTerms:
+        """Feasibility terms of the motion ``q, qd, qdd (T, n_q)`` with contact ``(T, K)`` bool;
+        ``kin``: the model's :meth:`~torchmsk.Model.kinematics` of ``q`` if already computed."""
         model = self.model
         q = model.enforce_couplers(q)
-        kin = model.kinematics(q)
+        # one forward Newton–Euler pass; the ground's and other loads enter its backward pass
+        wrenches = body_wrenches(model, q, qd, qdd, gravity=self.gravity, kin=kin)
+        kin = wrenches.kinematics()
         extra = self.external_loads(kin)
         if self.contact is None:
             balance = None
-            tau = inverse_dynamics(model, q, qd, qdd, gravity=self.gravity, loads=extra, fold=True)
+            tau = generalized_forces(model, wrenches, loads=extra, fold=True)
         else:
-            need = inverse_dynamics(model, q, qd, qdd, gravity=self.gravity, loads=extra, full=True)
-            balance = self.contact.balance(kin, need.force, need.moment, contact,
-                                           model.center_of_mass(q), self.gravity)
-            tau = inverse_dynamics(model, q, qd, qdd, gravity=self.gravity,
-                                   loads=BodyLoads.cat([balance.loads, extra]), fold=True)
+            force, moment = wrenches.net_wrench(extra)
+            balance = self.contact.balance(kin, force, moment, contact, model.center_of_mass(q, kin=kin),
+                                           self.gravity)
+            tau = generalized_forces(model, wrenches, loads=BodyLoads.cat([balance.loads, extra]), fold=True)
         paths = model.moment_arms if self.paths is None else self.paths
         l_mt, r = paths(q, create_graph=torch.is_grad_enabled())
         v_mt = -(r @ qd[..., None])[..., 0]

@@ -14,6 +14,10 @@ implicit-function gradients on the active set).
 Method (all frames in one batch, no Python loop over frames; frames that have converged leave
 the working batch):
 
+0. Where the coordinates and muscles split into groups that share no moment arm (a model's two
+   legs and its trunk), each group is a problem of its own (:func:`independent_blocks`), and
+   groups of one shape are solved as one batch: the cost grows with n_q² n_m.
+
 1. The problem is rewritten on the unit box: ``f = f_min + w ∘ ξ``, ``w = f_max − f_min``,
    ``ξ ∈ [0, 1]``, ``Â = A diag(w) / s``, ``τ̂ = (τ − A f_min) / s`` with one scale ``s`` per frame,
    so tolerances are relative and muscles of any strength are treated alike.
@@ -22,7 +26,9 @@ the working batch):
    Woodbury identity with one Cholesky factorisation of ``I + Â D⁻¹ Âᵀ`` (n_q × n_q, eigenvalues
    ≥ 1), so the wide, rank-deficient ``ÂᵀÂ`` needs no regularisation. A frame stops once its
    duality gap is below ``tol`` relative to its objective (about 10–20 iterations); bounds whose
-   dual exceeds the slack, or whose slack is below ``√tol / 2``, are then taken as active.
+   dual exceeds the slack, or whose slack is below ``√tol / 2``, are then taken as active. A
+   frame whose residual falls below ``min(tol, 100 ε)²`` (relative) inside the box is feasible (V* = 0):
+   that point is a minimiser, kept as it is, and skips step 3.
 3. Polish / warm start: a primal active-set method (BVLS, Stark & Parker 1995). Each iteration
    solves the least squares on the free muscles exactly, in the row space: with the free columns
    scaled to unit norm, ``B_F``, it takes the minimum-norm step ``d = −B_F⁺ r``, from one
@@ -383,13 +389,19 @@ def _solve_flat(A, tau, lower, upper, x0, *, max_iter, tol, max_ipm_iter, max_wa
 
     cold = (~converged).nonzero().squeeze(-1)
     if cold.numel():
-        Ac, tc, cc, dc = A_hat[cold], tau_hat[cold], colnorm[cold], dead[cold]
-        xi_c, lo_c, up_c, it_ipm = _interior_point(Ac, tc, dc, tol=tol, max_iter=max_ipm_iter)
-        xi_c, lo_c, up_c, it_as, conv_c = _active_set(
-            Ac, tc, cc, dc, xi_c, lo_c, up_c, tol=tol, max_iter=max_iter)
+        Ac, tau_c, cc, dc = A_hat[cold], tau_hat[cold], colnorm[cold], dead[cold]
+        xi_c, lo_c, up_c, it_ipm, exact = _interior_point(Ac, tau_c, dc, tol=tol, max_iter=max_ipm_iter)
         xi[cold], at_lo[cold], at_up[cold] = xi_c, lo_c, up_c
-        iterations[cold] += it_ipm + it_as
-        converged[cold] = conv_c
+        iterations[cold] += it_ipm
+        converged[cold[exact]] = True
+        polish = cold[~exact]
+        if polish.numel():
+            xi_p, lo_p, up_p, it_as, conv_p = _active_set(
+                A_hat[polish], tau_hat[polish], colnorm[polish], dead[polish], xi[polish],
+                at_lo[polish], at_up[polish], tol=tol, max_iter=max_iter)
+            xi[polish], at_lo[polish], at_up[polish] = xi_p, lo_p, up_p
+            iterations[polish] += it_as
+            converged[polish] = conv_p
 
     kkt = _kkt_violation(A_hat, tau_hat, colnorm, dead, xi, at_lo, at_up)
     x = (lower + width * xi).clamp(lower, upper)
@@ -437,7 +449,9 @@ def _interior_point(A, tau, dead, *, tol, max_iter):
     nearly feasible frames (small V*, the common case late in a spacetime optimisation) need
     the gap well below V* before the bounds can be read off. Returns ξ with the bounds taken as
     active (dual above slack, or slack below ``√tol / 2``) snapped onto them, those masks, and
-    the iterations per frame.
+    the iterations per frame, and which frames it solved outright: feasible ones (V* = 0), whose
+    residual it brought below ``min(tol, 100 ε)²`` (relative) inside the box — any such point is a minimiser,
+    returned as it is with no bound active, and needs no polish.
     """
     n_batch, n_q, n_m = A.shape
     xi = torch.full((n_batch, n_m), 0.5, dtype=A.dtype, device=A.device)
@@ -447,6 +461,8 @@ def _interior_point(A, tau, dead, *, tol, max_iter):
     w = (-grad).clamp_min(0.0) + zeta
     out_xi, out_z, out_w = xi.clone(), z.clone(), w.clone()
     iterations = torch.zeros(n_batch, dtype=torch.long, device=A.device)
+    exact = torch.zeros(n_batch, dtype=torch.bool, device=A.device)
+    exact_tol = min(tol, 100 * torch.finfo(A.dtype).eps) ** 2
 
     work = torch.arange(n_batch, device=A.device)
     A_w, tau_w = A, tau
@@ -457,17 +473,20 @@ def _interior_point(A, tau, dead, *, tol, max_iter):
         xi, z, w, stalled = _ipm_step(A_w, tau_w, xi, z, w, eye)
         iterations[work] += 1
         gap = (xi * z + (1 - xi) * w).sum(-1)
-        done = (gap <= tol * _objective(A_w, tau_w, xi).clamp_min(tol)) | stalled
+        objective = _objective(A_w, tau_w, xi)
+        zero = objective <= exact_tol
+        done = (gap <= tol * objective.clamp_min(tol)) | stalled | zero
         out_xi[work], out_z[work], out_w[work] = xi, z, w
+        exact[work] = zero
         if bool(done.any()):
             keep = ~done
             work, xi, z, w, A_w, tau_w = (t[keep] for t in (work, xi, z, w, A_w, tau_w))
 
     near = math.sqrt(tol) / 2
-    at_lo = ((out_z > out_xi) | (out_xi <= near)) & (out_xi < 0.5) & ~dead
-    at_up = ((out_w > 1 - out_xi) | (1 - out_xi <= near)) & (out_xi >= 0.5) & ~dead
+    at_lo = ((out_z > out_xi) | (out_xi <= near)) & (out_xi < 0.5) & ~dead & ~exact[:, None]
+    at_up = ((out_w > 1 - out_xi) | (1 - out_xi <= near)) & (out_xi >= 0.5) & ~dead & ~exact[:, None]
     out_xi = torch.where(at_lo, 0.0, torch.where(at_up, 1.0, out_xi))
-    return out_xi, at_lo, at_up, iterations
+    return out_xi, at_lo, at_up, iterations, exact
 
 
 def _ipm_step(A, tau, xi, z, w, eye):
