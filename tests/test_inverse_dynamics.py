@@ -8,7 +8,7 @@ import pytest
 import torch
 
 import torchmsk
-from torchmsk.dynamics.rnea import BodyLoads, inverse_dynamics, mass_matrix
+from torchmsk.dynamics.rnea import BodyLoads, body_wrenches, generalized_forces, inverse_dynamics, mass_matrix
 from torchmsk.dynamics.tool import prepare_motion, run_inverse_dynamics
 from torchmsk.errors import ModelError, MotionError
 from torchmsk.io.external_loads import read_external_loads
@@ -137,6 +137,17 @@ def test_gravity_and_point_loads_map_through_jacobians(data_root):
     Jx = model.point_jacobians(kin, torch.tensor([b]), x[None])[0]
     diff = inverse_dynamics(model, q, zero, zero, loads=loads) - inverse_dynamics(model, q, zero, zero)
     assert torch.allclose(diff, -(Jx.T @ F), atol=1e-10)
+    # moving: one forward pass (with the kinematics given) serves both load sets, the loads adding
+    # −J_xᵀ F and the net wrench losing F and x × F
+    gen = torch.Generator().manual_seed(2)
+    qd, qdd = (torch.randn(model.n_q, generator=gen, dtype=torch.float64) for _ in range(2))
+    wr = body_wrenches(model, q, qd, qdd, kin=model.kinematics(q))
+    diff = generalized_forces(model, wr, loads=loads) - generalized_forces(model, wr)
+    assert torch.allclose(diff, -(Jx.T @ F), atol=1e-10)
+    full = inverse_dynamics(model, q, qd, qdd, full=True)
+    f, m = wr.net_wrench(loads)
+    assert torch.allclose(f, full.force - F, atol=1e-10)
+    assert torch.allclose(m, full.moment - torch.linalg.cross(x, F), atol=1e-10)
 
 
 # ---- bad input ---------------------------------------------------------------------------------
