@@ -9,9 +9,11 @@ contact labels, then its backward) in a Python loop over ``--loop-frames`` frame
 per frame. The two agree on the τ_ext part to round-off (printed). With ``--paths polynomial``
 (default: both, in the same run) the loss uses :class:`torchmsk.PolynomialPaths` fitted around the
 walk instead of the exact path geometry; its fit time and the loss values' difference are printed.
+With ``--compile`` (default on) the polynomial-path loss is timed once more with ``compile=True``
+(the QP's interior-point step through ``torch.compile``); the one-off compile time is printed.
 
 Run:  TORCHMSK_DATA=../shared/data .venv/bin/python scripts/bench_loss.py [--dtype float32]
-      [--device cuda] [--threads 2] [--paths exact|polynomial|both] [--profile]
+      [--device cuda] [--threads 2] [--paths exact|polynomial|both] [--no-compile] [--profile]
 """
 from __future__ import annotations
 
@@ -77,6 +79,8 @@ def main() -> None:
     ap.add_argument("--loop-frames", type=int, default=60)
     ap.add_argument("--tendon", default="rigid", choices=["rigid", "elastic"])
     ap.add_argument("--paths", default="both", choices=["exact", "polynomial", "both"])
+    ap.add_argument("--no-compile", dest="compile", action="store_false",
+                    help="skip the timing with the QP's interior-point step compiled")
     ap.add_argument("--profile", action="store_true", help="print the forward+backward's top functions")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -89,6 +93,8 @@ def main() -> None:
     loss = torchmsk.PhysiologicalLoss(model, tendon=args.tendon, ground_height="auto",
                                       ground_velocity="auto")
     kinds = ["exact", "polynomial"] if args.paths == "both" else [args.paths]
+    if args.compile and "polynomial" in kinds:
+        kinds.append("polynomial+compile")
     print(f"workload: gait2392 subject01, {model.n_q} coordinates, {len(model.muscle_names)} muscles; "
           f"B={args.batch} windows x T={args.frames} frames = {args.batch * args.frames} frames; "
           f"{args.dtype} on {device} (torch {torch.__version__}, {torch.get_num_threads()} threads), "
@@ -106,6 +112,14 @@ def main() -> None:
                   f"{1e3 * paths.worst['moment_arm_rms']:.2f} mm")
             fn = torchmsk.PhysiologicalLoss(model, tendon=args.tendon, ground_height="auto",
                                             ground_velocity="auto", paths=paths)
+        elif kind == "polynomial+compile":
+            fn = torchmsk.PhysiologicalLoss(model, tendon=args.tendon, ground_height="auto",
+                                            ground_velocity="auto", paths=paths, compile=True)
+            t0 = time.perf_counter()
+            with torch.no_grad():
+                fn(x, fps=60.0)
+            sync(device)
+            print(f"compile=True: first call (compiling the QP's interior-point step) {time.perf_counter() - t0:.1f} s")
         else:
             fn = loss
         fb, f, values[kind] = time_loss(fn, x, device, args.repeats, args.profile)
@@ -117,9 +131,12 @@ def main() -> None:
         if (args.batch, args.frames, device.type) == (64, 60, "cpu"):
             print(f"goal: B=64, T=60 forward+backward <= 0.5 s on 2 CPU cores: "
                   f"{'met' if fb <= 0.5 else 'not met'} ({fb:.2f} s, {kind} paths)")
-    if len(values) == 2:
-        rel = ((values["polynomial"] - values["exact"]).abs() / values["exact"].abs()).max()
-        print(f"polynomial vs exact paths: loss values differ by at most {100 * float(rel):.2f} %")
+    def differ(a, b):
+        return 100 * float(((values[a] - values[b]).abs() / values[b].abs()).max())
+    if {"polynomial", "exact"} <= set(values):
+        print(f"polynomial vs exact paths: loss values differ by at most {differ('polynomial', 'exact'):.2f} %")
+    if {"polynomial", "polynomial+compile"} <= set(values):
+        print(f"compiled vs eager QP: loss values differ by at most {differ('polynomial+compile', 'polynomial'):.2g} %")
     if best_fb is None:
         return
 

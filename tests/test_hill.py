@@ -120,3 +120,14 @@ def test_strength_scales_the_contractile_force(walk):
         select_muscles(h.names, muscles=["soleus_x"])
     with pytest.raises(ConfigError, match="\\[0, 1\\]"):
         h.set_strength(1.5)
+
+
+@pytest.mark.parametrize("family", ["degroote2016", "thelen2003", "millard2012"])
+def test_rigid_bounds_are_the_forces_at_no_and_full_activation(walk, family):
+    """Eq. 7 with a rigid tendon: f_min = f_T(a = 0), f_max = f_T(a = 1) of the forward model."""
+    model, _, l_mt, v_mt = walk
+    h = HillMuscles(model.spec.muscles, family=family, tendon="rigid")
+    l, v = l_mt[::20], v_mt[::20]
+    f_min, f_max = h.bounds(l, v)
+    assert torch.allclose(f_min, h.tendon_force(l, 0.0, v), rtol=1e-12, atol=1e-9)
+    assert torch.allclose(f_max, h.tendon_force(l, 1.0, v), rtol=1e-12, atol=1e-9)

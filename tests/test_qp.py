@@ -6,6 +6,7 @@ plain autograd through the face normal equations (``_box_lsq_naive``).
 """
 from __future__ import annotations
 
+import shutil
 import warnings
 
 import numpy as np
@@ -489,3 +490,19 @@ def test_gait2392_walk_instances_match_scipy(data_root):
         res = solve_box_lsq(A, t, lower, upper)
         assert bool(res.converged.all())
         assert_values_close(res.value, scipy_values(A, t, lower, upper), t)
+
+
+@pytest.mark.skipif(not any(shutil.which(c) for c in ("g++", "c++", "clang++")),
+                    reason="torch.compile's inductor needs a C++ compiler on CPU")
+def test_compiled_interior_point_matches_eager():
+    """The interior-point step through torch.compile: the same values as the eager solve (and
+    scipy's BVLS), float32 and float64, including the shrinking working batch."""
+    A, tau, lower, upper = realistic(200, seed=31, n_q=7, n_m=30)
+    tau[:60] = feasible_tau(A[:60], lower[:60], upper[:60], seed=5)
+    eager = solve_box_lsq(A, tau, lower, upper)
+    fast = solve_box_lsq(A, tau, lower, upper, compiled=True)
+    assert bool(fast.converged.all())
+    assert_values_close(fast.value, scipy_values(A, tau, lower, upper), tau)
+    assert torch.allclose(fast.value, eager.value, rtol=1e-9, atol=1e-18 * float((tau ** 2).sum(-1).max()))
+    f32 = solve_box_lsq(*(t.float() for t in (A, tau, lower, upper)), compiled=True)
+    assert torch.allclose(f32.value.double(), eager.value, rtol=1e-3, atol=1e-5 * float((tau ** 2).sum(-1).max()))

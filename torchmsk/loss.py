@@ -104,13 +104,16 @@ class PhysiologicalLoss(nn.Module):
             loss will see (``PolynomialPaths.fit(model, around=q_train)``): 1.5–2× faster
             forwards and backwards on CPU (BENCHMARKS.md), within its recorded fit errors
             (``paths.errors``).
+        compile: solve the feasibility QP with its interior-point step through ``torch.compile``
+            (about 3× faster per step on CPU, after a one-off compile of ~10 s per process; needs
+            inductor's C++ compiler on CPU). The rest runs eagerly.
     """
 
     def __init__(self, model, *, family: str = "degroote2016", tendon: str = "rigid",
                  weights: dict | None = None, gravity=None, strength=None, ground_height=0.0,
                  ground_velocity=(0.0, 0.0, 0.0), height_threshold: float = 0.04,
                  speed_threshold: float = 0.6, split: str = "zmp", regularization: float = 0.0,
-                 ground="auto", paths="exact"):
+                 ground="auto", paths="exact", compile: bool = False):
         super().__init__()
         unknown = set(weights or {}) - set(DEFAULT_WEIGHTS)
         if unknown:
@@ -143,7 +146,7 @@ class PhysiologicalLoss(nn.Module):
         if not isinstance(paths, str) and (getattr(paths, "names", None) != list(model.muscle_names)):
             raise ConfigError("paths was fitted for a model with other muscles than this one's")
         self.feasibility = Feasibility(model, muscles, contact, gravity=g, regularization=regularization,
-                                       paths=None if isinstance(paths, str) else paths)
+                                       paths=None if isinstance(paths, str) else paths, compiled=compile)
         m = model
         self._free = ~(m.locked | m.dependent)
         self.mass = float(m.total_mass)

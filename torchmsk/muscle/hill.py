@@ -188,11 +188,11 @@ class HillMuscles(nn.Module):
         a = torch.as_tensor(activation, dtype=l_MT.dtype, device=l_MT.device).expand_as(l_MT)
         l0 = self.optimal_fiber_length
         rigid = self.rigid_fiber_length(l_MT)
+        if self.tendon == "rigid":
+            return rigid
         if v_MT is None:
             v_MT = torch.zeros_like(l_MT)
         v_norm = self.normalized_velocity(v_MT * self._cos_alpha(rigid))
-        if self.tendon == "rigid":
-            return rigid
         fv = self.curves.force_velocity(v_norm, a).clamp(min=0.0)   # no pushing beyond v_max
         with torch.no_grad():
             # Bracket: at hi the tendon is slack (f_T = 0 <= fibre force); at lo the tendon is
@@ -271,6 +271,16 @@ class HillMuscles(nn.Module):
         """f_min, f_max and their fibre lengths ``(2, ..., n_muscles)``, solved in one batch;
         ``guess``: fibre lengths of the same shape to start the equilibrium from (e.g. the last
         call's, inside an optimisation loop)."""
+        if self.tendon == "rigid":   # one fibre length for both: f_min is the passive force alone
+            l_M = self.rigid_fiber_length(l_MT)
+            cos = self._cos_alpha(l_M)
+            lt = l_M / self.optimal_fiber_length
+            v = torch.zeros_like(l_M) if v_MT is None else v_MT * cos
+            fv = self.curves.force_velocity(self.normalized_velocity(v), torch.ones_like(l_M)).clamp(min=0.0)
+            fpe = self.curves.passive_force_length(lt) if self.passive else torch.zeros_like(lt)
+            F0_cos = self.max_isometric_force * cos
+            return F0_cos * fpe, F0_cos * (self.strength * self.curves.active_force_length(lt) * fv + fpe), \
+                torch.stack([l_M, l_M])
         a = torch.stack([torch.zeros_like(l_MT), torch.ones_like(l_MT)])
         both = torch.stack([l_MT, l_MT])
         v = None if v_MT is None else torch.stack([v_MT, v_MT])

@@ -88,13 +88,16 @@ class Feasibility(nn.Module):
             paper's QP exactly; ``qp_value`` carries its objective V/2.
         paths: where lengths and moment arms come from: None (default) the model's exact paths, or
             a :class:`~torchmsk.model.polynomial_paths.PolynomialPaths` fitted to them.
+        compiled: solve the QP with its interior-point step through ``torch.compile``
+            (:func:`~torchmsk.optim.qp.solve_box_lsq`'s ``compiled``).
     """
 
     def __init__(self, model, muscles: HillMuscles, contact: GroundContact | None, *, gravity=None,
                  loads: list[nn.Module] | None = None, actuators: list | None = None,
-                 regularization: float = 0.0, paths: nn.Module | None = None):
+                 regularization: float = 0.0, paths: nn.Module | None = None, compiled: bool = False):
         super().__init__()
         self.paths = paths
+        self.compiled = bool(compiled)
         if not regularization >= 0:
             raise ValueError(f"regularization must be >= 0, got {regularization}")
         self.regularization = float(regularization)
@@ -167,7 +170,7 @@ class Feasibility(nn.Module):
             return FeasibilityTerms(kin, tau, reg.residual, reg.x[..., :M], f_min, f_max, balance, extra,
                                     qp_value=reg.value)
         x0 = self._x0 if (warm_start and self._x0 is not None and self._x0.shape == lo.shape) else None
-        sol = solve_box_lsq(A, b, lo, hi, x0=x0, on_fail="ignore")
+        sol = solve_box_lsq(A, b, lo, hi, x0=x0, on_fail="ignore", compiled=self.compiled)
         self._x0 = sol.x.detach()
         return FeasibilityTerms(kin, tau, sol.residual, sol.x[..., :M], f_min, f_max, balance, extra,
                                 qp_value=0.5 * sol.value)

@@ -150,6 +150,7 @@ def solve_box_lsq(
     max_warm_iter: int = 10,
     solve_dtype: torch.dtype | None = None,
     on_fail: Literal["warn", "ignore"] = "warn",
+    compiled: bool = False,
 ) -> BoxLSQResult:
     """Batched box-constrained least squares, the feasibility QP of Komura et al. (2001) §7.
 
@@ -173,6 +174,10 @@ def solve_box_lsq(
             in float32 the value is only good to about ``1e-5 ‖τ − A lower‖²``.
         on_fail: ``"warn"`` emits a :class:`BoxLSQConvergenceWarning` naming how many frames did
             not converge; ``"ignore"`` leaves it to ``result.converged``.
+        compiled: run the interior-point step through ``torch.compile`` (inductor fuses its ~100
+            elementwise passes: about 3× faster per step on CPU, after a one-off compile of ~10 s
+            per process; needs inductor's C++ compiler on CPU or Triton on GPU). Same method, same
+            tolerances; results agree with the eager solve to round-off.
 
     Returns:
         :class:`BoxLSQResult`; ``x``, ``residual`` and ``value`` carry autograd gradients with
@@ -201,7 +206,7 @@ def solve_box_lsq(
                 for t in (A, tau, lower, upper)]
         x0_flat = None if x0 is None else x0.detach().reshape(-1, n_m).to(work_dtype)
         sol = _solve_blocks(*flat, x0_flat, max_iter=max_iter, tol=tol, max_ipm_iter=max_ipm_iter,
-                            max_warm_iter=max_warm_iter)
+                            max_warm_iter=max_warm_iter, compiled=compiled)
         x_flat, at_lower, at_upper, iterations, converged, kkt = sol
 
     unconverged = int((~converged).sum())
@@ -365,7 +370,7 @@ def _solve_blocks(A, tau, lower, upper, x0, **options):
     return x, at_lo, at_up, iterations, converged, kkt
 
 
-def _solve_flat(A, tau, lower, upper, x0, *, max_iter, tol, max_ipm_iter, max_warm_iter):
+def _solve_flat(A, tau, lower, upper, x0, *, max_iter, tol, max_ipm_iter, max_warm_iter, compiled=False):
     """Solves frames ``(B, n_q, n_m)``; returns x, at_lower, at_upper, iterations, converged, kkt."""
     n_batch, n_q, n_m = A.shape
     width = upper - lower
@@ -390,7 +395,8 @@ def _solve_flat(A, tau, lower, upper, x0, *, max_iter, tol, max_ipm_iter, max_wa
     cold = (~converged).nonzero().squeeze(-1)
     if cold.numel():
         Ac, tau_c, cc, dc = A_hat[cold], tau_hat[cold], colnorm[cold], dead[cold]
-        xi_c, lo_c, up_c, it_ipm, exact = _interior_point(Ac, tau_c, dc, tol=tol, max_iter=max_ipm_iter)
+        xi_c, lo_c, up_c, it_ipm, exact = _interior_point(Ac, tau_c, dc, tol=tol, max_iter=max_ipm_iter,
+                                                           compiled=compiled)
         xi[cold], at_lo[cold], at_up[cold] = xi_c, lo_c, up_c
         iterations[cold] += it_ipm
         converged[cold[exact]] = True
@@ -441,7 +447,7 @@ def _rmatvec(A: Tensor, v: Tensor) -> Tensor:
 # cold start: primal-dual interior point on the unit box
 
 
-def _interior_point(A, tau, dead, *, tol, max_iter):
+def _interior_point(A, tau, dead, *, tol, max_iter, compiled=False):
     """Mehrotra predictor–corrector for ``min ½‖A ξ − τ‖²``, ``0 ≤ ξ ≤ 1`` (batch ``(B, ...)``).
 
     Duals ``z`` (for ξ ≥ 0) and ``w`` (for ξ ≤ 1). Stops a frame once its duality gap
@@ -467,10 +473,11 @@ def _interior_point(A, tau, dead, *, tol, max_iter):
     work = torch.arange(n_batch, device=A.device)
     A_w, tau_w = A, tau
     eye = torch.eye(n_q, dtype=A.dtype, device=A.device)
+    step = _compiled_ipm_step() if compiled else _ipm_step
     for _ in range(max_iter):
         if work.numel() == 0:
             break
-        xi, z, w, stalled = _ipm_step(A_w, tau_w, xi, z, w, eye)
+        xi, z, w, stalled = step(A_w, tau_w, xi, z, w, eye)
         iterations[work] += 1
         gap = (xi * z + (1 - xi) * w).sum(-1)
         objective = _objective(A_w, tau_w, xi)
@@ -487,6 +494,26 @@ def _interior_point(A, tau, dead, *, tol, max_iter):
     at_up = ((out_w > 1 - out_xi) | (1 - out_xi <= near)) & (out_xi >= 0.5) & ~dead & ~exact[:, None]
     out_xi = torch.where(at_lo, 0.0, torch.where(at_up, 1.0, out_xi))
     return out_xi, at_lo, at_up, iterations, exact
+
+
+_COMPILED_STEP = []
+
+
+def _compiled_ipm_step():
+    """:func:`_ipm_step` through ``torch.compile`` (built once per process, dynamic in the batch
+    size so a shrinking working batch does not recompile)."""
+    if not _COMPILED_STEP:
+        compiled = torch.compile(_ipm_step, dynamic=True)
+
+        def step(*args):
+            try:
+                return compiled(*args)
+            except Exception as e:  # inductor missing its compiler, an unsupported device, ...
+                raise ConfigError(f"solve_box_lsq(compiled=True): torch.compile failed ({type(e).__name__}: "
+                                  f"{str(e).splitlines()[0] if str(e) else ''}); use compiled=False, or "
+                                  "install what inductor needs (a C++ compiler on CPU)") from e
+        _COMPILED_STEP.append(step)
+    return _COMPILED_STEP[0]
 
 
 def _ipm_step(A, tau, xi, z, w, eye):
