@@ -245,6 +245,19 @@ def solve_box_lsq(
     )
 
 
+def _all_finite(t: Tensor) -> bool:
+    """No NaN/inf in ``t``: one reduction (a sum is finite when every entry is, unless it
+    overflows, which the full test then rules out)."""
+    return bool(torch.isfinite(t.sum())) or bool(torch.isfinite(t).all())
+
+
+def _column_norms(A: Tensor) -> Tensor:
+    """``‖a_j‖`` of ``A (..., n_q, n_m)`` as ``(..., n_m)`` (a plain sum of squares: several times
+    faster on CPU than ``linalg.vector_norm`` over a non-last dim; entries here are far from
+    overflow)."""
+    return (A * A).sum(-2).sqrt()
+
+
 def _broadcast_inputs(A, tau, lower, upper, x0):
     """Checks shapes and values, broadcasts the leading dims; returns the tensors and batch shape."""
     for name, t, nd in (("A", A, 2), ("tau", tau, 1), ("lower", lower, 1), ("upper", upper, 1)):
@@ -280,11 +293,10 @@ def _broadcast_inputs(A, tau, lower, upper, x0):
     upper = upper.expand(*batch, n_m)
     x0 = None if x0 is None else x0.expand(*batch, n_m)
     with torch.no_grad():
-        if not bool(torch.isfinite(tau).all()):
+        if not _all_finite(tau):
             raise MotionError("solve_box_lsq: tau has NaN/inf entries; check the motion and its "
                               "inverse dynamics")
-        if not (bool(torch.isfinite(A).all()) and bool(torch.isfinite(lower).all())
-                and bool(torch.isfinite(upper).all())):
+        if not (_all_finite(A) and _all_finite(lower) and _all_finite(upper)):
             raise ModelError("solve_box_lsq: A, lower or upper has NaN/inf entries; muscle "
                              "moment arms and force bounds must be finite")
         bad = lower > upper
@@ -425,7 +437,7 @@ def _unit_box_problem(A, tau, lower, width):
     """
     A_hat = A * width.unsqueeze(-2)
     tau_hat = tau - _matvec(A, lower)
-    colnorm = torch.linalg.vector_norm(A_hat, dim=-2)
+    colnorm = _column_norms(A_hat)
     scale = torch.maximum(torch.linalg.vector_norm(tau_hat, dim=-1), colnorm.amax(dim=-1))
     scale = scale.clamp_min(torch.finfo(A.dtype).tiny)
     return A_hat / scale[:, None, None], tau_hat / scale[:, None], colnorm / scale[:, None]
@@ -786,7 +798,7 @@ def _face_operators(A: Tensor, free: Tensor):
     whose squared condition number would lose nearly dependent columns).
     """
     n_m = A.shape[-1]
-    norm = torch.linalg.vector_norm(A, dim=-2)
+    norm = _column_norms(A)
     inv_norm = torch.where(free & (norm > 0), 1.0 / norm.clamp_min(torch.finfo(A.dtype).tiny), 0.0)
     B = A * inv_norm.unsqueeze(-2)
     U, S, V = _svd_wide(B)
