@@ -147,3 +147,18 @@ def test_fit_recovers_a_polynomial_path_exactly():
     paths = PolynomialPaths(["b"], 3, [grp], {})
     l, r = paths(q[1])
     assert torch.allclose(l[:, 0], torch.full((400,), 0.25, dtype=torch.float64)) and (r == 0).all()
+
+
+def test_muscle_kinematics_is_the_dense_moment_arms_selected(fitted):
+    """Against autograd: speeds = ∂l/∂q q̇ (a forward-mode JVP of the lengths), rows = the dense
+    moment arms' columns for the chosen coordinates."""
+    _, walk, paths = fitted
+    q = walk[::20]
+    qd = torch.randn(q.shape, dtype=q.dtype, generator=torch.Generator().manual_seed(0))
+    cols = torch.tensor([9, 6, 7, 3, 15])
+    l, v, A = paths.muscle_kinematics(q, qd, cols)
+    l_ref, r = paths(q)
+    _, jvp = torch.func.jvp(lambda x: paths(x)[0], (q,), (qd,))
+    assert torch.allclose(l, l_ref)
+    assert torch.allclose(v, jvp, atol=1e-12)
+    assert torch.allclose(A, r[..., cols].transpose(-1, -2))

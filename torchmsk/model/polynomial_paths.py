@@ -94,26 +94,25 @@ class PolynomialPaths(nn.Module):
                 self.register_buffer(f"g{g}_{key}", grp[key])
         order = torch.cat([grp["muscles"].cpu() for grp in groups]) if groups else torch.zeros(0, dtype=torch.long)
         self.register_buffer("order", torch.argsort(order))
-        # where each group's moment arms (muscle-major, its coordinates minor) go in the flattened
-        # (M, n_q) matrix: one scatter for all groups (per-group zero blocks, a concatenation and a
-        # reordering cost several times the polynomials themselves, forwards and backwards)
-        slots = [(grp["muscles"].cpu()[:, None] * self.n_q + grp["coordinates"].cpu()[None, :]).flatten()
-                 for grp in groups]
-        self.register_buffer("moment_arm_slot", torch.cat(slots) if slots else torch.zeros(0, dtype=torch.long))
+        # each flattened ∂l/∂q entry (group by group, coordinate-major): its muscle and coordinate;
+        # the moment arms go into the (M, n_q) matrix by one scatter for all groups (per-group zero
+        # blocks, a concatenation and a reordering cost several times the polynomials themselves)
+        muscle = [grp["muscles"].cpu()[None, :].expand(len(grp["coordinates"]), -1).flatten() for grp in groups]
+        coord = [grp["coordinates"].cpu()[:, None].expand(-1, len(grp["muscles"])).flatten() for grp in groups]
+        none = torch.zeros(0, dtype=torch.long)
+        self.register_buffer("_entry_muscle", torch.cat(muscle) if groups else none)
+        self.register_buffer("_entry_coordinate", torch.cat(coord) if groups else none)
+        self.register_buffer("moment_arm_slot", self._entry_muscle * self.n_q + self._entry_coordinate)
         self.n_muscles = len(self.names)
+        self._row_cache: dict = {}
 
     def _group(self, g: int) -> tuple[torch.Tensor, ...]:
         return tuple(getattr(self, f"g{g}_{k}") for k in _GROUP_KEYS)
 
-    def forward(self, q: torch.Tensor, *, create_graph: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
-        """``q (..., n_q)`` → lengths ``(..., M)`` and moment arms ``(..., M, n_q)`` (``create_graph``
-        is accepted for the exact model's signature: the polynomials are always differentiable).
-        Outside the fitted coordinate box the lengths continue linearly, and far out they are
-        held within the sampled lengths' widened span (see the module doc)."""
-        lead = q.shape[:-1]
-        qf = q.reshape(-1, q.shape[-1])
-        N = qf.shape[0]
-        ls, rs = [], []
+    def _evaluate(self, qf: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Every group's lengths ``(N, M)`` in group order, and ∂l/∂q of each group flattened
+        coordinate-major and concatenated ``(N, Σ k·M_g)``."""
+        ls, dls = [], []
         for g in range(self.n_groups):
             coords, _, E, C, center, half, bounds = self._group(g)
             u = (qf.index_select(-1, coords) - center) / half
@@ -124,10 +123,51 @@ class PolynomialPaths(nn.Module):
             held = (l < bounds[0]) | (l > bounds[1])   # far out: the length held, no moment arm
             ls.append(torch.minimum(torch.maximum(l, bounds[0]), bounds[1]))
             dl = torch.where(held[:, None, :], torch.zeros_like(slope), slope) / half[:, None]
-            rs.append(-dl.transpose(-1, -2).flatten(-2))                   # (N, M_g * k)
-        l = torch.cat(ls, -1).index_select(-1, self.order)
-        r = qf.new_zeros(N, self.n_muscles * self.n_q).index_copy(-1, self.moment_arm_slot, torch.cat(rs, -1))
+            dls.append(dl.flatten(-2))                                      # (N, k * M_g)
+        return torch.cat(ls, -1), torch.cat(dls, -1)
+
+    def forward(self, q: torch.Tensor, *, create_graph: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+        """``q (..., n_q)`` → lengths ``(..., M)`` and moment arms ``(..., M, n_q)`` (``create_graph``
+        is accepted for the exact model's signature: the polynomials are always differentiable).
+        Outside the fitted coordinate box the lengths continue linearly, and far out they are
+        held within the sampled lengths' widened span (see the module doc)."""
+        lead = q.shape[:-1]
+        qf = q.reshape(-1, q.shape[-1])
+        l, dl = self._evaluate(qf)
+        r = qf.new_zeros(qf.shape[0], self.n_muscles * self.n_q).index_copy(-1, self.moment_arm_slot, -dl)
+        l = l.index_select(-1, self.order)
         return l.reshape(lead + l.shape[-1:]), r.reshape(lead + (self.n_muscles, self.n_q))
+
+    def muscle_kinematics(self, q: torch.Tensor, qd: torch.Tensor, coordinates: torch.Tensor
+                          ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """What a feasibility QP needs, without the dense moment-arm matrix: lengths ``(..., M)``,
+        lengthening speeds ∂l/∂q q̇ ``(..., M)`` and the moment arms about ``coordinates`` (C,)
+        as rows ``(..., C, M)`` (the same numbers as :meth:`forward`'s, transposed and selected)."""
+        lead = q.shape[:-1]
+        qf, qdf = q.reshape(-1, q.shape[-1]), qd.reshape(-1, qd.shape[-1])
+        l, dl = self._evaluate(qf)
+        take, row_slot = self._rows(coordinates)
+        v = dl * qdf.index_select(-1, self._entry_coordinate)
+        v = qf.new_zeros(qf.shape[0], self.n_muscles).index_add(-1, self._entry_muscle, v)
+        A = qf.new_zeros(qf.shape[0], len(coordinates) * self.n_muscles).index_copy(
+            -1, row_slot, -dl.index_select(-1, take))
+        l = l.index_select(-1, self.order)
+        return (l.reshape(lead + l.shape[-1:]), v.reshape(lead + v.shape[-1:]),
+                A.reshape(lead + (len(coordinates), self.n_muscles)))
+
+    def _rows(self, coordinates: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Which flattened ∂l/∂q entries are about ``coordinates`` (C,), and their places in the
+        flattened (C, M) rows (cached per coordinate list and device)."""
+        key = (tuple(int(c) for c in coordinates), str(self._entry_muscle.device))
+        if key not in self._row_cache:
+            muscle, coord = self._entry_muscle.cpu(), self._entry_coordinate.cpu().tolist()
+            row = {c: i for i, c in enumerate(key[0])}
+            take = [e for e, c in enumerate(coord) if c in row]
+            rows = torch.tensor([row[coord[e]] for e in take], dtype=torch.long)
+            device = self._entry_muscle.device
+            self._row_cache[key] = (torch.tensor(take, dtype=torch.long, device=device),
+                                    (rows * self.n_muscles + muscle[take]).to(device))
+        return self._row_cache[key]
 
     @property
     def worst(self) -> dict:

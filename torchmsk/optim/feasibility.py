@@ -145,14 +145,16 @@ class Feasibility(nn.Module):
             balance = self.contact.balance(kin, force, moment, contact, model.center_of_mass(q, kin=kin),
                                            self.gravity)
             tau = generalized_forces(model, wrenches, loads=BodyLoads.cat([balance.loads, extra]), fold=True)
-        paths = model.moment_arms if self.paths is None else self.paths
-        l_mt, r = paths(q, create_graph=torch.is_grad_enabled())
-        v_mt = -(r @ qd[..., None])[..., 0]
+        if self.paths is None:
+            l_mt, r = model.moment_arms(q, create_graph=torch.is_grad_enabled())
+            v_mt = -(r @ qd[..., None])[..., 0]
+            A = r.index_select(-1, self.actuated).transpose(-1, -2)           # (T, n_act, M)
+        else:   # the same, without the dense (T, M, n_q) moment arms
+            l_mt, v_mt, A = self.paths.muscle_kinematics(q, qd, self.actuated)
         guess = self._fibers if (warm_start and self._fibers is not None
                                  and self._fibers.shape[1:] == l_mt.shape) else None
         f_min, f_max, fibers = self.muscles.bounds_and_fibers(l_mt, v_mt, guess=guess)
         self._fibers = fibers.detach()
-        A = r.index_select(-1, self.actuated).transpose(-1, -2)               # (T, n_act, M)
         lo, hi = f_min, torch.maximum(f_max, f_min)
         if len(self.actuator_row):
             T = q.shape[0]
