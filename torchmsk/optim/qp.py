@@ -27,8 +27,8 @@ the working batch):
    ≥ 1), so the wide, rank-deficient ``ÂᵀÂ`` needs no regularisation. A frame stops once its
    duality gap is below ``tol`` relative to its objective (about 10–20 iterations); bounds whose
    dual exceeds the slack, or whose slack is below ``√tol / 2``, are then taken as active. A
-   frame whose residual falls below ``min(tol, 100 ε)²`` (relative) inside the box is feasible (V* = 0):
-   that point is a minimiser, kept as it is, and skips step 3.
+   frame whose residual falls below ``min(tol, 100 ε)²`` (relative) inside the box is feasible
+   (V* = 0): that point is a minimiser, kept as it is, and skips step 3.
 3. Polish / warm start: a primal active-set method (BVLS, Stark & Parker 1995). Each iteration
    solves the least squares on the free muscles exactly, in the row space: with the free columns
    scaled to unit norm, ``B_F``, it takes the minimum-norm step ``d = −B_F⁺ r``, from one
@@ -336,8 +336,8 @@ def independent_blocks(pattern: Tensor) -> list[tuple[list[int], list[int]]]:
         if a != b:
             parent[b] = a
     groups: dict[int, tuple[list[int], list[int]]] = {}
-    for j in range(n_m):
-        if bool(pattern[:, j].any()):
+    for j, used in enumerate(pattern.any(0).tolist()):
+        if used:
             groups.setdefault(find(n_q + j), ([], []))[1].append(j)
     for i in range(n_q):
         if find(i) in groups:
@@ -468,8 +468,8 @@ def _interior_point(A, tau, dead, *, tol, max_iter, compiled=False):
     the gap well below V* before the bounds can be read off. Returns ξ with the bounds taken as
     active (dual above slack, or slack below ``√tol / 2``) snapped onto them, those masks, and
     the iterations per frame, and which frames it solved outright: feasible ones (V* = 0), whose
-    residual it brought below ``min(tol, 100 ε)²`` (relative) inside the box — any such point is a minimiser,
-    returned as it is with no bound active, and needs no polish.
+    residual it brought below ``min(tol, 100 ε)²`` (relative) inside the box — any such point is
+    a minimiser, returned as it is with no bound active, and needs no polish.
     """
     n_batch, n_q, n_m = A.shape
     xi = torch.full((n_batch, n_m), 0.5, dtype=A.dtype, device=A.device)
