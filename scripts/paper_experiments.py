@@ -41,10 +41,15 @@ EXPERIMENTS = {
     # 30° from a level walk in one go ends in a local minimum: continuation in 3° stages, every
     # contact point's lift-off held 0.1 s longer (support further back on the trailing foot), a
     # friction cone μ = 1 (scripts/slope_diagnostics.py shows the failing frames); L-BFGS only
-    # diverges here, so LM alone, on polynomial paths
-    "slope": ["effect=slope", "effect.angle_deg=30", "optim.effect_stages=10", "optim.paths=polynomial",
+    # diverges here, so LM alone. The body must lean ahead of its feet by about COM height × tan θ:
+    # the lean term (the COM's ground point along gravity where the level walk had it) and, before
+    # each stage, a kinematic leaning start. Exact muscle paths: the lean takes the trunk and
+    # ankles outside the range the polynomial paths are fitted to (there they report the
+    # converted walk feasible, the exact paths then give τ_ext RMS 10.8 N·m at 21°)
+    "slope": ["effect=slope", "effect.angle_deg=30", "optim.effect_stages=10", "optim.paths=exact",
               "optim.effect_contact.double_support_extension=0.1", "optim.effect_contact.extension_points=all",
-              "+optim.effect.friction_coefficient=1.0"],
+              "+optim.effect.friction_coefficient=1.0", "+optim.effect.lean_weight=1000",
+              "+optim.effect.lean_start_steps=100"],
     # a 100 N/m band, in four continuation stages, on smooth polynomial muscle paths (with the exact
     # ones, or in two stages, Levenberg–Marquardt stalls at τ_ext RMS 1.7 N·m; 300 N/m: 5 N·m)
     "spring": [*KICK, "effect=spring", "effect.stiffness=100", "optim.effect_stages=4", "optim.paths=polynomial", *LONG],

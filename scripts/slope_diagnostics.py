@@ -9,7 +9,9 @@ M metatarsals, T toes), the ZMP's distance outside the support polygon (cm) and 
 along the walking direction (+: ahead of the polygon, -: behind it; "unloaded" where the normal
 ground force is <= 1 N and the ZMP is undefined), |s| (N·m), the pulling-force
 residual (N), the normal ground force (N) and the friction ratio |f_t|/f_n the ground must give.
-Then a summary by phase and by the time since the phase began.
+Then a summary by phase and by the time since the phase began, and the lean still missing
+(``lean_gap_cm``: the COM's ground point along gravity behind the retargeted walk's, what
+``optim.lean_weight`` pulls toward).
 
 Run:  TORCHMSK_DATA=/work/shared/data .venv/bin/python scripts/slope_diagnostics.py RUN_DIR
           [--stage effect|effect_stage_3|retarget] [--plot out.png] [--quiet]
@@ -176,6 +178,17 @@ def diagnose(run_dir: Path, stage: str = "effect", plot: str | None = None, quie
             "outside_late_third": int((fail & (frac > 2 / 3)).sum()),
             "s_sq_share": float((s[m] ** 2).sum() / max((s ** 2).sum(), 1e-30)),
             "pull_frames": int((m & (pull > 1.0)).sum())}
+    # the lean still missing: the COM's ground point along gravity behind (-) the retargeted walk's
+    # along the model's own gravity (what optim.lean_weight pulls toward)
+    from torchmsk.pipeline import _restore_trajectory
+    state = torch.load(run_dir / "checkpoint.pt", weights_only=False)["stages"]
+    if stage != "retarget" and "retarget" in state:
+        ref_traj = _restore_trajectory(state["retarget"], traj)
+        com_ref = problem.model.center_of_mass(ref_traj()[0].detach())
+        ref_g = plane.project_along(com_ref, problem.model.gravity)
+        gap = ((com_g - ref_g).detach() @ d).numpy()
+        summary["lean_gap_cm"] = {"mean": float(100 * gap.mean()), "min": float(100 * gap.min()),
+                                  "max": float(100 * gap.max())}
     summary["normal_force_N"] = {"min": float(fn.min()), "max": float(fn.max()), "mean": float(fn.mean())}
     loaded = fn > 0.2 * np.abs(fn).mean()
     summary["friction_ratio_max_loaded"] = float(np.max(ft[loaded] / fn[loaded])) if loaded.any() else 0.0

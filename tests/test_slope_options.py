@@ -6,6 +6,7 @@ and that every option is off by default (the other experiments and their checkpo
 unchanged)."""
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import pytest
@@ -163,3 +164,121 @@ def test_extension_of_every_point_delays_each_lift_off():
     assert torch.allclose(new_prints[5, 1], prints[4, 1] + 0.1 * belt, atol=1e-12)
     with pytest.raises(ConfigError, match="extension_points"):
         extend_stance(on, prints, times, foot, 0.1, points="some")
+
+
+def _lean_converter(model, gravity, weight=1.0, plane=None):
+    """A MotionConverter around a stand-in feasibility: only what ``lean_offset`` reads."""
+    from types import SimpleNamespace
+
+    from torchmsk.dynamics.contact import GroundPlane
+    from torchmsk.optim.converter import ConvertSettings, MotionConverter
+    conv = MotionConverter.__new__(MotionConverter)
+    conv.settings = ConvertSettings(lean_weight=weight)
+    plane = plane if plane is not None else GroundPlane((0.0, 1.0, 0.0), (0.0, 0.0, 0.0))
+    conv.feasibility = SimpleNamespace(model=model, contact=SimpleNamespace(plane=plane),
+                                       gravity=torch.as_tensor(gravity, dtype=torch.float64))
+    return conv
+
+
+class _PointMass:
+    """A model whose centre of mass is its first three coordinates (a point mass)."""
+    gravity = torch.tensor([0.0, -9.80665, 0.0], dtype=torch.float64)
+
+    @staticmethod
+    def enforce_couplers(q):
+        return q
+
+    @staticmethod
+    def center_of_mass(q):
+        return q[..., :3]
+
+
+def test_lean_offset_is_height_times_tan_of_the_slope():
+    """Analytic case: a point mass at height h above a level ground, gravity turned by θ about the
+    lateral axis (a slope rising along +x): its ground point along gravity lies h·tan θ behind the
+    reference's (along the model's vertical gravity), so the offset is (0, −h tan θ) in the
+    plane's (z, x) coordinates; a COM already h·tan θ ahead has no offset; an unchanged world and
+    q = q_ref give zero. The option is off by default (ConvertSettings and default.yaml)."""
+    from torchmsk.optim.converter import ConvertSettings
+    assert ConvertSettings().lean_weight == 0.0
+    optim = yaml.safe_load((CONFIGS / "optim" / "default.yaml").read_text())
+    assert optim["lean_weight"] == 0.0
+    theta, h = math.radians(30.0), 0.95
+    g = 9.80665 * torch.tensor([-math.sin(theta), -math.cos(theta), 0.0], dtype=torch.float64)
+    q_ref = torch.tensor([[0.3, h, 0.05], [0.8, h, -0.02]], dtype=torch.float64)
+    conv = _lean_converter(_PointMass(), g)
+    off = conv.lean_offset(q_ref, q_ref)
+    expected = torch.tensor([[0.0, -h * math.tan(theta)]] * 2, dtype=torch.float64)
+    assert torch.allclose(off, expected, atol=1e-12)
+    ahead = q_ref + torch.tensor([h * math.tan(theta), 0.0, 0.0], dtype=torch.float64)
+    assert torch.allclose(conv.lean_offset(ahead, q_ref), torch.zeros(2, 2, dtype=torch.float64), atol=1e-12)
+    level = _lean_converter(_PointMass(), _PointMass.gravity)
+    assert torch.equal(level.lean_offset(q_ref, q_ref), torch.zeros(2, 2, dtype=torch.float64))
+
+
+def test_lean_offset_gradient_matches_finite_differences(data_root):
+    """Finite differences (torch.autograd.gradcheck) of the lean offset of gait2392's whole-body
+    centre of mass with respect to all coordinates, on two captured-like poses, under a 30° slope's
+    gravity."""
+    from torchmsk.model.model import load_model
+    model = load_model(data_root / "opensim-models/Pipelines/Gait2392_Simbody/OutputReference/subject01_simbody.osim")
+    theta = math.radians(30.0)
+    g = 9.80665 * torch.tensor([-math.sin(theta), -math.cos(theta), 0.0], dtype=torch.float64)
+    conv = _lean_converter(model, g)
+    gen = torch.Generator().manual_seed(1)
+    q = model.enforce_couplers(0.2 * torch.randn(2, model.n_q, dtype=torch.float64, generator=gen))
+    q_ref = q.detach().clone()
+    q = q.detach().requires_grad_()
+    assert torch.autograd.gradcheck(lambda x: conv.lean_offset(x, q_ref), (q,), eps=1e-6, atol=1e-6)
+
+
+def test_default_lean_weight_keeps_the_checkpoint_hash():
+    """Runs checkpointed before the options existed still resume: lean_weight and
+    lean_start_steps 0 (top level or in optim.effect) hash like no key; a set weight changes the
+    hash."""
+    from torchmsk.pipeline import _config_hash
+    base = {"model": {"file": "m.osim"}, "optim": {"lm_steps": 60, "effect": {"lm_steps": None}}}
+    zero = {"model": {"file": "m.osim"}, "optim": {"lm_steps": 60, "lean_weight": 0.0, "lean_start_steps": 0,
+                                                   "effect": {"lm_steps": None, "lean_weight": 0}}}
+    assert _config_hash(base) == _config_hash(zero)
+    zero["optim"]["effect"]["lean_weight"] = 1000.0
+    assert _config_hash(base) != _config_hash(zero)
+
+
+def test_lean_start_leans_over_the_feet_on_their_footprints(data_root):
+    """A standing gait2392 (the default pose, feet on the ground) under a 20° slope's gravity:
+    its centre of mass starts h·tan 20° behind its level ground point (analytic, h its height
+    above the ground); the kinematic lean start closes most of that gap (below 20 % of it inside,
+    50 % at the two end frames) while the contact points stay within 1 cm of their footprints."""
+    from types import SimpleNamespace
+
+    from torchmsk.dynamics.contact import GroundContact
+    from torchmsk.model.model import load_model
+    from torchmsk.optim.converter import ConvertSettings, MotionConverter
+    from torchmsk.optim.trajectory import BSplineTrajectory
+    model = load_model(data_root / "opensim-models/Pipelines/Gait2392_Simbody/OutputReference/subject01_simbody.osim")
+    contact = GroundContact(model)
+    T = 6
+    q = torch.zeros(T, model.n_q, dtype=torch.float64)
+    q = model.enforce_couplers(q)
+    x = contact.positions(model.kinematics(q))
+    contact.plane.point.copy_(x[0, :, 1].min() * contact.plane.normal)   # the ground under the soles
+    footprints = x.detach()
+    on = torch.ones(T, x.shape[1], dtype=torch.bool)
+    theta = math.radians(20.0)
+    g = 9.80665 * torch.tensor([-math.sin(theta), -math.cos(theta), 0.0], dtype=torch.float64)
+    conv = MotionConverter.__new__(MotionConverter)
+    MotionConverter.__init__(conv, SimpleNamespace(model=model, contact=contact, gravity=g),
+                             ConvertSettings(lean_weight=1e3, lean_start_steps=60))
+    h = float(contact.plane.height(model.center_of_mass(q[:1]))[0])
+    gap0 = conv.lean_offset(q, q)[:, 1]
+    assert torch.allclose(gap0, torch.full((T,), -h * math.tan(theta), dtype=torch.float64), atol=1e-9)
+    times = torch.arange(T, dtype=torch.float64) * 0.02
+    traj = BSplineTrajectory.fit(times, q, knot_spacing=0.05)
+    conv.lean_start(traj, q, on, footprints)
+    q1 = traj()[0].detach()
+    gap1 = conv.lean_offset(q1, q)[:, 1]
+    assert gap1[1:-1].abs().max() < 0.2 * h * math.tan(theta)    # the ends: half-weight frames
+    assert gap1.abs().max() < 0.5 * h * math.tan(theta)
+    drift = (contact.positions(model.kinematics(model.enforce_couplers(q1))) - footprints).norm(dim=-1)
+    assert drift.max() < 0.01

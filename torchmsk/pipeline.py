@@ -325,8 +325,9 @@ def _config_hash(cfg: dict) -> str:
            if k in _EFFECT_CONTACT):
         keep["optim"].pop("effect_contact", None)
     for group in [keep["optim"]] + [keep["optim"].get(g) for g in ("effect", "repetition")]:
-        if isinstance(group, dict) and group.get("friction_coefficient") in (None, 0, 0.0):
-            group.pop("friction_coefficient", None)
+        for key in ("friction_coefficient", "lean_weight", "lean_start_steps"):
+            if isinstance(group, dict) and group.get(key) in (None, 0, 0.0):
+                group.pop(key, None)
     return hashlib.sha256(json.dumps(keep, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 

@@ -20,6 +20,11 @@ target_inside: 0.995
 inside_tolerance: 0.001   # m
 friction_coefficient: 0.0 # μ > 0: ground forces outside the friction cone |f_t| <= μ f_n cost like a pulling
                           # force (0: no friction limit, the paper's ground model)
+lean_weight: 0.0          # (N m)^2 per m^2 of the centre of mass's ground point along the world's gravity away
+                          # from the reference's along the model's own gravity (0: off; > 0 pulls toward the
+                          # lean a turned gravity, a slope, needs even where the ZMP is already inside)
+lean_start_steps: 0       # with lean_weight > 0: L-BFGS iterations on the kinematic terms alone (footprints,
+                          # ranges, reference, accelerations, lean) before each conversion: a leaning start
 progress: true
 paths: exact              # muscle paths inside the optimisation: exact, or polynomial (PolynomialPaths fitted around
                           # the captured motion: smooth where conditional path points make lengths jump, and

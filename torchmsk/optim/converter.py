@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 
 import torch
 
+from ..errors import ConfigError
 from .feasibility import PULL_LEVER, Feasibility, FeasibilityTerms
 from .trajectory import BSplineTrajectory
 
@@ -52,6 +53,12 @@ class ConvertSettings:
     inside_tolerance: float = 1e-3      # m: a ZMP this close to the support polygon counts as inside
     friction_coefficient: float = 0.0   # μ > 0: a ground force outside the friction cone |f_t| <= μ f_n costs
                                         # like a pulling force (0: no friction limit, the paper's ground)
+    lean_weight: float = 0.0            # (N·m)² per m² of the centre of mass's ground point along the world's
+                                        # gravity away from the reference's along the model's own gravity
+                                        # (0: off; a rotated gravity, a slope, then asks for the lean it needs)
+    lean_start_steps: int = 0           # with lean_weight > 0: L-BFGS iterations on the kinematic residuals alone
+                                        # (footprints, ranges, reference, accelerations, lean) before the
+                                        # optimisation: a leaning initial guess (0: off)
     progress: bool = True
 
 
@@ -121,8 +128,9 @@ class MotionConverter:
         q, q̇, q̈ only. Columns: τ_ext (N·m), s with the margin (N·m), lever × pulling force (and,
         with ``friction_coefficient`` > 0, lever × the force outside the friction cone), then
         √weight × footprint drift (stance contact points) and depth below the ground (the others:
-        a swing foot may not pass through the floor), range violation, distance to the reference
-        and acceleration change. Returns (ρ, terms)."""
+        a swing foot may not pass through the floor), range violation, distance to the reference,
+        acceleration change and, with ``lean_weight`` > 0, the lean offset
+        (:meth:`lean_offset`). Returns (ρ, terms)."""
         blocks, terms = self.residual_blocks(q, qd, qdd, q_ref, contact, footprints, qdd_ref)
         return torch.cat(blocks, -1), terms
 
@@ -135,7 +143,15 @@ class MotionConverter:
         cols = [terms.tau_ext, b.s_margin, PULL_LEVER * b.force_residual]
         if s.friction_coefficient > 0:
             cols.append(PULL_LEVER * self.friction_excess(b, contact)[..., None])
-        x = self.feasibility.contact.positions(terms.kin)
+        cols += self.kinematic_blocks(terms.kin, q, qdd, q_ref, contact, footprints, qdd_ref)
+        return [torch.cat(cols[:3], -1)] + cols[3:], terms
+
+    def kinematic_blocks(self, kin, q, qdd, q_ref, contact, footprints, qdd_ref=None):
+        """The residual blocks that need no dynamics ``[(T, R_i)]``: footprints and ground depth,
+        range violation, reference, acceleration change and (``lean_weight`` > 0) lean."""
+        s = self.settings
+        cols = []
+        x = self.feasibility.contact.positions(kin)
         stance = contact[..., None].to(x.dtype)
         below = torch.relu(-self.feasibility.contact.plane.height(x)) * (1.0 - stance[..., 0])
         cols.append(math.sqrt(s.footprint_weight) * torch.cat([((x - footprints) * stance).flatten(-2), below], -1))
@@ -144,7 +160,42 @@ class MotionConverter:
         cols.append(math.sqrt(s.tracking_weight) * (q - q_ref)[:, self._free])
         if s.acceleration_weight and qdd_ref is not None:  # keeps the motion as smooth as its reference
             cols.append(math.sqrt(s.acceleration_weight) * (qdd - qdd_ref)[:, self._free])
-        return [torch.cat(cols[:3], -1)] + cols[3:], terms
+        if s.lean_weight > 0:
+            cols.append(math.sqrt(s.lean_weight) * self.lean_offset(q, q_ref))
+        return cols
+
+    def lean_start(self, traj: BSplineTrajectory, q_ref, contact, footprints, qdd_ref=None) -> float:
+        """A leaning initial guess: ``lean_start_steps`` L-BFGS iterations on the trajectory's
+        coefficients (end time held) minimising the kinematic residuals alone,
+        Σ_t w_t ‖ρ_kin,t‖² (:meth:`kinematic_blocks`). The dynamic terms only judge a motion near
+        its balance; far from the lean a turned gravity needs (a slope) Levenberg–Marquardt stops
+        in a local minimum of them, while the lean itself is a cheap kinematic change (ankles,
+        hips and trunk with the feet on their footprints). Returns the final kinematic value."""
+        s = self.settings
+        model = self.feasibility.model
+        w = self._frame_weights(traj.times()).detach()
+
+        def value():
+            q, _, qdd = traj()
+            kin = model.kinematics(model.enforce_couplers(q))
+            blocks = self.kinematic_blocks(kin, q, qdd, q_ref, contact, footprints, qdd_ref)
+            return (w * sum((b ** 2).sum(-1) for b in blocks)).sum()
+
+        opt = torch.optim.LBFGS([traj.delta], lr=1.0, max_iter=s.lean_start_steps,
+                                history_size=s.lbfgs_history, line_search_fn="strong_wolfe")
+
+        def closure():
+            opt.zero_grad()
+            v = value()
+            v.backward()
+            traj.delta.grad = traj.delta.grad.contiguous()   # L-BFGS flattens gradients with view()
+            return v
+        with torch.enable_grad():
+            opt.step(closure)
+        for p in traj.parameters():
+            p.grad = None
+        with torch.no_grad():
+            return float(value())
 
     def friction_excess(self, balance, contact: torch.Tensor) -> torch.Tensor:
         """Tangential ground force beyond the friction cone, ``max(0, |f_t| − μ f_n)`` (N) per
@@ -155,6 +206,26 @@ class MotionConverter:
         ft = ((f - fn[..., None] * n) ** 2).sum(-1).add(1e-12).sqrt()
         excess = torch.relu(ft - self.settings.friction_coefficient * torch.clamp(fn, min=0.0))
         return excess * contact.any(-1).to(f.dtype)
+
+    def lean_offset(self, q: torch.Tensor, q_ref: torch.Tensor) -> torch.Tensor:
+        """In-plane offset ``(T, 2)`` (m) of the centre of mass projected along the world's gravity
+        onto the ground from the reference's centre of mass projected along the model's own gravity
+        (the world the reference was made for).
+
+        For a point mass the ZMP is the centre of mass projected along gravity minus a term of its
+        acceleration, so keeping that ground point where the reference had it (relative to the
+        same footprints) keeps the reference's balance pattern when gravity turns: on a slope of
+        angle θ the body leans ahead by its height × tan θ. The ZMP term alone gives no such pull
+        once the ZMP is inside the support polygon. Zero at ``q = q_ref`` in an unchanged world."""
+        f = self.feasibility
+        if f.contact is None:
+            raise ConfigError("optim.lean_weight > 0 needs a ground contact model (the model is held by its root)")
+        model, plane = f.model, f.contact.plane
+        com = model.center_of_mass(model.enforce_couplers(q))
+        with torch.no_grad():
+            ref = model.center_of_mass(model.enforce_couplers(q_ref))
+            ref_uv = plane.to_plane(plane.project_along(ref, model.gravity.to(ref)))
+        return plane.to_plane(plane.project_along(com, f.gravity.to(com))) - ref_uv
 
     @staticmethod
     def _frame_weights(times: torch.Tensor) -> torch.Tensor:
@@ -278,6 +349,8 @@ class MotionConverter:
         with torch.no_grad():  # the reference's accelerations, from its own spline fit
             qdd_ref = BSplineTrajectory.fit(times, q_ref, knot_spacing=knot_spacing)()[2]
         params = [p for p in traj.parameters() if p.requires_grad]
+        if params and s.lean_weight > 0 and s.lean_start_steps > 0 and (s.adam_steps or s.lm_steps or s.lbfgs_steps):
+            self.lean_start(traj, q_ref, contact, footprints, qdd_ref)
         history: list[dict] = []
         with torch.no_grad():
             total0, J0, terms0, *_ = self.objective(traj, q_ref, contact, footprints, tf_ref, qdd_ref)
