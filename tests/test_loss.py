@@ -3,6 +3,7 @@ differences against analytic derivatives, batching without per-sample loops, and
 from __future__ import annotations
 
 import math
+import shutil
 
 import numpy as np
 
@@ -89,6 +90,25 @@ def test_float32(gait):
     out.sum().backward()
     assert out.dtype == torch.float32 and torch.isfinite(x.grad).all()
     model.double()
+
+
+@pytest.mark.skipif(not any(shutil.which(c) for c in ("g++", "c++", "clang++")),
+                    reason="torch.compile's inductor needs a C++ compiler on CPU")
+def test_compiled_loss_matches_eager(gait):
+    """compile=True (the hot functions through torch.compile): the eager loss's values and
+    gradients, on polynomial paths (float64; the same computation, fused)."""
+    model, q = gait
+    paths = torchmsk.PolynomialPaths.fit(model, around=q, samples=600, max_degree=4)
+    x = torch.stack([q[10:30], q[40:60]]).requires_grad_()
+    out = {}
+    for compile in (False, True):
+        loss = PhysiologicalLoss(model, ground_height=0.0196, ground_velocity=(-1.15, 0.0, 0.0),
+                                 paths=paths, compile=compile)
+        value = loss(x, fps=60)
+        grad, = torch.autograd.grad(value.sum(), x)
+        out[compile] = value.detach(), grad
+    assert torch.allclose(out[True][0], out[False][0], rtol=1e-9)
+    assert torch.allclose(out[True][1], out[False][1], rtol=1e-7, atol=1e-9 * float(out[False][1].abs().max()))
 
 
 def test_bad_input(gait):

@@ -104,9 +104,11 @@ class PhysiologicalLoss(nn.Module):
             loss will see (``PolynomialPaths.fit(model, around=q_train)``): 1.5–2× faster
             forwards and backwards on CPU (BENCHMARKS.md), within its recorded fit errors
             (``paths.errors``).
-        compile: solve the feasibility QP with its interior-point step through ``torch.compile``
-            (about 3× faster per step on CPU, after a one-off compile of ~10 s per process; needs
-            inductor's C++ compiler on CPU). The rest runs eagerly.
+        compile: run the hot functions through ``torch.compile`` (:mod:`torchmsk.compiling`:
+            the QP's interior-point step, kinematics, inverse dynamics, polynomial paths, rigid
+            muscle bounds): about 1.4× faster forwards and backwards on CPU (BENCHMARKS.md) after
+            a first call that compiles (about a minute; seconds once inductor's cache holds the
+            kernels). Needs inductor's C++ compiler on CPU.
     """
 
     def __init__(self, model, *, family: str = "degroote2016", tendon: str = "rigid",
@@ -187,7 +189,7 @@ class PhysiologicalLoss(nn.Module):
             parts = LossParts(self._tau_ext(terms, B, T), zero, zero,
                               limits, zero, zero, torch.zeros(B, T, 0, dtype=torch.bool, device=q.device))
             return self._combine(parts, return_parts)
-        kin = self.model.kinematics(q.reshape(flat))
+        kin = self.feasibility.kinematics(q.reshape(flat))
         x = self.contact.positions(kin).reshape(B, T, -1, 3)
         v = finite_differences(x.flatten(-2), dt)[0].reshape(x.shape)
         h = self.contact.plane.height(x)                                     # (B, T, K)

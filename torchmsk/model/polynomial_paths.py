@@ -138,14 +138,18 @@ class PolynomialPaths(nn.Module):
         l = l.index_select(-1, self.order)
         return l.reshape(lead + l.shape[-1:]), r.reshape(lead + (self.n_muscles, self.n_q))
 
-    def muscle_kinematics(self, q: torch.Tensor, qd: torch.Tensor, coordinates: torch.Tensor
-                          ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def muscle_kinematics(self, q: torch.Tensor, qd: torch.Tensor, coordinates: torch.Tensor, *,
+                          compiled: bool = False) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """What a feasibility QP needs, without the dense moment-arm matrix: lengths ``(..., M)``,
         lengthening speeds ∂l/∂q q̇ ``(..., M)`` and the moment arms about ``coordinates`` (C,)
-        as rows ``(..., C, M)`` (the same numbers as :meth:`forward`'s, transposed and selected)."""
+        as rows ``(..., C, M)`` (the same numbers as :meth:`forward`'s, transposed and selected).
+        ``compiled``: the polynomials through ``torch.compile`` (:mod:`torchmsk.compiling`)."""
         lead = q.shape[:-1]
         qf, qdf = q.reshape(-1, q.shape[-1]), qd.reshape(-1, qd.shape[-1])
-        l, dl = self._evaluate(qf)
+        if compiled and "_compiled_evaluate" not in self.__dict__:
+            from ..compiling import compiled as compile_fn
+            self.__dict__["_compiled_evaluate"] = compile_fn(self._evaluate)
+        l, dl = (self.__dict__["_compiled_evaluate"] if compiled else self._evaluate)(qf)
         take, row_slot = self._rows(coordinates)
         v = dl * qdf.index_select(-1, self._entry_coordinate)
         v = qf.new_zeros(qf.shape[0], self.n_muscles).index_add(-1, self._entry_muscle, v)

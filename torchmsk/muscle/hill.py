@@ -267,20 +267,19 @@ class HillMuscles(nn.Module):
         return f_min, f_max
 
     def bounds_and_fibers(self, l_MT: Tensor, v_MT: Tensor | None = None, *,
-                          guess: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
+                          guess: Tensor | None = None, compiled: bool = False
+                          ) -> tuple[Tensor, Tensor, Tensor]:
         """f_min, f_max and their fibre lengths ``(2, ..., n_muscles)``, solved in one batch;
         ``guess``: fibre lengths of the same shape to start the equilibrium from (e.g. the last
-        call's, inside an optimisation loop)."""
-        if self.tendon == "rigid":   # one fibre length for both: f_min is the passive force alone
-            l_M = self.rigid_fiber_length(l_MT)
-            cos = self._cos_alpha(l_M)
-            lt = l_M / self.optimal_fiber_length
-            v = torch.zeros_like(l_M) if v_MT is None else v_MT * cos
-            fv = self.curves.force_velocity(self.normalized_velocity(v), torch.ones_like(l_M)).clamp(min=0.0)
-            fpe = self.curves.passive_force_length(lt) if self.passive else torch.zeros_like(lt)
-            F0_cos = self.max_isometric_force * cos
-            return F0_cos * fpe, F0_cos * (self.strength * self.curves.active_force_length(lt) * fv + fpe), \
-                torch.stack([l_M, l_M])
+        call's, inside an optimisation loop); ``compiled``: a rigid tendon's bounds through
+        ``torch.compile`` (:mod:`torchmsk.compiling`)."""
+        if self.tendon == "rigid":
+            if not compiled:
+                return self._rigid_bounds(l_MT, v_MT)
+            if "_compiled_rigid_bounds" not in self.__dict__:
+                from ..compiling import compiled as compile_fn
+                self.__dict__["_compiled_rigid_bounds"] = compile_fn(self._rigid_bounds)
+            return self.__dict__["_compiled_rigid_bounds"](l_MT, v_MT)
         a = torch.stack([torch.zeros_like(l_MT), torch.ones_like(l_MT)])
         both = torch.stack([l_MT, l_MT])
         v = None if v_MT is None else torch.stack([v_MT, v_MT])
@@ -293,6 +292,19 @@ class HillMuscles(nn.Module):
         else:
             f = F0 * self._fiber_force(l_M, a, v)
         return f[0], f[1], l_M
+
+    def _rigid_bounds(self, l_MT: Tensor, v_MT: Tensor | None) -> tuple[Tensor, Tensor, Tensor]:
+        """:meth:`bounds_and_fibers` with a rigid tendon: one fibre length for both bounds, and
+        f_min the passive force alone."""
+        l_M = self.rigid_fiber_length(l_MT)
+        cos = self._cos_alpha(l_M)
+        lt = l_M / self.optimal_fiber_length
+        v = torch.zeros_like(l_M) if v_MT is None else v_MT * cos
+        fv = self.curves.force_velocity(self.normalized_velocity(v), torch.ones_like(l_M)).clamp(min=0.0)
+        fpe = self.curves.passive_force_length(lt) if self.passive else torch.zeros_like(lt)
+        F0_cos = self.max_isometric_force * cos
+        f_max = F0_cos * (self.strength * self.curves.active_force_length(lt) * fv + fpe)
+        return F0_cos * fpe, f_max, torch.stack([l_M, l_M])
 
     def active_force_per_activation(self, l_MT: Tensor, v_MT: Tensor | None = None) -> Tensor:
         """Rigid-tendon active force per unit activation along the tendon,

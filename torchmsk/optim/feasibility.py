@@ -88,8 +88,9 @@ class Feasibility(nn.Module):
             paper's QP exactly; ``qp_value`` carries its objective V/2.
         paths: where lengths and moment arms come from: None (default) the model's exact paths, or
             a :class:`~torchmsk.model.polynomial_paths.PolynomialPaths` fitted to them.
-        compiled: solve the QP with its interior-point step through ``torch.compile``
-            (:func:`~torchmsk.optim.qp.solve_box_lsq`'s ``compiled``).
+        compiled: run the hot functions through ``torch.compile`` (:mod:`torchmsk.compiling`):
+            the QP's interior-point step, forward kinematics, both inverse-dynamics passes, the
+            polynomial paths and rigid-tendon bounds.
     """
 
     def __init__(self, model, muscles: HillMuscles, contact: GroundContact | None, *, gravity=None,
@@ -98,6 +99,13 @@ class Feasibility(nn.Module):
         super().__init__()
         self.paths = paths
         self.compiled = bool(compiled)
+        if self.compiled:
+            from ..compiling import compiled as compile_fn
+            self._kinematics, self._body_wrenches, self._generalized_forces = (
+                compile_fn(model.kinematics), compile_fn(body_wrenches), compile_fn(generalized_forces))
+        else:
+            self._kinematics, self._body_wrenches, self._generalized_forces = (
+                model.kinematics, body_wrenches, generalized_forces)
         if not regularization >= 0:
             raise ValueError(f"regularization must be >= 0, got {regularization}")
         self.regularization = float(regularization)
@@ -124,6 +132,10 @@ class Feasibility(nn.Module):
         self._x0 = None          # warm starts inside an optimisation: QP forces, fibre lengths
         self._fibers = None
 
+    def kinematics(self, q: torch.Tensor):
+        """The model's forward kinematics of ``q`` (compiled with ``compiled``)."""
+        return self._kinematics(q)
+
     def external_loads(self, kin) -> BodyLoads | None:
         return BodyLoads.cat([f(kin) for f in self.loads])
 
@@ -134,26 +146,27 @@ class Feasibility(nn.Module):
         model = self.model
         q = model.enforce_couplers(q)
         # one forward Newton–Euler pass; the ground's and other loads enter its backward pass
-        wrenches = body_wrenches(model, q, qd, qdd, gravity=self.gravity, kin=kin)
+        wrenches = self._body_wrenches(model, q, qd, qdd, gravity=self.gravity, kin=kin)
         kin = wrenches.kinematics()
         extra = self.external_loads(kin)
         if self.contact is None:
             balance = None
-            tau = generalized_forces(model, wrenches, loads=extra, fold=True)
+            tau = self._generalized_forces(model, wrenches, loads=extra, fold=True)
         else:
             force, moment = wrenches.net_wrench(extra)
             balance = self.contact.balance(kin, force, moment, contact, model.center_of_mass(q, kin=kin),
                                            self.gravity)
-            tau = generalized_forces(model, wrenches, loads=BodyLoads.cat([balance.loads, extra]), fold=True)
+            tau = self._generalized_forces(model, wrenches, loads=BodyLoads.cat([balance.loads, extra]),
+                                           fold=True)
         if self.paths is None:
             l_mt, r = model.moment_arms(q, create_graph=torch.is_grad_enabled())
             v_mt = -(r @ qd[..., None])[..., 0]
             A = r.index_select(-1, self.actuated).transpose(-1, -2)           # (T, n_act, M)
         else:   # the same, without the dense (T, M, n_q) moment arms
-            l_mt, v_mt, A = self.paths.muscle_kinematics(q, qd, self.actuated)
+            l_mt, v_mt, A = self.paths.muscle_kinematics(q, qd, self.actuated, compiled=self.compiled)
         guess = self._fibers if (warm_start and self._fibers is not None
                                  and self._fibers.shape[1:] == l_mt.shape) else None
-        f_min, f_max, fibers = self.muscles.bounds_and_fibers(l_mt, v_mt, guess=guess)
+        f_min, f_max, fibers = self.muscles.bounds_and_fibers(l_mt, v_mt, guess=guess, compiled=self.compiled)
         self._fibers = fibers.detach()
         lo, hi = f_min, torch.maximum(f_max, f_min)
         if len(self.actuator_row):

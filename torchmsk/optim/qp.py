@@ -486,18 +486,18 @@ def _interior_point(A, tau, dead, *, tol, max_iter, compiled=False):
     A_w, tau_w = A, tau
     eye = torch.eye(n_q, dtype=A.dtype, device=A.device)
     step = _compiled_ipm_step() if compiled else _ipm_step
-    for _ in range(max_iter):
+    for it in range(max_iter):
         if work.numel() == 0:
             break
-        xi, z, w, stalled = step(A_w, tau_w, xi, z, w, eye)
-        iterations[work] += 1
-        gap = (xi * z + (1 - xi) * w).sum(-1)
-        objective = _objective(A_w, tau_w, xi)
+        xi, z, w, stalled, gap, objective = step(A_w, tau_w, xi, z, w, eye)
         zero = objective <= exact_tol
         done = (gap <= tol * objective.clamp_min(tol)) | stalled | zero
-        out_xi[work], out_z[work], out_w[work] = xi, z, w
-        exact[work] = zero
-        if bool(done.any()):
+        if it == max_iter - 1:
+            done = torch.ones_like(done)
+        if bool(done.any()):     # frames leaving the working batch keep their last iterate
+            out = work[done]
+            out_xi[out], out_z[out], out_w[out] = xi[done], z[done], w[done]
+            exact[out], iterations[out] = zero[done], it + 1
             keep = ~done
             work, xi, z, w, A_w, tau_w = (t[keep] for t in (work, xi, z, w, A_w, tau_w))
 
@@ -515,21 +515,14 @@ def _compiled_ipm_step():
     """:func:`_ipm_step` through ``torch.compile`` (built once per process, dynamic in the batch
     size so a shrinking working batch does not recompile)."""
     if not _COMPILED_STEP:
-        compiled = torch.compile(_ipm_step, dynamic=True)
-
-        def step(*args):
-            try:
-                return compiled(*args)
-            except Exception as e:  # inductor missing its compiler, an unsupported device, ...
-                raise ConfigError(f"solve_box_lsq(compiled=True): torch.compile failed ({type(e).__name__}: "
-                                  f"{str(e).splitlines()[0] if str(e) else ''}); use compiled=False, or "
-                                  "install what inductor needs (a C++ compiler on CPU)") from e
-        _COMPILED_STEP.append(step)
+        from ..compiling import compiled
+        _COMPILED_STEP.append(compiled(_ipm_step, dynamic=True))
     return _COMPILED_STEP[0]
 
 
 def _ipm_step(A, tau, xi, z, w, eye):
-    """One predictor–corrector step; returns ξ, z, w and which frames stalled (kept unchanged).
+    """One predictor–corrector step; returns ξ, z, w, which frames stalled (kept unchanged), and
+    at the new iterate the duality gap ``ξᵀz + (1−ξ)ᵀw`` and the objective ``‖A ξ − τ‖²``.
 
     The Newton system ``(AᵀA + D) dξ = rhs`` goes through Woodbury and an n_q × n_q Cholesky
     factorisation of ``I + A D⁻¹ Aᵀ``. ``D`` is floored at ``100 ε`` (a proximal term on the
@@ -570,7 +563,8 @@ def _ipm_step(A, tau, xi, z, w, eye):
     ok = ok & (new[0] > 0).all(dim=-1) & (new[0] < 1).all(dim=-1)
     keep = ok.unsqueeze(-1)
     xi, z, w = (torch.where(keep, a, b) for a, b in zip(new, (xi, z, w)))
-    return xi, z, w, ~ok
+    gap = (xi * z + (1 - xi) * w).sum(-1)
+    return xi, z, w, ~ok, gap, _objective(A, tau, xi)
 
 
 def _step_to_boundary(s_lo, s_up, z, w, dx, dz, dw):
