@@ -205,7 +205,8 @@ def generalized_forces(model, wrenches: BodyWrenches, *, loads: BodyLoads | None
     force, moment = wrenches.force, wrenches.moment
     lead = force.shape[:-2]
     if loads is not None:  # external loads, subtracted from the bodies they act on
-        if bool((loads.body == 0).any()):
+        # (the check is a host sync: under torch.compile the loads come from checked modules)
+        if not torch.compiler.is_compiling() and bool((loads.body == 0).any()):
             raise ValueError("external loads cannot act on ground")
         m_ext = cross(loads.point, loads.force) + loads.torque
         force = force.index_add(-2, loads.body, -loads.force.expand(lead + loads.force.shape[-2:]))

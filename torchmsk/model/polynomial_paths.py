@@ -46,11 +46,13 @@ def _exponents(k: int, degree: int) -> torch.Tensor:
     return torch.tensor(rows, dtype=torch.long).reshape(len(rows), k)
 
 
-def _monomials(u: torch.Tensor, E: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def _monomials(u: torch.Tensor, E: torch.Tensor, degree: int | None = None
+               ) -> tuple[torch.Tensor, torch.Tensor]:
     """Monomials of ``u (N, k)`` with exponents ``E (P, k)`` ``(N, P)`` and their derivatives
-    with respect to each variable ``(N, k, P)``."""
+    with respect to each variable ``(N, k, P)``; ``degree``: the largest exponent, if known (read
+    from E otherwise, a host sync that torch.compile cannot trace through)."""
     N, k = u.shape
-    d = int(E.max()) if E.numel() else 0
+    d = degree if degree is not None else (int(E.max()) if E.numel() else 0)
     powers = [torch.ones_like(u)]
     for _ in range(d):
         powers.append(powers[-1] * u)
@@ -105,6 +107,7 @@ class PolynomialPaths(nn.Module):
         self.register_buffer("moment_arm_slot", self._entry_muscle * self.n_q + self._entry_coordinate)
         self.n_muscles = len(self.names)
         self._row_cache: dict = {}
+        self._degrees = [int(grp["exponents"].max()) if grp["exponents"].numel() else 0 for grp in groups]
 
     def _group(self, g: int) -> tuple[torch.Tensor, ...]:
         return tuple(getattr(self, f"g{g}_{k}") for k in _GROUP_KEYS)
@@ -117,7 +120,7 @@ class PolynomialPaths(nn.Module):
             coords, _, E, C, center, half, bounds = self._group(g)
             u = (qf.index_select(-1, coords) - center) / half
             inside = u.clamp(-1.0, 1.0)          # beyond the fitted box: continued linearly
-            phi, dphi = _monomials(inside, E)
+            phi, dphi = _monomials(inside, E, self._degrees[g])
             slope = dphi @ C                                                # (N, k, M_g) ∂l/∂u
             l = phi @ C + ((u - inside)[..., None] * slope).sum(-2)         # (N, M_g)
             held = (l < bounds[0]) | (l > bounds[1])   # far out: the length held, no moment arm
