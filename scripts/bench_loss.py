@@ -10,7 +10,8 @@ per frame. The two agree on the τ_ext part to round-off (printed). With ``--pat
 (default: both, in the same run) the loss uses :class:`torchmsk.PolynomialPaths` fitted around the
 walk instead of the exact path geometry; its fit time and the loss values' difference are printed.
 With ``--compile`` (default on) the polynomial-path loss is timed once more with ``compile=True``
-(the QP's interior-point step through ``torch.compile``); the one-off compile time is printed.
+(its hot functions through ``torch.compile``, :mod:`torchmsk.compiling`); the first call's time
+(compiling; much shorter once inductor's on-disk cache holds the kernels) is printed.
 
 Run:  TORCHMSK_DATA=../shared/data .venv/bin/python scripts/bench_loss.py [--dtype float32]
       [--device cuda] [--threads 2] [--paths exact|polynomial|both] [--no-compile] [--profile]
@@ -80,7 +81,7 @@ def main() -> None:
     ap.add_argument("--tendon", default="rigid", choices=["rigid", "elastic"])
     ap.add_argument("--paths", default="both", choices=["exact", "polynomial", "both"])
     ap.add_argument("--no-compile", dest="compile", action="store_false",
-                    help="skip the timing with the QP's interior-point step compiled")
+                    help="skip the timing with compile=True")
     ap.add_argument("--profile", action="store_true", help="print the forward+backward's top functions")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -119,24 +120,25 @@ def main() -> None:
             with torch.no_grad():
                 fn(x, fps=60.0)
             sync(device)
-            print(f"compile=True: first call (compiling the QP's interior-point step) {time.perf_counter() - t0:.1f} s")
+            print(f"compile=True: first call (compiling) {time.perf_counter() - t0:.1f} s")
         else:
             fn = loss
         fb, f, values[kind] = time_loss(fn, x, device, args.repeats, args.profile)
         n = args.batch * args.frames
-        print(f"torchmsk batched, {kind} paths: forward+backward {fb:.3f} s ({args.batch / fb:.1f} windows/s, "
+        label = "polynomial paths, compile=True" if kind == "polynomial+compile" else f"{kind} paths"
+        print(f"torchmsk batched, {label}: forward+backward {fb:.3f} s ({args.batch / fb:.1f} windows/s, "
               f"{1e3 * fb / n:.3f} ms/frame); forward alone (no grad) {f:.3f} s")
         if kind == "exact":
             best_fb = fb
         if (args.batch, args.frames, device.type) == (64, 60, "cpu"):
             print(f"goal: B=64, T=60 forward+backward <= 0.5 s on 2 CPU cores: "
-                  f"{'met' if fb <= 0.5 else 'not met'} ({fb:.2f} s, {kind} paths)")
+                  f"{'met' if fb <= 0.5 else 'not met'} ({fb:.2f} s, {label})")
     def differ(a, b):
         return 100 * float(((values[a] - values[b]).abs() / values[b].abs()).max())
     if {"polynomial", "exact"} <= set(values):
         print(f"polynomial vs exact paths: loss values differ by at most {differ('polynomial', 'exact'):.2f} %")
     if {"polynomial", "polynomial+compile"} <= set(values):
-        print(f"compiled vs eager QP: loss values differ by at most {differ('polynomial+compile', 'polynomial'):.2g} %")
+        print(f"compile=True vs eager: loss values differ by at most {differ('polynomial+compile', 'polynomial'):.2g} %")
     if best_fb is None:
         return
 
