@@ -406,9 +406,8 @@ def _solve_flat(A, tau, lower, upper, x0, *, max_iter, tol, max_ipm_iter, max_wa
 
     cold = (~converged).nonzero().squeeze(-1)
     if cold.numel():
-        Ac, tau_c, cc, dc = A_hat[cold], tau_hat[cold], colnorm[cold], dead[cold]
-        xi_c, lo_c, up_c, it_ipm, exact = _interior_point(Ac, tau_c, dc, tol=tol, max_iter=max_ipm_iter,
-                                                           compiled=compiled)
+        xi_c, lo_c, up_c, it_ipm, exact = _interior_point(A_hat[cold], tau_hat[cold], dead[cold], tol=tol,
+                                                           max_iter=max_ipm_iter, compiled=compiled)
         xi[cold], at_lo[cold], at_up[cold] = xi_c, lo_c, up_c
         iterations[cold] += it_ipm
         converged[cold[exact]] = True
