@@ -13,7 +13,7 @@ import torch
 
 from .errors import ConfigError
 
-__all__ = ["compiled"]
+__all__ = ["compiled", "compiled_method"]
 
 
 def _compiler_errors() -> tuple[type, ...]:
@@ -41,3 +41,12 @@ def compiled(fn, *, dynamic: bool | None = None):
                               "pass compile=False, or install what inductor needs (a C++ compiler "
                               "on CPU, Triton on GPU)") from e
     return call
+
+
+def compiled_method(obj, name: str):
+    """``obj.<name>`` through :func:`compiled`, built once per object and kept outside its state
+    (not a parameter, buffer or submodule of an ``nn.Module``)."""
+    key = f"_compiled_{name}"
+    if key not in obj.__dict__:
+        obj.__dict__[key] = compiled(getattr(obj, name))
+    return obj.__dict__[key]

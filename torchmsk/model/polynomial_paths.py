@@ -149,10 +149,11 @@ class PolynomialPaths(nn.Module):
         ``compiled``: the polynomials through ``torch.compile`` (:mod:`torchmsk.compiling`)."""
         lead = q.shape[:-1]
         qf, qdf = q.reshape(-1, q.shape[-1]), qd.reshape(-1, qd.shape[-1])
-        if compiled and "_compiled_evaluate" not in self.__dict__:
-            from ..compiling import compiled as compile_fn
-            self.__dict__["_compiled_evaluate"] = compile_fn(self._evaluate)
-        l, dl = (self.__dict__["_compiled_evaluate"] if compiled else self._evaluate)(qf)
+        if compiled:
+            from ..compiling import compiled_method
+            l, dl = compiled_method(self, "_evaluate")(qf)
+        else:
+            l, dl = self._evaluate(qf)
         take, row_slot = self._rows(coordinates)
         v = dl * qdf.index_select(-1, self._entry_coordinate)
         v = qf.new_zeros(qf.shape[0], self.n_muscles).index_add(-1, self._entry_muscle, v)

@@ -276,10 +276,8 @@ class HillMuscles(nn.Module):
         if self.tendon == "rigid":
             if not compiled:
                 return self._rigid_bounds(l_MT, v_MT)
-            if "_compiled_rigid_bounds" not in self.__dict__:
-                from ..compiling import compiled as compile_fn
-                self.__dict__["_compiled_rigid_bounds"] = compile_fn(self._rigid_bounds)
-            return self.__dict__["_compiled_rigid_bounds"](l_MT, v_MT)
+            from ..compiling import compiled_method
+            return compiled_method(self, "_rigid_bounds")(l_MT, v_MT)
         a = torch.stack([torch.zeros_like(l_MT), torch.ones_like(l_MT)])
         both = torch.stack([l_MT, l_MT])
         v = None if v_MT is None else torch.stack([v_MT, v_MT])
