@@ -189,7 +189,7 @@ class _PointMass:
         return q
 
     @staticmethod
-    def center_of_mass(q):
+    def center_of_mass(q, kin=None):
         return q[..., :3]
 
 

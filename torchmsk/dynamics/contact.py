@@ -199,24 +199,28 @@ class Balance:
     s_margin: torch.Tensor         # (..., 3) τ+ for the support polygon shrunk by the margin
 
 
+def _runs(col: list[bool], value: bool) -> list[tuple[int, int]]:
+    """Maximal runs ``[start, end)`` of ``value`` in a schedule column (a contact phase)."""
+    runs, start = [], None
+    for t, c in enumerate(list(col) + [not value]):
+        if c == value and start is None:
+            start = t
+        elif c != value and start is not None:
+            runs.append((start, t))
+            start = None
+    return runs
+
+
 def _fill_short_gaps(on: torch.Tensor, low: torch.Tensor, times: np.ndarray, min_gap: float) -> torch.Tensor:
     """``on (T, K)`` with each run of False shorter than ``min_gap`` s, between two contacts and
     with the point low throughout, set True."""
     out = on.clone()
     T = on.shape[0]
     for k in range(on.shape[1]):
-        col, lk = on[:, k].tolist(), low[:, k].tolist()
-        t = 0
-        while t < T:
-            if col[t]:
-                t += 1
-                continue
-            end = t
-            while end < T and not col[end]:
-                end += 1
+        lk = low[:, k].tolist()
+        for t, end in _runs(on[:, k].tolist(), False):
             if 0 < t and end < T and times[end] - times[t - 1] <= min_gap + 1e-9 and all(lk[t:end]):
                 out[t:end, k] = True
-            t = end
     return out
 
 
@@ -273,20 +277,10 @@ def limit_heel_stance(phases: torch.Tensor, names: list[str], foot: torch.Tensor
         raise ConfigError(f"heel_stance_fraction must be within [0, 1], got {fraction}")
     on = phases.clone().bool()
     heel = torch.tensor([n.startswith("heel") for n in names], device=phases.device)
-    T = phases.shape[0]
     for f in (0, 1):
-        col = phases[:, foot == f].any(-1).tolist()
-        i = 0
-        while i < T:
-            if not col[i]:
-                i += 1
-                continue
-            j = i
-            while j < T and col[j]:
-                j += 1
+        for i, j in _runs(phases[:, foot == f].any(-1).tolist(), True):
             cut = i + int(math.floor(fraction * (j - i) + 1e-9))     # first frame without the heel
             on[cut:j] &= ~(heel & (foot == f))
-            i = j
     return on
 
 

@@ -161,7 +161,7 @@ class MotionConverter:
         if s.acceleration_weight and qdd_ref is not None:  # keeps the motion as smooth as its reference
             cols.append(math.sqrt(s.acceleration_weight) * (qdd - qdd_ref)[:, self._free])
         if s.lean_weight > 0:
-            cols.append(math.sqrt(s.lean_weight) * self.lean_offset(q, q_ref))
+            cols.append(math.sqrt(s.lean_weight) * self.lean_offset(q, q_ref, kin))
         return cols
 
     def lean_start(self, traj: BSplineTrajectory, q_ref, contact, footprints, qdd_ref=None) -> float:
@@ -207,7 +207,7 @@ class MotionConverter:
         excess = torch.relu(ft - self.settings.friction_coefficient * torch.clamp(fn, min=0.0))
         return excess * contact.any(-1).to(f.dtype)
 
-    def lean_offset(self, q: torch.Tensor, q_ref: torch.Tensor) -> torch.Tensor:
+    def lean_offset(self, q: torch.Tensor, q_ref: torch.Tensor, kin=None) -> torch.Tensor:
         """In-plane offset ``(T, 2)`` (m) of the centre of mass projected along the world's gravity
         onto the ground from the reference's centre of mass projected along the model's own gravity
         (the world the reference was made for).
@@ -216,16 +216,20 @@ class MotionConverter:
         acceleration, so keeping that ground point where the reference had it (relative to the
         same footprints) keeps the reference's balance pattern when gravity turns: on a slope of
         angle θ the body leans ahead by its height × tan θ. The ZMP term alone gives no such pull
-        once the ZMP is inside the support polygon. Zero at ``q = q_ref`` in an unchanged world."""
+        once the ZMP is inside the support polygon. Zero at ``q = q_ref`` in an unchanged world.
+        ``kin``: the kinematics of ``q`` if already computed; the reference's ground point is kept
+        while the same ``q_ref`` comes back (an optimisation's every evaluation)."""
         f = self.feasibility
         if f.contact is None:
             raise ConfigError("optim.lean_weight > 0 needs a ground contact model (the model is held by its root)")
         model, plane = f.model, f.contact.plane
-        com = model.center_of_mass(model.enforce_couplers(q))
-        with torch.no_grad():
-            ref = model.center_of_mass(model.enforce_couplers(q_ref))
-            ref_uv = plane.to_plane(plane.project_along(ref, model.gravity.to(ref)))
-        return plane.to_plane(plane.project_along(com, f.gravity.to(com))) - ref_uv
+        com = model.center_of_mass(model.enforce_couplers(q), kin=kin)
+        cached = getattr(self, "_lean_reference", None)
+        if cached is None or cached[0] is not q_ref:
+            with torch.no_grad():
+                ref = model.center_of_mass(model.enforce_couplers(q_ref))
+                self._lean_reference = (q_ref, plane.to_plane(plane.project_along(ref, model.gravity.to(ref))))
+        return plane.to_plane(plane.project_along(com, f.gravity.to(com))) - self._lean_reference[1]
 
     @staticmethod
     def _frame_weights(times: torch.Tensor) -> torch.Tensor:

@@ -43,9 +43,7 @@ from ..errors import ConfigError, ModelError, MotionError
 
 __all__ = ["IKResult", "CoordinateTargets", "model_marker_points", "solve_ik", "run_ik",
            "bvh_targets", "bvh_scale_factors", "scale_to_bvh", "bvh_coordinate_targets", "run_bvh_ik",
-           "coordinate_targets",
-           "model_to_bvh",
-           "marker_errors"]
+           "coordinate_targets", "model_to_bvh", "marker_errors"]
 
 
 @dataclass

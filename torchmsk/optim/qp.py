@@ -16,7 +16,7 @@ the working batch):
 
 0. Where the coordinates and muscles split into groups that share no moment arm (a model's two
    legs and its trunk), each group is a problem of its own (:func:`independent_blocks`), and
-   groups of one shape are solved as one batch: the cost grows with n_q² n_m.
+   groups of one shape are solved as one batch: the factorisations shrink with n_q² n_m.
 
 1. The problem is rewritten on the unit box: ``f = f_min + w ∘ ξ``, ``w = f_max − f_min``,
    ``ξ ∈ [0, 1]``, ``Â = A diag(w) / s``, ``τ̂ = (τ − A f_min) / s`` with one scale ``s`` per frame,
@@ -348,9 +348,10 @@ def independent_blocks(pattern: Tensor) -> list[tuple[list[int], list[int]]]:
 def _solve_blocks(A, tau, lower, upper, x0, **options):
     """:func:`_solve_flat` on each independent block of the frames ``(B, n_q, n_m)``
     (:func:`independent_blocks` of their common sparsity pattern); blocks of one shape are solved
-    as one batch. The cost of a solve grows with n_q² n_m, so two legs apart are about four
-    times cheaper than together. Same returns as :func:`_solve_flat`; ``iterations`` is the most
-    any block of the frame took."""
+    as one batch. The factorisations shrink with n_q² n_m (the elementwise work per muscle does
+    not; measured on the gait2392 walk: ~13 % faster eagerly, and the compiled step's ~3× gain is
+    on these small blocks). Same returns as :func:`_solve_flat`; ``iterations`` is the most any
+    block of the frame took."""
     blocks = independent_blocks((A != 0).any(0))
     if len(blocks) <= 1:
         return _solve_flat(A, tau, lower, upper, x0, **options)
