@@ -23,7 +23,8 @@ def _data_root() -> Path | None:
 
 
 def pytest_configure(config):
-    torch.set_num_threads(max(1, min(2, os.cpu_count() or 1)))
+    # TORCHMSK_TEST_THREADS caps torch's threads (several test runs sharing the 2 cores)
+    torch.set_num_threads(int(os.environ.get("TORCHMSK_TEST_THREADS") or max(1, min(2, os.cpu_count() or 1))))
 
 
 @pytest.fixture(scope="session")
