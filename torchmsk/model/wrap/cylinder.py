@@ -1,0 +1,259 @@
+"""``WrapCylinder::wrapLine``: one straight path segment over a cylinder, in its frame."""
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+from ..kinematics import cross
+from .common import (
+    _CYL_MAX_ITERATIONS,
+    _CYL_SEGMENT,
+    _CYL_TANGENCY_THRESHOLD,
+    INSIDE_RADIUS,
+    _LINE_EPSILON,
+    MANDATORY_WRAP,
+    NO_WRAP,
+    _ROUNDOFF_ERROR,
+    WRAPPED,
+    _angle,
+    _broadcast_segment,
+    _component,
+    _div,
+    _dot,
+    _dsign,
+    _finish,
+    _intersect_lines,
+    _norm,
+    _normalize,
+    SegmentWrap,
+    _sqrt,
+    _unit,
+    _where3,
+)
+
+
+def wrap_cylinder(p: Tensor, s: Tensor, radius: Tensor, length: Tensor, quadrant: Tensor,
+                  single_wrap: bool | Tensor = True) -> SegmentWrap:
+    """OpenSim ``WrapCylinder::wrapLine`` for segments p -> s in the cylinder's frame.
+
+    p, s: (..., 3); radius, length: (...,); quadrant: (..., 2) int64 ``[axis, sign]``.
+    single_wrap: OpenSim's ``WrapResult::singleWrap`` (the path has exactly one PathWrap).
+        When False, OpenSim slides the tangent points along the axis until the straight parts
+        meet the spiral within 0.1 deg (``_adjust_tangent_point``, up to 100 passes); when True
+        it keeps the first estimate. bool or (...,) bool tensor.
+    """
+    p, s, axis, sign, (R, L) = _broadcast_segment(p, s, quadrant, radius, length)
+    single = torch.as_tensor(single_wrap, device=p.device).expand(R.shape)
+    ez = _unit(2, p)
+    r_sq = R * R
+    constrained = axis >= 0
+
+    rho1 = p[..., 0] ** 2 + p[..., 1] ** 2
+    rho2 = s[..., 0] ** 2 + s[..., 1] ** 2
+    inside = (rho1 < r_sq) | (rho2 < r_sq)
+
+    # closest approach of the segment and the cylinder's finite axis
+    half = torch.stack([torch.zeros_like(L), torch.zeros_like(L), 0.5 * L], -1)
+    near12, t12, near00, _, ok = _intersect_lines(p, s, -half, half)
+    hit = ok & (_dot(near12 - near00, near12 - near00) < r_sq) & (t12 > 0) & (t12 < 1)
+
+    # preliminary tangent points in the planes z = p_z and z = s_z
+    p11 = p * ez
+    p22 = s * ez
+    r1a, r1b, p11_dist = _cylinder_tangent_candidates(p, p11, R, ez)
+    r2a, r2b, p22_dist = _cylinder_tangent_candidates(s, p22, R, ez)
+
+    # constrained (quadrant) choice of tangent points
+    s1 = _dsign(_component(p, axis))
+    s2 = _dsign(_component(s, axis))
+    either_on = (s1 == sign) | (s2 == sign)
+    c_code = torch.where(
+        either_on,
+        torch.where(hit, MANDATORY_WRAP,
+                    torch.where((s1 != s2) & (_dsign(_component(near12, axis)) != sign),
+                                WRAPPED, NO_WRAP)),
+        WRAPPED)
+    alpha = _angle(r1a - p11, r2b - p22)
+    beta = _angle(r1b - p11, r2a - p22)
+    gt = alpha > beta
+    A = _dsign(_component(r1a, axis)) == sign
+    B = _dsign(_component(r1b, axis)) == sign
+    C = _dsign(_component(r2a, axis)) == sign
+    D = _dsign(_component(r2b, axis)) == sign
+    none_active = ~A & ~B & ~C & ~D
+    choose_a = torch.where(A & B, ~C, torch.where(A, True, torch.where(
+        B, False, torch.where(C, False, torch.where(D, True, gt)))))
+    far = torch.where(none_active, True, torch.where(choose_a, gt, ~gt))
+    r1_c = _where3(choose_a, r1a, r1b)
+    r2_c = _where3(choose_a, r2b, r2a)
+    sum_musc = (r1_c - p) + (r2_c - s)
+    sum_r = (r1_c - p11) + (r2_c - p22)
+    long_c = _dot(sum_r, sum_musc) < 0
+
+    # unconstrained choice: the pair with the most parallel radii
+    n1a, n1b = _normalize(r1a - p11), _normalize(r1b - p11)
+    n2a, n2b = _normalize(r2a - p22), _normalize(r2b - p22)
+    d1, d2, d3, d4 = _dot(n1a, n2a), _dot(n1a, n2b), _dot(n1b, n2a), _dot(n1b, n2b)
+    pick1 = (d1 > d2) & (d1 > d3) & (d1 > d4)
+    pick2 = ~pick1 & (d2 > d3) & (d2 > d4)
+    pick3 = ~pick1 & ~pick2 & (d3 > d4)
+    r1_u = _where3(pick1 | pick2, r1a, r1b)
+    r2_u = _where3(pick1 | pick3, r2a, r2b)
+
+    r1 = _where3(constrained, r1_c, r1_u)
+    r2 = _where3(constrained, r2_c, r2_u)
+    far = constrained & far
+    long_wrap = constrained & long_c
+
+    r1, r2 = _cylinder_slide_tangents(p, s, r1, r2, p11, p22, p11_dist, p22_dist, R, far, ez)
+
+    half_l = 0.5 * L
+    out1 = (r1[..., 2] < -half_l) | (r1[..., 2] > half_l)
+    out2 = (r2[..., 2] < -half_l) | (r2[..., 2] > half_l)
+
+    code = torch.where(constrained, c_code, torch.where(hit, MANDATORY_WRAP, NO_WRAP))
+    code = torch.where(inside, INSIDE_RADIUS,
+                       torch.where((code != NO_WRAP) & out1 & out2, NO_WRAP, code))
+
+    adjust = ((code >= WRAPPED) & ~single).reshape(-1)
+    if bool(adjust.any()):
+        idx = torch.nonzero(adjust).squeeze(-1)
+
+        def pick(x: Tensor, width: int = 0) -> Tensor:
+            return (x.reshape(-1, width) if width else x.reshape(-1))[idx]
+
+        a1, a2 = _cylinder_adjust_tangents(pick(p, 3), pick(s, 3), pick(r1, 3), pick(r2, 3),
+                                           pick(R), pick(long_wrap))
+        r1 = r1.reshape(-1, 3).index_copy(0, idx, a1).reshape(r1.shape)
+        r2 = r2.reshape(-1, 3).index_copy(0, idx, a2).reshape(r2.shape)
+    arc = _cylinder_spiral_length(r1, r2, R, long_wrap)
+    return _finish(code.long(), p, s, r1, r2, arc)
+
+
+def _cylinder_tangent_candidates(pt: Tensor, axis_pt: Tensor, R: Tensor, ez: Tensor):
+    """The two tangent points from pt to the circle of radius R in the plane z = pt_z."""
+    vv = pt - axis_pt
+    dist_axis = _norm(vv)
+    vv = _normalize(vv)
+    d = R * R / dist_axis
+    pp = axis_pt + d[..., None] * vv
+    h = _sqrt(R * R - d * d)[..., None]
+    uu = cross(ez, vv)
+    return pp + h * uu, pp - h * uu, dist_axis
+
+
+def _cylinder_slide_tangents(p, s, r1, r2, p11, p22, p11_dist, p22_dist, R, far, ez):
+    """Slide r1, r2 along the axis onto the plane through p, s and the wrap's apex line."""
+    t = (p11_dist / (p11_dist + p22_dist))[..., None]
+    mpt = p + t * (s - p)
+    axispt = mpt * ez
+    l1 = _normalize(p - axispt)
+    l2 = _normalize(s - axispt)
+    normal = _normalize(cross(l1, l2))
+    vert1 = _normalize(cross(ez, normal))
+    vert2 = _normalize(cross(normal, ez))
+    apex1 = axispt + R[..., None] * vert1
+    apex2 = axispt + R[..., None] * vert2
+    dist1 = _dot(mpt - apex1, mpt - apex1)
+    dist2 = _dot(mpt - apex2, mpt - apex2)
+    first = dist1 < dist2
+    apex = _where3(far, _where3(first, apex2, apex1), _where3(first, apex1, apex2))
+    uu = _normalize(p - apex)
+    vv = _normalize(s - apex)
+    normal = _normalize(cross(uu, vv))
+    d = -_dot(p, normal)
+    z1, z2 = p[..., 2], s[..., 2]
+
+    def slide(r: Tensor, z_self: Tensor, z_other: Tensor) -> Tensor:
+        # WrapMath::IntersectLineSegPlane on the axial segment r -/+ 10 ez
+        lo = r - 10.0 * ez
+        dotprod = 20.0 * normal[..., 2]
+        hit = dotprod.abs() >= _LINE_EPSILON
+        tt = _div(-d - _dot(normal, lo), dotprod)
+        hit = hit & (tt >= -_LINE_EPSILON) & (tt <= 1.0 + _LINE_EPSILON)
+        rp = lo + (20.0 * tt)[..., None] * ez
+        # keep the slide only if it moves r towards the other end's axial position
+        closer = (rp[..., 2] - z_other) ** 2 < (z_self - z_other) ** 2
+        return _where3(hit & closer & (z_other != 0), rp, r)
+
+    return slide(r1, z1, z2), slide(r2, z2, z1)
+
+
+def _cylinder_spiral_angle(r1: Tensor, r2: Tensor, long_wrap: Tensor) -> Tensor:
+    """Angle swept about the axis from r1 to r2, as OpenSim 4.6 computes it.
+
+    OpenSim takes the signed angle atan2((u x v) . z, u . v) in (-pi, pi] and, for a long wrap,
+    uses 2 pi minus it; a long wrap whose short way is clockwise thus sweeps more than a turn.
+    """
+    cz = r1[..., 0] * r2[..., 1] - r1[..., 1] * r2[..., 0]
+    cd = r1[..., 0] * r2[..., 0] + r1[..., 1] * r2[..., 1]
+    theta = torch.atan2(cz, cd)
+    return torch.where(long_wrap, 2 * math.pi - theta, theta)
+
+
+def _cylinder_spiral_length(r1: Tensor, r2: Tensor, R: Tensor, long_wrap: Tensor) -> Tensor:
+    """WrapCylinder::_make_spiral_path length: hypotenuse of arc and axial travel."""
+    theta = _cylinder_spiral_angle(r1, r2, long_wrap)
+    axial = r2[..., 2] - r1[..., 2]
+    return _sqrt((R * theta) ** 2 + axial ** 2)
+
+
+def _cylinder_adjust_tangents(p, s, r1, r2, R, long_wrap):
+    """The tangency loop of WrapCylinder::_make_spiral_path (used when singleWrap is false).
+
+    Each pass compares the direction of the straight part p -> r1 with the first spiral chord
+    (the spiral sampled every 2 mm); when they differ by more than 0.1 deg r1 is moved along the
+    axis, and likewise for r2 (whose chord OpenSim samples from the already moved r1), and the
+    spiral is rebuilt. OpenSim stops after 100 passes. (n, 3) elements.
+    """
+    sense = torch.where(long_wrap, -1.0, 1.0).to(r1.dtype)
+    active = torch.ones_like(long_wrap)
+    for _ in range(_CYL_MAX_ITERATIONS):
+        theta = _cylinder_spiral_angle(r1, r2, long_wrap)
+        axial = r2[..., 2] - r1[..., 2]
+        with torch.no_grad():
+            n_seg = torch.clamp(torch.floor(torch.sqrt((R * theta) ** 2 + axial ** 2)
+                                            / _CYL_SEGMENT), min=1)
+            active = active & (n_seg >= 2)
+            if not bool(active.any()):
+                break
+        t = 1.0 / n_seg
+        new1, adj1 = _cylinder_adjust_point(p, r1, _spiral_point(r1, sense * t * theta, t * axial))
+        new1 = _where3(adj1, new1, r1)
+        new2, adj2 = _cylinder_adjust_point(
+            s, r2, _spiral_point(new1, sense * (1.0 - t) * theta, (1.0 - t) * axial))
+        r1 = _where3(active, new1, r1)
+        r2 = _where3(active & adj2, new2, r2)
+        active = active & (adj1 | adj2)
+    return r1, r2
+
+
+def _spiral_point(start: Tensor, angle: Tensor, rise: Tensor) -> Tensor:
+    """start rotated by angle about the z axis and raised by rise along it."""
+    c, sn = torch.cos(angle), torch.sin(angle)
+    x, y = start[..., 0], start[..., 1]
+    return torch.stack([x * c - y * sn, x * sn + y * c, start[..., 2] + rise], -1)
+
+
+def _cylinder_adjust_point(pt: Tensor, r: Tensor, w: Tensor):
+    """WrapCylinder::_adjust_tangent_point: move r along the axis toward tangency.
+
+    OpenSim intersects the line pt -> w with the axial line through r (WrapMath::IntersectLines)
+    and moves r 1.5 times the way to that point. The axial line is parallel to z, so the closest
+    approach is where the line pt -> w is horizontally nearest to r.
+    """
+    with torch.no_grad():
+        pr_z = _normalize(r - pt)[..., 2]
+        rw_z = _normalize(w - r)[..., 2]
+        alpha = torch.acos(torch.clamp(pr_z, -1.0, 1.0))
+        omega = torch.acos(torch.clamp(rw_z, -1.0, 1.0))
+        adjust = (alpha - omega).abs() > _CYL_TANGENCY_THRESHOLD
+    d = w - pt
+    dh2 = d[..., 0] ** 2 + d[..., 1] ** 2
+    ok = dh2 > _ROUNDOFF_ERROR * _dot(d, d)
+    s = _div(-((pt[..., 0] - r[..., 0]) * d[..., 0] + (pt[..., 1] - r[..., 1]) * d[..., 1]), dh2)
+    z = pt[..., 2] + s * d[..., 2]
+    moved = torch.stack([r[..., 0], r[..., 1], r[..., 2] + 1.5 * (z - r[..., 2])], -1)
+    return moved, adjust & ok
