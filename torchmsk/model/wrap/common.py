@@ -141,9 +141,6 @@ def _intersect_lines(p1: Tensor, p2: Tensor, p3: Tensor, p4: Tensor):
     return pint1, s / mag1, pint2, t / mag2, ok
 
 
-# --------------------------------------------------------------------------------------------
-# per-segment wrapping
-# --------------------------------------------------------------------------------------------
 @dataclass
 class SegmentWrap:
     """Result of wrapping one straight path segment p -> s over one wrap object.

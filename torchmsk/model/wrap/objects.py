@@ -12,9 +12,6 @@ from ...errors import ModelError
 from .common import AXIAL, CYLINDER, ELLIPSOID, HYBRID, _KIND_BY_NAME, MIDPOINT, SPHERE
 
 
-# --------------------------------------------------------------------------------------------
-# parsing helpers
-# --------------------------------------------------------------------------------------------
 _QUADRANTS = {
     "-x": (0, -1), "-X": (0, -1),
     "x": (0, 1), "+x": (0, 1), "X": (0, 1), "+X": (0, 1),

@@ -30,9 +30,6 @@ from .objects import WrapObjectTable
 from .sphere import wrap_sphere
 
 
-# --------------------------------------------------------------------------------------------
-# GeometryPath::applyWrapObjects
-# --------------------------------------------------------------------------------------------
 @dataclass
 class WrappedPath:
     """Musculotendon paths after wrapping.
