@@ -31,7 +31,10 @@ import torch
 
 import torchmsk
 from torchmsk.render.meshes import MeshSettings, body_meshes
-from torchmsk.render.scene import Camera, ModelScene, activation_colors, check_gl, follow, look_at
+from torchmsk.render.camera import Camera, follow, look_at
+from torchmsk.render.geometry import activation_colors
+from torchmsk.render.gl import check_gl
+from torchmsk.render.scene import ModelScene
 
 MODEL = "opensim-models/Pipelines/Gait2392_Simbody/OutputReference/subject01_simbody.osim"
 MOTION = "opensim-models/Pipelines/Gait2392_Simbody/subject01_walk1_ik.mot"

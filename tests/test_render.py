@@ -93,7 +93,7 @@ def project(points: np.ndarray, pose: np.ndarray, yfov: float, width: int, heigh
 # ---- no GL needed ------------------------------------------------------------------------------------
 def test_muscle_segments_skip_inactive_points():
     """Analytic: points 0..3 with point 2 inactive give pieces 0->1, 1->1 (empty), 1->3."""
-    from torchmsk.render.scene import muscle_segments
+    from torchmsk.render.geometry import muscle_segments
     pts = np.array([[[0, 0, 0], [1, 0, 0], [5, 5, 5], [1, 2, 0]]], dtype=float)
     active = np.array([[True, True, False, True]])
     s, e = muscle_segments(pts, active)
@@ -104,7 +104,7 @@ def test_muscle_segments_skip_inactive_points():
 def test_tubes_lie_at_their_radius_with_outward_normals():
     """Analytic: every tube vertex is at distance r from its axis, normals are unit, radial and
     point outward, and triangles wind outward (their normal agrees with the vertex normals)."""
-    from torchmsk.render.scene import tubes
+    from torchmsk.render.geometry import tubes
     rng = np.random.default_rng(1)
     s, e = rng.normal(size=(5, 3)), rng.normal(size=(5, 3))
     r = np.array([0.1, 0.2, 0.05, 0.3, 0.01])
@@ -123,7 +123,7 @@ def test_tubes_lie_at_their_radius_with_outward_normals():
 def test_look_at_and_camera_pose_are_rigid_and_aim_at_the_target():
     """The pose is a rotation (orthonormal, det 1); the target projects to the image centre by the
     pinhole written in this file; the model's right (+z) side is seen from a 0 azimuth."""
-    from torchmsk.render.scene import Camera, look_at
+    from torchmsk.render.camera import Camera, look_at
     pose = look_at([1.0, 2.0, 3.0], [0.2, 1.0, -0.5], [0.0, 1.0, 0.0])
     R = pose[:3, :3]
     np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-12)
@@ -140,7 +140,7 @@ def test_look_at_and_camera_pose_are_rigid_and_aim_at_the_target():
 def test_follow_keeps_height_and_tracks_steady_walking():
     """A pelvis moving at constant speed and bobbing: targets keep the mean height and, away from
     the ends, coincide with the pelvis path (a centred moving average of a line is the line)."""
-    from torchmsk.render.scene import follow
+    from torchmsk.render.camera import follow
     t = np.arange(120) / 60
     pelvis = np.stack([1.2 * t, 1.0 + 0.03 * np.sin(2 * np.pi * 2 * t), 0.01 * np.sin(2 * np.pi * t)], -1)
     tgt = follow(pelvis, [0, 1, 0], 60.0, smooth_s=0.5)
@@ -294,15 +294,15 @@ def test_figures_are_written(model, run_dir, tmp_path):
 # ---- without a working GL -----------------------------------------------------------------------------
 def _no_egl(monkeypatch):
     """A machine whose EGL finds no driver: libglvnd pointed at a vendor list that does not exist."""
-    import torchmsk.render.scene as scene
-    monkeypatch.setattr(scene, "_GL_RENDERER", None)
+    import torchmsk.render.gl as gl
+    monkeypatch.setattr(gl, "_GL_RENDERER", None)
     monkeypatch.setenv("__EGL_VENDOR_LIBRARY_FILENAMES", "/nonexistent/egl_vendor.json")
     monkeypatch.setenv("PYOPENGL_PLATFORM", "egl")
 
 
 def test_without_gl_check_gl_says_what_to_install(monkeypatch):
     """The GL check runs in a child process: a broken EGL is an error naming the packages."""
-    from torchmsk.render.scene import RenderUnavailableError, check_gl
+    from torchmsk.render.gl import RenderUnavailableError, check_gl
     _no_egl(monkeypatch)
     with pytest.raises(RenderUnavailableError) as e:
         check_gl()
@@ -327,7 +327,7 @@ def test_without_gl_the_cli_fails_cleanly_before_anything_else(monkeypatch, tmp_
 
 def test_without_pyrender_the_error_names_the_package(monkeypatch):
     import sys
-    from torchmsk.render.scene import RenderUnavailableError, _pyrender
+    from torchmsk.render.gl import RenderUnavailableError, _pyrender
     monkeypatch.setitem(sys.modules, "pyrender", None)
     with pytest.raises(RenderUnavailableError, match="'pyrender' is not installed.*torchmsk\\[render\\]"):
         _pyrender()
@@ -393,7 +393,8 @@ def test_bodies_are_drawn_where_forward_kinematics_puts_them(model, meshes):
     right): every body's pixels against this file's own pinhole projection of its FK-posed mesh
     and origin."""
     import torchmsk
-    from torchmsk.render.scene import Camera, ModelScene, look_at
+    from torchmsk.render.camera import Camera, look_at
+    from torchmsk.render.scene import ModelScene
     q = torchmsk.read_motion(MOTION).to_model(model)[40]
     R, p = (x.numpy() for x in model.body_poses(q))
     pelvis = p[model.body_index["pelvis"]]

@@ -70,7 +70,7 @@ def run(args) -> int:
         raise ConfigError("nothing to do: give --out FILE.mp4, --still FILE.png and/or --figures DIR")
     settings = _settings(args)
     if args.out or args.still:
-        from ..render.scene import check_gl
+        from ..render.gl import check_gl
         renderer = check_gl()           # fails here, with what to install, if GL cannot work
         print(f"offscreen OpenGL: {renderer}")
     from ..render.rundir import read_run_dir

@@ -33,7 +33,10 @@ from ..io.motion import Motion
 from ..io.storage import Storage
 from .meshes import MeshSettings, body_meshes
 from .rundir import GroundTrack, RunDir, check_activations, read_run_dir
-from .scene import Camera, ModelScene, SceneStyle, activation_colors, check_gl, follow
+from .camera import Camera, follow
+from .geometry import SceneStyle, activation_colors
+from .gl import check_gl
+from .scene import ModelScene
 
 __all__ = ["VideoSettings", "ComparisonRenderer", "render_video", "render_still",
            "render_from_config", "write_mp4", "LAYOUTS"]
