@@ -21,7 +21,10 @@ def parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     p = parser()
-    args = p.parse_args(argv)
+    if argv[:1] == ["convert"]:  # Hydra reads its own flags (-m, --help, --cfg job, ...), not argparse
+        args = argparse.Namespace(tool="convert", run=convert.run, overrides=argv[1:])
+    else:
+        args = p.parse_args(argv)
     if not getattr(args, "run", None):
         p.print_help()
         return 2
