@@ -24,10 +24,10 @@ import functools
 import hashlib
 import json
 import os
-import tempfile
 import urllib.request
 from pathlib import Path
 
+from .atomic import atomic_path
 from .errors import DataNotFoundError
 
 ENV_DATA = "TORCHMSK_DATA"
@@ -94,30 +94,22 @@ def _pinned(key: str) -> tuple[str, str] | None:
 
 
 def _download(url: str, sha256: str, dest: Path) -> None:
-    dest.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=dest.parent, prefix=dest.name + ".", suffix=".part")
-    try:
-        with os.fdopen(fd, "wb") as out:
-            try:
-                response = urllib.request.urlopen(url, timeout=60)
-            except OSError as e:  # URLError, HTTPError, timeouts
-                raise DataNotFoundError(
-                    f"could not download {url}: {e}. Without a network, set {ENV_DATA} to a data "
-                    f"root or pass an existing path") from e
-            h = hashlib.sha256()
-            with response:
-                for block in iter(lambda: response.read(1 << 20), b""):
-                    h.update(block)
-                    out.write(block)
+    with atomic_path(dest) as tmp, open(tmp, "wb") as out:
+        try:
+            response = urllib.request.urlopen(url, timeout=60)
+        except OSError as e:  # URLError, HTTPError, timeouts
+            raise DataNotFoundError(
+                f"could not download {url}: {e}. Without a network, set {ENV_DATA} to a data "
+                f"root or pass an existing path") from e
+        h = hashlib.sha256()
+        with response:
+            for block in iter(lambda: response.read(1 << 20), b""):
+                h.update(block)
+                out.write(block)
         if h.hexdigest() != sha256:
             raise DataNotFoundError(
                 f"downloaded {url} but its SHA-256 is {h.hexdigest()}, expected {sha256}; "
                 f"the file was not kept")
-        os.replace(tmp, dest)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
 
 
 def resolve(name: str | os.PathLike, *, root: str | os.PathLike | None = None,

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["cross", "skew", "axis_angle_matrix", "matmul", "compose", "invert", "apply", "rotate"]
+__all__ = ["cross", "skew", "matmul", "compose", "apply", "rotate"]
 
 
 _SMALL_CROSS = 20_000   # elements; measured crossover on a 2-core CPU (float64, with autograd)
@@ -38,15 +38,6 @@ def skew(v: torch.Tensor) -> torch.Tensor:
                         torch.stack([-y, x, o], -1)], -2)
 
 
-def axis_angle_matrix(axis: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
-    """Rotation by ``angle`` (..., ) about unit ``axis`` (..., 3), Rodrigues' formula -> (..., 3, 3)."""
-    K = skew(axis)
-    s = torch.sin(angle)[..., None, None]
-    c = torch.cos(angle)[..., None, None]
-    eye = torch.eye(3, dtype=K.dtype, device=K.device)
-    return eye + s * K + (1.0 - c) * (K @ K)
-
-
 def matmul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """``a @ b`` of small matrices ``(..., i, j) @ (..., j, k)``. When one operand has fewer
     leading dims (a constant such as a joint's fixed frame against a batch of poses), ``einsum``
@@ -61,11 +52,6 @@ def compose(R1: torch.Tensor, p1: torch.Tensor, R2: torch.Tensor, p2: torch.Tens
             ) -> tuple[torch.Tensor, torch.Tensor]:
     """(R1, p1) ∘ (R2, p2): the transform of frame 2 expressed through frame 1."""
     return matmul(R1, R2), rotate(R1, p2) + p1
-
-
-def invert(R: torch.Tensor, p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    Rt = R.transpose(-1, -2)
-    return Rt, -(Rt @ p[..., None])[..., 0]
 
 
 def rotate(R: torch.Tensor, v: torch.Tensor) -> torch.Tensor:

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..atomic import atomic_path
 from ..errors import ConfigError
 from ..io.storage import Storage
 from .rundir import GroundTrack, RunDir, read_run_dir
@@ -40,10 +41,8 @@ def _figure(width: float, height: float):
 
 def _save(fig, out: str | os.PathLike) -> Path:
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.stem + ".part" + out.suffix)
-    fig.savefig(tmp)
-    os.replace(tmp, out)
+    with atomic_path(out) as tmp:
+        fig.savefig(tmp)
     return out
 
 

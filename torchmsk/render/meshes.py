@@ -23,12 +23,12 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import tempfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
+from ..atomic import atomic_path
 from ..data import cache_root, resolve
 from ..errors import DataNotFoundError, ModelError
 from ..io.vtp import read_vtp
@@ -197,17 +197,9 @@ def _patch_normals(v: np.ndarray, f: np.ndarray, n: np.ndarray) -> np.ndarray:
 
 
 def _save_npz(path: Path, mesh: BodyMesh) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, vertices=mesh.vertices, faces=mesh.faces, normals=mesh.normals,
-                     colors=mesh.colors)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        np.savez(f, vertices=mesh.vertices, faces=mesh.faces, normals=mesh.normals,
+                 colors=mesh.colors)
 
 
 def prepare_body_mesh(body: str, specs: list[MeshSpec], model_file: str | os.PathLike | None = None,

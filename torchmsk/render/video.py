@@ -20,7 +20,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator, Mapping
@@ -28,14 +27,15 @@ from typing import Iterator, Mapping
 import numpy as np
 import torch
 
+from ..atomic import atomic_path
 from ..errors import ConfigError
 from ..io.motion import Motion
 from ..io.storage import Storage
-from .meshes import MeshSettings, body_meshes
-from .rundir import GroundTrack, RunDir, check_activations, read_run_dir
 from .camera import Camera, follow
 from .geometry import SceneStyle, activation_colors
 from .gl import check_gl
+from .meshes import MeshSettings, body_meshes
+from .rundir import GroundTrack, RunDir, check_activations, read_run_dir
 from .scene import ModelScene
 
 __all__ = ["VideoSettings", "ComparisonRenderer", "render_video", "render_still",
@@ -370,24 +370,13 @@ def _font(size: int):
 
 
 # ---- writing ---------------------------------------------------------------------------------------
-def _atomic_target(out: Path) -> Path:
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=out.stem + ".", suffix=out.suffix)
-    os.close(fd)
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(tmp, 0o666 & ~umask)          # mkstemp makes 0600; a video is an ordinary file
-    return Path(tmp)
-
-
 def write_mp4(out: str | os.PathLike, frames: Iterator[np.ndarray], size: tuple[int, int],
               fps: float, crf: int = 20) -> Path:
     """Encode RGB frames ``(h, w, 3)`` uint8 as H.264 MP4 with imageio-ffmpeg's bundled ffmpeg
     (``size = (w, h)``); written to a temporary file and renamed, so ``out`` is never partial."""
     import imageio_ffmpeg
     out = Path(out)
-    tmp = _atomic_target(out)
-    try:
+    with atomic_path(out) as tmp:
         writer = imageio_ffmpeg.write_frames(
             str(tmp), size, fps=fps, codec="libx264", pix_fmt_in="rgb24", pix_fmt_out="yuv420p",
             quality=None, macro_block_size=2, ffmpeg_log_level="error",
@@ -396,10 +385,6 @@ def write_mp4(out: str | os.PathLike, frames: Iterator[np.ndarray], size: tuple[
         for frame in frames:
             writer.send(np.ascontiguousarray(frame))
         writer.close()
-        os.replace(tmp, out)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
     return out
 
 
@@ -426,14 +411,9 @@ def render_video(run_dir: str | os.PathLike | RunDir, out: str | os.PathLike,
 def _write_gif(out: Path, frames: Iterator[np.ndarray], fps: float) -> Path:
     from PIL import Image
     images = [Image.fromarray(f).quantize(colors=128, method=Image.Quantize.MEDIANCUT) for f in frames]
-    tmp = _atomic_target(out)
-    try:
+    with atomic_path(out) as tmp:
         images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:],
                        duration=int(round(1000 / fps)), loop=0, optimize=True)
-        os.replace(tmp, out)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
     return out
 
 
@@ -446,13 +426,8 @@ def render_still(run_dir: str | os.PathLike | RunDir, out: str | os.PathLike,
         j = r.n_frames // 2 if time is None else int(np.abs(r.times - time).argmin())
         image = r.frame(j)
     out = Path(out)
-    tmp = _atomic_target(out)
-    try:
+    with atomic_path(out) as tmp:
         Image.fromarray(image).save(tmp, format="PNG", optimize=True)
-        os.replace(tmp, out)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
     return out
 
 
