@@ -70,6 +70,7 @@ def main() -> int:
     import torch
 
     import torchmsk
+    from torchmsk.dynamics.loads import measured_body_loads
     from torchmsk.dynamics.rnea import inverse_dynamics
     from torchmsk.dynamics.tool import prepare_motion, run_inverse_dynamics
     from torchmsk.io.external_loads import read_external_loads
@@ -86,7 +87,7 @@ def main() -> int:
     with torch.no_grad():
         prepared = prepare_motion(model, motion, lowpass_hz=6.0, time_range=(0.5, 2.5))
         kin = model.kinematics(prepared.q)
-        bl = loads.body_loads(model, prepared.time, kin)
+        bl = measured_body_loads(model, loads, prepared.time, kin)
         T = len(prepared.time)
         solve = benchlib.best_of(lambda: inverse_dynamics(model, prepared.q, prepared.qd, prepared.qdd,
                                                            loads=bl), args.repeats)

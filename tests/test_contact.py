@@ -10,6 +10,7 @@ from scipy.spatial import ConvexHull, Delaunay
 
 import torchmsk
 from torchmsk.dynamics.contact import GroundContact, GroundPlane, closest_point_in_hull, zero_moment_point
+from torchmsk.dynamics.loads import measured_body_loads
 from torchmsk.dynamics.rnea import inverse_dynamics
 from torchmsk.dynamics.tool import prepare_motion
 from torchmsk.io.external_loads import read_external_loads
@@ -124,7 +125,8 @@ def walk(data_root):
     motion = torchmsk.read_motion(data_root / PIPE / "subject01_walk1_ik.mot")
     prepared = prepare_motion(model, motion, lowpass_hz=6.0, time_range=(0.5, 2.5))
     kin = model.kinematics(prepared.q)
-    measured = read_external_loads(data_root / PIPE / "subject01_walk1_grf.xml").body_loads(model, prepared.time, kin)
+    measured = measured_body_loads(model, read_external_loads(data_root / PIPE / "subject01_walk1_grf.xml"),
+                                   prepared.time, kin)
     return model, prepared, kin, measured
 
 

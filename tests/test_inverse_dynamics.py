@@ -8,6 +8,7 @@ import pytest
 import torch
 
 import torchmsk
+from torchmsk.dynamics.loads import measured_body_loads
 from torchmsk.dynamics.rnea import BodyLoads, body_wrenches, generalized_forces, inverse_dynamics, mass_matrix
 from torchmsk.dynamics.tool import prepare_motion, run_inverse_dynamics
 from torchmsk.errors import ModelError, MotionError
@@ -164,7 +165,7 @@ def test_loads_naming_missing_body(data_root, tmp_path):
     model = torchmsk.load_model(data_root / SUBJECT)
     loads = read_external_loads(_loads_variant(data_root, tmp_path, "calcn_r", "foot_r"))
     with pytest.raises(ModelError, match="foot_r"):
-        loads.body_loads(model, np.array([1.0]))
+        measured_body_loads(model, loads, np.array([1.0]))
 
 
 def test_loads_naming_missing_column(data_root, tmp_path):

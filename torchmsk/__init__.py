@@ -5,12 +5,25 @@ Implements Komura, Shinagawa & Ebisuzaki, "Motion Conversion based on the Muscul
 """
 from __future__ import annotations
 
+import importlib
+
 from .data import resolve
 from .errors import ConfigError, DataNotFoundError, ModelError, MotionError, TorchmskError
 from .io import Motion, read_motion, windows, write_motion
-from .loss import PhysiologicalLoss
-from .model import Model, load_model
-from .model.polynomial_paths import PolynomialPaths
+
+# The numeric names load on first use (PEP 562), so that ``import torchmsk.io`` — file formats,
+# no torch — works where torch is not installed (tests/test_layering.py checks it).
+_LAZY = {"PhysiologicalLoss": ".loss", "Model": ".model", "load_model": ".model",
+         "PolynomialPaths": ".model.polynomial_paths"}
+_SUBPACKAGES = {"model", "muscle", "dynamics", "optim", "loss", "effects", "compiling"}
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        return getattr(importlib.import_module(_LAZY[name], __name__), name)
+    if name in _SUBPACKAGES:
+        return importlib.import_module("." + name, __name__)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 __version__ = "0.1.0"
 

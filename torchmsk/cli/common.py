@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 
 from ..errors import ConfigError
 
@@ -40,11 +41,28 @@ def motion_to_q(args, model, mot):
                         unknown="ignore" if args.ignore_unknown_columns else "error")
 
 
+def time_range(text: str | None, motion, name: str = "--time-range") -> tuple[float, float] | None:
+    """``START,END`` seconds from the option ``name``: two finite numbers, start <= end, inside
+    what ``motion`` covers (ConfigError naming the option otherwise; ``None`` for no option)."""
+    if not text:
+        return None
+    start, end = float_list(text, name, 2)
+    if not (math.isfinite(start) and math.isfinite(end) and start <= end):
+        raise ConfigError(f"{name} {text}: expected START,END with finite START <= END")
+    lo, hi = float(motion.time[0]), float(motion.time[-1])
+    if start < lo - 1e-6 or end > hi + 1e-6:
+        raise ConfigError(f"{name} {text}: the motion {motion.where} covers {lo:g}..{hi:g} s; "
+                          f"give a range inside it")
+    return start, end
+
+
 def float_list(text: str, name: str, n: int | None = None) -> list[float]:
     try:
         values = [float(x) for x in text.split(",") if x.strip() != ""]
     except ValueError:
         raise ConfigError(f"{name}: expected comma-separated numbers, got {text!r}") from None
+    if not all(math.isfinite(v) for v in values):
+        raise ConfigError(f"{name}: expected finite numbers, got {text!r}")
     if n is not None and len(values) != n:
         raise ConfigError(f"{name}: expected {n} comma-separated numbers, got {text!r}")
     return values

@@ -13,7 +13,7 @@ import os
 import numpy as np
 import torch
 
-from .common import add_model_args, float_list, load
+from .common import add_model_args, float_list, load, time_range
 
 
 def add_parser(sub) -> None:
@@ -43,18 +43,15 @@ def run(args) -> int:
     from ..io.grf import write_ground_reactions
     from ..io.storage import write_storage
     model, mot = load(args)
-    time_range = float_list(args.time_range, "--time-range", 2) if args.time_range else None
     gravity = float_list(args.gravity, "--gravity", 3) if args.gravity else None
-    prepared = prepare_motion(model, mot, lowpass_hz=args.lowpass, time_range=time_range,
+    prepared = prepare_motion(model, mot, lowpass_hz=args.lowpass, time_range=time_range(args.time_range, mot),
                               missing="default" if args.missing_default else "error",
                               unknown="ignore" if args.ignore_unknown_columns else "error")
     loads = read_external_loads(args.external_loads) if args.external_loads else None
-    contact = None
-    if loads is None:
-        contact = GroundContact(model, split=args.contact_split).to(model.dtype)
-        contact.fit_plane_height(contact.positions(model.kinematics(prepared.q)))
+    contact = None if loads else GroundContact(model, split=args.contact_split).to(model.dtype)
     with torch.no_grad():
-        res = run_inverse_dynamics(model, prepared, external_loads=loads, gravity=gravity, contact=contact)
+        res = run_inverse_dynamics(model, prepared, external_loads=loads, gravity=gravity, contact=contact,
+                                   fit_plane=True)
     write_storage(args.out, res.time, coordinate_force_labels(model), res.tau.cpu().numpy(),
                   name="Inverse Dynamics Generalized Forces")
     print(f"wrote {len(res.time)} frames of {model.n_q} generalized forces to {args.out}")

@@ -9,6 +9,7 @@ import io
 import numpy as np
 import torch
 
+from ..errors import ConfigError, MotionError
 from .common import add_model_args, float_list, load, motion_to_q
 
 
@@ -30,8 +31,13 @@ def run(args) -> int:
     model, mot = load(args)
     q = motion_to_q(args, model, mot)
     time = mot.time
+    if args.chunk < 1:
+        raise ConfigError(f"--chunk {args.chunk}: must be at least 1 frame")
     if args.times:
-        idx = mot.nearest_frames(float_list(args.times, "--times"))
+        try:
+            idx = mot.nearest_frames(float_list(args.times, "--times"))
+        except MotionError as e:
+            raise ConfigError(f"--times {args.times}: {e}") from None
         q, time = q[idx], time[idx]
     lengths, arms = [], []
     with torch.no_grad():

@@ -4,15 +4,22 @@ the recursive Newton–Euler algorithm.
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 
-from ..errors import MotionError
+from ..errors import ConfigError, MotionError
 from .filtering import opensim_storage_grid, prepare_coordinates
+from .rnea import BodyLoads
 
-__all__ = ["PreparedMotion", "prepare_motion", "solve_times"]
+__all__ = ["PreparedMotion", "prepare_motion", "solve_times", "run_inverse_dynamics", "contact_positions",
+           "InverseDynamicsResult", "CHUNK"]
+
+# Frames per inverse-dynamics solve: a long motion's Newton–Euler intermediates (a few kB per
+# frame and body) would not fit in memory at once.
+CHUNK = 4096
 
 
 @dataclass
@@ -26,11 +33,24 @@ class PreparedMotion:
 
 def solve_times(times: np.ndarray, lowpass_hz: float | None, time_range) -> np.ndarray:
     """The times OpenSim's ID solves at: the (padded, possibly resampled) storage grid from the
-    last grid time <= start to the last <= end; the range is clipped to the data."""
+    last grid time <= start to the last <= end.
+
+    Raises:
+        MotionError: a ``time_range`` that is not two finite numbers with start <= end, or that
+            reaches outside the motion (OpenSim clips it silently; we say what the motion covers).
+    """
     lo, hi = float(times[0]), float(times[-1])
-    start, end = (lo, hi) if time_range is None else (max(lo, time_range[0]), min(hi, time_range[1]))
-    if start > end:
-        raise MotionError(f"time range {time_range} does not overlap the motion ({lo:g}..{hi:g} s)")
+    if time_range is None:
+        start, end = lo, hi
+    else:
+        start, end = (float(x) for x in time_range)
+        if not (np.isfinite(start) and np.isfinite(end) and start <= end):
+            raise MotionError(f"time range {list(time_range)} must be two finite times, start <= end")
+        eps = 1e-6
+        if start < lo - eps or end > hi + eps:
+            raise MotionError(f"time range {start:g}..{end:g} s reaches outside the motion, which "
+                              f"covers {lo:g}..{hi:g} s; give a range inside it")
+        start, end = max(start, lo), min(end, hi)
     if lowpass_hz is None:
         return times[(times >= start - 1e-9) & (times <= end + 1e-9)]
     grid = opensim_storage_grid(times, lowpass_hz)
@@ -69,34 +89,82 @@ class InverseDynamicsResult:
     loads: object | None = None
 
 
+def _frames(x, s: slice):
+    """Frames ``s`` of a per-frame result: tensors ``(T, ...)`` and dataclasses of them
+    (:class:`BodyLoads` keeps its ``body (n,)``; loads without a frame dim apply to all)."""
+    if x is None:
+        return None
+    if isinstance(x, torch.Tensor):
+        return x[s]
+    if isinstance(x, BodyLoads):
+        return x if x.force.dim() < 3 else BodyLoads(x.body, x.force[s], x.point[s], x.torque[s])
+    return type(x)(**{f.name: _frames(getattr(x, f.name), s) for f in dataclasses.fields(x)})
+
+
+def _cat(parts: list):
+    """The per-frame results of consecutive chunks joined along the frames (inverse of :func:`_frames`)."""
+    first = parts[0]
+    if first is None:
+        return None
+    if isinstance(first, torch.Tensor):
+        return torch.cat(parts)
+    if isinstance(first, BodyLoads):
+        return BodyLoads(first.body, *(torch.cat([getattr(p, k) for p in parts]) for k in ("force", "point", "torque")))
+    return type(first)(**{f.name: _cat([getattr(p, f.name) for p in parts]) for f in dataclasses.fields(first)})
+
+
+def contact_positions(model, contact, q: torch.Tensor, chunk: int = CHUNK) -> torch.Tensor:
+    """The contact points ``(T, K, 3)`` of ``contact`` over the coordinates ``q (T, n_q)``,
+    ``chunk`` frames at a time (the kinematics of a long motion would not fit in memory)."""
+    return torch.cat([contact.positions(model.kinematics(q[i:i + chunk])) for i in range(0, len(q), chunk)])
+
+
 def run_inverse_dynamics(model, prepared: PreparedMotion, *, external_loads=None, gravity=None,
-                         contact=None, extra_loads=None) -> InverseDynamicsResult:
+                         contact=None, extra_loads=None, fit_plane: bool = False,
+                         chunk: int = CHUNK) -> InverseDynamicsResult:
     """OpenSim's InverseDynamicsTool on a prepared motion.
 
     With ``external_loads`` (an :class:`~torchmsk.io.external_loads.ExternalLoads`), the measured
     loads are applied. Without, the ground reactions are estimated by the paper's ground model
     (``contact``: a :class:`~torchmsk.dynamics.contact.GroundContact`, default one fitted to the
-    motion: plane height and treadmill speed estimated, phases from height and speed).
+    motion: plane height and treadmill speed estimated, phases from height and speed;
+    ``fit_plane``: fit a given ``contact``'s plane height to the motion too).
     ``extra_loads``: further :class:`BodyLoads` (springs, ...) applied in both cases.
+    The frames are solved ``chunk`` at a time (memory stays bounded on long motions; every frame
+    is independent once the contact phases are known, so the result is the same).
     """
     from .contact import GroundContact
-    from .rnea import BodyLoads, body_wrenches, generalized_forces, inverse_dynamics
+    from .loads import measured_body_loads
+    from .rnea import body_wrenches, generalized_forces, inverse_dynamics
+    if chunk < 1:
+        raise ConfigError(f"run_inverse_dynamics: chunk must be >= 1 frame, got {chunk}")
     g = model.gravity if gravity is None else torch.as_tensor(gravity, dtype=model.dtype, device=model.device)
+    T = len(prepared.time)
+    chunks = [slice(i, min(i + chunk, T)) for i in range(0, T, chunk)]
     if external_loads is not None:
-        measured = external_loads.body_loads(model, prepared.time, q=prepared.q)
-        loads = BodyLoads.cat([measured, extra_loads])
-        tau = inverse_dynamics(model, prepared.q, prepared.qd, prepared.qdd, gravity=g, loads=loads)
-        return InverseDynamicsResult(prepared.time, tau, None, measured)
-    wrenches = body_wrenches(model, prepared.q, prepared.qd, prepared.qdd, gravity=g)
-    kin = wrenches.kinematics()
-    force, moment = wrenches.net_wrench(extra_loads)
+        external_loads.check_covers(np.asarray(prepared.time, float))
+        taus, measured = [], []
+        for s in chunks:
+            m = measured_body_loads(model, external_loads, prepared.time[s], q=prepared.q[s])
+            taus.append(inverse_dynamics(model, prepared.q[s], prepared.qd[s], prepared.qdd[s], gravity=g,
+                                         loads=BodyLoads.cat([m, _frames(extra_loads, s)])))
+            measured.append(m)
+        return InverseDynamicsResult(prepared.time, torch.cat(taus), None, _cat(measured))
     if contact is None:
         contact = GroundContact(model).to(dtype=model.dtype, device=model.device)
-        x = contact.positions(kin)
+        fit_plane = True
+    x = contact_positions(model, contact, prepared.q, chunk)
+    if fit_plane:
         contact.fit_plane_height(x)
-    x = contact.positions(kin)
-    phases = contact.phases_from_motion(x, prepared.time)
-    balance = contact.balance(kin, force, moment, phases, model.center_of_mass(prepared.q, kin=kin), g)
-    loads = BodyLoads.cat([balance.loads, extra_loads])
-    tau = generalized_forces(model, wrenches, loads=loads)
-    return InverseDynamicsResult(prepared.time, tau, balance, balance.loads)
+    phases = contact.phases_from_motion(x, prepared.time)        # over the whole motion (speeds, gaps)
+    taus, balances = [], []
+    for s in chunks:
+        wrenches = body_wrenches(model, prepared.q[s], prepared.qd[s], prepared.qdd[s], gravity=g)
+        kin = wrenches.kinematics()
+        extra = _frames(extra_loads, s)
+        force, moment = wrenches.net_wrench(extra)
+        balance = contact.balance(kin, force, moment, phases[s], model.center_of_mass(prepared.q[s], kin=kin), g)
+        taus.append(generalized_forces(model, wrenches, loads=BodyLoads.cat([balance.loads, extra])))
+        balances.append(balance)
+    balance = _cat(balances)
+    return InverseDynamicsResult(prepared.time, torch.cat(taus), balance, balance.loads)

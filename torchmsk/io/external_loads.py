@@ -5,6 +5,8 @@ frames its force and point are expressed, and the column prefixes (``force_ident
 ``point_identifier``, ``torque_identifier``) of the three x/y/z columns in the ``datafile``
 (a ``.mot``). As OpenSim's ExternalForce does, each column is interpolated in time by an
 interpolating natural cubic spline (``GCVSpline`` of degree 3 with zero error variance).
+The loads as body wrenches on a model (tensors) are
+:func:`torchmsk.dynamics.loads.measured_body_loads`: this reader imports no torch.
 """
 from __future__ import annotations
 
@@ -12,7 +14,6 @@ import os
 from dataclasses import dataclass
 
 import numpy as np
-import torch
 from scipy.interpolate import CubicSpline
 
 from ..errors import ModelError, MotionError
@@ -84,77 +85,6 @@ class ExternalLoads:
             raise MotionError(
                 f"{self.file}: the load data {self.data.file} cover {lo:g}..{hi:g} s but the motion "
                 f"needs {times.min():g}..{times.max():g} s; pass a time range inside the data")
-
-    def _check_units(self, f: ExternalForceSpec, F, P, origin, reach: float = 3.0) -> None:
-        """A loaded point metres away from the body it acts on means wrong units (e.g. mm)."""
-        loaded = F.norm(dim=-1) > 10.0
-        if not loaded.any():
-            return
-        far = (P - origin).norm(dim=-1)[loaded].max()
-        if far > reach:
-            raise MotionError(
-                f"{self.file}: ExternalForce {f.name!r} acts {float(far):.1f} m from body "
-                f"{f.body!r} (columns {f.point_columns} of {self.data.file}); point data must be "
-                f"in metres in the frame {f.point_frame!r} — are they millimetres?")
-
-    def check_model(self, model) -> None:
-        for f in self.forces:
-            for frame in (f.body, f.force_frame, f.point_frame):
-                if frame not in model.body_index:
-                    raise ModelError(f"{self.file}: ExternalForce {f.name!r} names body {frame!r}, "
-                                     f"which model {model.spec.name!r} does not have")
-
-    def body_loads(self, model, times, kin=None, dtype=None, device=None, q=None):
-        """The loads at ``times`` (T,) as :class:`torchmsk.dynamics.rnea.BodyLoads` in ground.
-
-        ``kin``: the model's :class:`~torchmsk.model.Kinematics` at those times — or ``q`` to
-        compute it — needed when a force or point is expressed in a body frame, and used to check
-        that loaded points lie near their bodies (units).
-        """
-        if kin is None and q is not None:
-            in_bodies = any(f.force_frame != "ground" or f.point_frame != "ground" for f in self.forces)
-            # a tenth of the frames suffices for the unit check when everything is in ground
-            kin = model.kinematics(q) if in_bodies else None
-            if kin is None:  # the unit check runs inside the subsampled call
-                stride = max(1, len(times) // 12)
-                self.body_loads(model, np.asarray(times, float)[::stride], model.kinematics(q[::stride]),
-                                dtype, device)
-        from ..dynamics.rnea import BodyLoads
-        self.check_model(model)
-        times = np.asarray(times, dtype=float)
-        self.check_covers(times)
-        dtype = dtype or model.dtype
-        device = device or model.device
-
-        def t(x):
-            return torch.as_tensor(x, dtype=dtype, device=device)
-        forces, points, torques = [], [], []
-        for f in self.forces:
-            labels = list(f.force_columns) + list(f.point_columns or []) + list(f.torque_columns or [])
-            cols = t(self.sample(labels, times))                # one spline through all of them
-            F = cols[:, :3]
-            P = cols[:, 3:6] if f.point_columns else torch.zeros_like(F)
-            M = cols[:, -3:] if f.torque_columns else torch.zeros_like(F)
-            body = model.body_index[f.body]
-            for frame, which in ((f.force_frame, "force"), (f.point_frame, "point")):
-                if frame != "ground" and kin is None:
-                    raise MotionError(f"{self.file}: {f.name} {which} is expressed in {frame!r}; "
-                                      f"kinematics are needed")
-            if f.force_frame != "ground":
-                Rf = kin.R[..., model.body_index[f.force_frame], :, :]
-                F, M = (Rf @ F[..., None])[..., 0], (Rf @ M[..., None])[..., 0]
-            if not f.point_columns:
-                P = kin.p[..., body, :] if kin is not None else P
-            elif f.point_frame != "ground":
-                i = model.body_index[f.point_frame]
-                P = (kin.R[..., i, :, :] @ P[..., None])[..., 0] + kin.p[..., i, :]
-            if kin is not None and f.point_columns:
-                self._check_units(f, F, P, kin.p[..., body, :])
-            forces.append(F)
-            points.append(P)
-            torques.append(M)
-        body = torch.tensor([model.body_index[f.body] for f in self.forces], device=device)
-        return BodyLoads(body, torch.stack(forces, -2), torch.stack(points, -2), torch.stack(torques, -2))
 
 
 def read_external_loads(path: str | os.PathLike, datafile: str | os.PathLike | None = None) -> ExternalLoads:

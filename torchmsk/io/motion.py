@@ -12,17 +12,11 @@ import os
 from dataclasses import dataclass
 
 import numpy as np
-import torch
 
 from ..errors import MotionError
 from .storage import Storage, read_storage, write_storage
 
 __all__ = ["Motion", "read_motion", "write_motion", "windows"]
-
-# OpenSim 4 state-variable column suffixes that are not coordinate values
-_STATE_SUFFIXES = ("/speed", "/activation", "/fiber_length", "/normalized_tendon_force",
-                   "/excitation", "/lambda")
-
 
 @dataclass
 class Motion:
@@ -43,7 +37,9 @@ class Motion:
     def n_frames(self) -> int:
         return len(self.time)
 
-    def _where(self) -> str:
+    @property
+    def where(self) -> str:
+        """The motion's file (or name), for messages."""
         return self.file or self.name or "motion"
 
     @staticmethod
@@ -55,64 +51,14 @@ class Motion:
             return None
         return label
 
-    def to_model(self, model, *, missing: str = "error", unknown: str = "error",
-                 dtype: torch.dtype | None = None, device=None) -> torch.Tensor:
-        """Coordinates ``(T, n_q)`` in the model's order, radians and metres.
-
-        Degrees are converted for the model's *rotational* coordinates only, as OpenSim does.
-        Dependent (coupled) and locked coordinates the file lacks take the model's constraint or
-        default value; any other missing coordinate is an error unless ``missing="default"``.
-
-        Args:
-            model: a :class:`torchmsk.Model`.
-            missing: ``"error"`` or ``"default"`` (fill missing free coordinates with defaults).
-            unknown: ``"error"`` for columns that are not model coordinates (state columns such as
-                ``.../speed`` are always ignored), or ``"ignore"``.
-        Raises:
-            MotionError: NaN values (naming column and time), missing or unknown columns.
-        """
-        if missing not in ("error", "default") or unknown not in ("error", "ignore"):
-            raise MotionError("missing must be 'error'|'default' and unknown 'error'|'ignore'")
-        index = model.coordinate_index
-        cols: dict[str, int] = {}
-        strangers = []
-        for j, label in enumerate(self.labels):
-            c = self.coordinate_of(label)
-            if c is None and label.endswith(_STATE_SUFFIXES):
-                continue
-            if c in index:
-                if c in cols:
-                    raise MotionError(f"{self._where()}: coordinate {c!r} appears in two columns")
-                cols[c] = j
-            else:
-                strangers.append(label)
-        if strangers and unknown == "error":
-            raise MotionError(
-                f"{self._where()}: columns {strangers[:8]}{' ...' if len(strangers) > 8 else ''} are "
-                f"not coordinates of model {model.spec.name!r}; pass unknown='ignore' "
-                f"(CLI: --ignore-unknown-columns) if that is expected")
-        spec = {c.name: c for c in model.spec.coordinates}
-        dependent = {c.dependent for c in model.spec.couplers}
-        absent = [n for n in model.coordinate_names if n not in cols]
-        free_absent = [n for n in absent if n not in dependent and not spec[n].locked]
-        if free_absent and missing == "error":
-            raise MotionError(
-                f"{self._where()}: model {model.spec.name!r} coordinates {free_absent} have no column "
-                f"in the motion; pass missing='default' to hold them at their default values")
-        T = self.n_frames
-        q = np.tile(np.array([spec[n].default_value for n in model.coordinate_names]), (T, 1))
-        for n, j in cols.items():
-            v = self.values[:, j].astype(float)
-            bad = ~np.isfinite(v)
-            if bad.any():
-                k = int(np.argmax(bad))
-                raise MotionError(f"{self._where()}: column {self.labels[j]!r} is {v[k]} at "
-                                  f"t={self.time[k]:g} (row {k + 1}); fill or cut those frames")
-            if self.in_degrees and spec[n].motion_type == "rotational":
-                v = np.deg2rad(v)
-            q[:, index[n]] = v
-        out = torch.as_tensor(q, dtype=dtype or model.dtype, device=device or model.device)
-        return model.enforce_couplers(out)
+    def to_model(self, model, *, missing: str = "error", unknown: str = "error", dtype=None, device=None,
+                 check: bool = True):
+        """Coordinates ``(T, n_q)`` tensor in the model's order, radians and metres: see
+        :func:`torchmsk.model.coordinates.motion_coordinates` (arguments, checks, errors)."""
+        # imported here, not at the top: io/ reads files into plain records and imports no torch
+        from ..model.coordinates import motion_coordinates
+        return motion_coordinates(self, model, missing=missing, unknown=unknown, dtype=dtype,
+                                  device=device, check=check)
 
     def window(self, start: float | None = None, end: float | None = None) -> "Motion":
         """The frames with start <= time <= end (small tolerance for float time stamps)."""
@@ -120,7 +66,7 @@ class Motion:
         hi = np.inf if end is None else end + 1e-9
         keep = (self.time >= lo) & (self.time <= hi)
         if not keep.any():
-            raise MotionError(f"{self._where()}: no frames in [{start}, {end}] (motion covers "
+            raise MotionError(f"{self.where}: no frames in [{start}, {end}] (motion covers "
                               f"{self.time[0]:g}..{self.time[-1]:g} s)")
         return Motion(self.time[keep], self.labels, self.values[keep], self.in_degrees, self.name,
                       self.file)
@@ -129,10 +75,10 @@ class Motion:
     def fps(self) -> float:
         """Frames per second of a uniformly sampled motion (error if it is not uniform)."""
         if self.n_frames < 2:
-            raise MotionError(f"{self._where()}: a rate needs at least 2 frames")
+            raise MotionError(f"{self.where}: a rate needs at least 2 frames")
         dt = np.diff(self.time)
         if dt.min() <= 0 or dt.max() - dt.min() > 1e-6 * max(dt.mean(), 1e-12) + 1e-9:
-            raise MotionError(f"{self._where()}: frames are not uniformly spaced (steps "
+            raise MotionError(f"{self.where}: frames are not uniformly spaced (steps "
                               f"{dt.min():.6g}..{dt.max():.6g} s); resample(fps) first")
         return float(1.0 / dt.mean())
 
@@ -155,12 +101,23 @@ class Motion:
                       self.in_degrees, self.name, self.file)
 
     def nearest_frames(self, times) -> np.ndarray:
-        """Indices of the frames nearest to ``times``."""
+        """Indices of the frames nearest to ``times``.
+
+        Raises:
+            MotionError: a time that is not finite, or outside the motion's span by more than
+                one frame step (the nearest frame would not be near), naming it and the span.
+        """
         times = np.asarray(times, dtype=float).reshape(-1)
+        step = float(np.diff(self.time).max()) if self.n_frames > 1 else 0.0
+        lo, hi = float(self.time[0]) - step, float(self.time[-1]) + step
+        off = [float(t) for t in times if not lo <= t <= hi]       # NaN is never in range
+        if off:
+            raise MotionError(f"{self.where}: times {off[:8]} are outside the motion, which covers "
+                              f"{self.time[0]:g}..{self.time[-1]:g} s")
         return np.abs(self.time[None, :] - times[:, None]).argmin(axis=1)
 
 
-def windows(q: torch.Tensor, length: int, stride: int | None = None) -> torch.Tensor:
+def windows(q, length: int, stride: int | None = None):
     """Overlapping windows of a motion: ``q (T, n)`` → ``(B, length, n)``, starting every
     ``stride`` frames (default ``length // 2``); frames after the last whole window are dropped.
     A view (no copy) of ``q``; stack windows of several motions with ``torch.cat``."""
@@ -187,11 +144,11 @@ def write_motion(path: str | os.PathLike, model, time, q, *, in_degrees: bool = 
     With ``in_degrees`` (OpenSim's convention for IK results) rotational coordinates are written
     in degrees.
     """
-    q = q.detach().cpu().numpy() if isinstance(q, torch.Tensor) else np.asarray(q, float)
+    q = q.detach().cpu().numpy() if hasattr(q, "detach") else np.asarray(q, float)     # a tensor
     q = np.array(q, dtype=float, copy=True).reshape(-1, model.n_q)
     if in_degrees:
         rot = [i for i, c in enumerate(model.spec.coordinates) if c.motion_type == "rotational"]
         q[:, rot] = np.rad2deg(q[:, rot])
-    time = time.detach().cpu().numpy() if isinstance(time, torch.Tensor) else np.asarray(time, float)
+    time = time.detach().cpu().numpy() if hasattr(time, "detach") else np.asarray(time, float)
     write_storage(path, time, model.coordinate_names, q, name=name or "Coordinates",
                   in_degrees=in_degrees)

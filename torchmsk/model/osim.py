@@ -66,18 +66,41 @@ class _Reader:
         self.skip_unknown = skip_unknown
         self.skipped: list[str] = []
         self.ignored: list[str] = []
+        self.unknowns: list[tuple[Node, str]] = []   # reported together once the file is read
         self.frames: dict[str, tuple[str, np.ndarray, np.ndarray, Node]] = {}  # path -> parent, R, p
         self.bodies: set[str] = set()
 
     # -- policy for unknown content ------------------------------------------------------------
     def unknown(self, node: Node, what: str = "element") -> None:
+        """Leave out an element torchmsk does not understand: listed in ``skipped`` when the user
+        asked for it, else collected for :meth:`unknown_error` (the reading goes on, so that one
+        error names every unknown element type at once)."""
         if self.skip_unknown or node.tag in self.skip:
             self.skipped.append(f"{node.tag} {node.name or ''} at {node.where()}".replace("  ", " "))
             return
-        raise node.error(
-            f"unknown {what} <{node.tag}>; torchmsk cannot read it faithfully. Pass "
-            f"skip=[{node.tag!r}] (CLI: --skip {node.tag}) to load the model without it, or "
-            f"remove it from the file")
+        self.unknowns.append((node, what))
+
+    def unknown_error(self, after: ModelError | None = None) -> ModelError | None:
+        """One error listing every unknown element, grouped by tag (first 3 of each), or None;
+        ``after``: an error the reader met later (likely a consequence), mentioned at the end."""
+        if not self.unknowns:
+            return None
+        by_tag: dict[str, list[tuple[Node, str]]] = {}
+        for node, what in self.unknowns:
+            by_tag.setdefault(node.tag, []).append((node, what))
+        items = []
+        for tag, found in by_tag.items():
+            named = [f"{n.name or '(unnamed)'} at line {n.line}" for n, _ in found[:3]]
+            more = f" and {len(found) - 3} more" if len(found) > 3 else ""
+            items.append(f"<{tag}> ({found[0][1]}) {', '.join(named)}{more}")
+        tags = list(by_tag)
+        msg = (f"{self.path}:{self.unknowns[0][0].line}: {len(self.unknowns)} element(s) of {len(tags)} "
+               f"type(s) torchmsk cannot read faithfully: {'; '.join(items)}. Pass skip={tags!r} (CLI: "
+               f"{' '.join('--skip ' + t for t in tags)}) to load the model without them, or remove "
+               f"them from the file")
+        if after is not None:
+            msg += f" (reading on without them then failed: {after})"
+        return ModelError(msg)
 
     def check_children(self, node: Node, known: set[str]) -> None:
         for c in node.children:
@@ -558,7 +581,10 @@ def read_osim(path: str | os.PathLike, *, skip: Iterable[str] = (), skip_unknown
     root = parse_xml(path)
     if root.tag != "OpenSimDocument":
         raise root.error("not an OpenSim document (root element is not <OpenSimDocument>)")
-    version = int(root.attrib.get("Version", "0") or 0)
+    try:
+        version = int(root.attrib.get("Version", "0") or 0)
+    except ValueError:
+        raise root.error(f"Version={root.attrib['Version']!r} is not a number") from None
     if version < 40000:
         raise root.error(f"OpenSim document version {version} (OpenSim 3.x format); open the model "
                          f"in OpenSim 4 and save it to convert it to the 4.0 format torchmsk reads")
@@ -566,6 +592,18 @@ def read_osim(path: str | os.PathLike, *, skip: Iterable[str] = (), skip_unknown
     if mnode is None:
         raise root.error("no <Model> element")
     r = _Reader(path, skip, skip_unknown)
+    try:
+        spec = _read_model(r, root, mnode)
+    except ModelError as e:
+        raise (r.unknown_error(after=e) or e) from None
+    error = r.unknown_error()
+    if error is not None:
+        raise error
+    return spec
+
+
+def _read_model(r: _Reader, root: Node, mnode: Node) -> ModelSpec:
+    path = r.path
     model_known = {"Ground", "gravity", "credits", "publications", "length_units", "force_units",
                    "BodySet", "JointSet", "ConstraintSet", "ForceSet", "MarkerSet",
                    "ContactGeometrySet", "ControllerSet", "ProbeSet", "ComponentSet", "defaults",
