@@ -4,6 +4,12 @@
 optimisation's problem. For multipliers λ the minimiser over the box is x(λ) = clip(W⁻¹Bᵀλ, l, u),
 and Newton's method on B x(λ) = τ, with the free variables' Jacobian B_F W_F⁻¹ B_Fᵀ (n_q × n_q),
 converges in a handful of steps; a backtracking line search on the concave dual keeps it monotone.
+Where no free variable reaches a row (every muscle crossing it at a bound — at the start, λ = 0,
+all muscles sit below their minimum activation, so with only residual actuators the muscle rows
+have no free variable) that Jacobian is singular and its step useless; the step is then damped
+Levenberg–Marquardt style, ``(B_F W_F⁻¹ B_Fᵀ + μ D) d = r`` with D the diagonal of B W⁻¹ Bᵀ,
+μ raised per frame while the line search only accepts short steps and lowered after full ones
+(μ = 1 is a scaled-gradient step; μ → 1e-12 is Newton's).
 
 :func:`regularized_feasibility` is the feasibility QP of §7 with a tiny Tikhonov term,
 ``V = min_{l<=f<=u} ½‖A f − τ‖² + ½ ε Σ (f/s)²`` — a box least squares with the augmented matrix
@@ -62,6 +68,8 @@ def solve_min_norm(B: torch.Tensor, tau: torch.Tensor, lower: torch.Tensor, uppe
     steps = tau.new_tensor([2.0 ** -k for k in range(24)])
     scale = 1.0 + tau.abs().amax(-1)
     eye = torch.eye(n_q, dtype=tau.dtype, device=tau.device)
+    damping = ((B * B) / w[:, None, :]).sum(-1)                               # diag(B W⁻¹ Bᵀ) (F, n_q)
+    mu = tau.new_full((F,), ridge)
     active = torch.arange(F, device=tau.device)
     it = 0
     for it in range(1, max_iter + 1):
@@ -76,15 +84,17 @@ def solve_min_norm(B: torch.Tensor, tau: torch.Tensor, lower: torch.Tensor, uppe
         free = ((z > lo * wa) & (z < hi * wa)).to(B.dtype) / wa
         H = (Ba * free[:, None, :]) @ Ba.transpose(-1, -2)
         H = H + (ridge * (1.0 + H.diagonal(dim1=-2, dim2=-1).amax(-1)))[:, None, None] * eye
-        d = torch.linalg.solve(H, r[..., None])[..., 0]
+        d = torch.linalg.solve(H + torch.diag_embed(mu[active, None] * damping[active]), r[..., None])[..., 0]
         zd = (Ba.transpose(-1, -2) @ d[..., None])[..., 0]
         trial_lam = la[:, None] + steps[:, None] * d[:, None]                  # (F, S, n_q)
         trial_z = z[:, None] + steps[:, None] * zd[:, None]
         vals = _dual_from_z(trial_z, Ba, ta[:, None], trial_lam, wa[:, None], lo[:, None], hi[:, None])[0]
         ok = vals >= value - 1e-12 * value.abs()
-        last = torch.full(ok.shape[:-1], len(steps) - 1, dtype=torch.long, device=ok.device)
-        first = torch.where(ok.any(-1), ok.float().argmax(-1), last)
-        new = la + steps[first][:, None] * d
+        # no ascent at any step length: the dual is flat to round-off along d; keep λ
+        step = torch.where(ok.any(-1), steps[ok.float().argmax(-1)], 0.0)
+        grow = torch.where(step < 2.0 ** -6, 100.0, torch.where(step == 1.0, 0.1, 1.0))
+        mu = mu.index_copy(0, active, (mu[active] * grow).clamp(ridge, 1.0))
+        new = la + step[:, None] * d
         lam = lam.index_copy(0, active, torch.where(done[:, None], la, new))
         active = active[~done]
     z = (B.transpose(-1, -2) @ lam[..., None])[..., 0]
