@@ -65,7 +65,7 @@ def check_coordinates(model, q: torch.Tensor, *, where: str, time=None, in_degre
     """
     if torch.compiler.is_compiling() or q.numel() == 0:
         return
-    n = q.shape[-1]
+    n, lead = q.shape[-1], tuple(q.shape[:-1])
     q = q.detach().reshape(-1, n)
     if not q.is_floating_point():
         q = q.to(model.dtype)
@@ -80,7 +80,7 @@ def check_coordinates(model, q: torch.Tensor, *, where: str, time=None, in_degre
     far_n, beyond_n, worst = torch.stack([far.sum(0).to(q), beyond.sum(0).to(q), outside.amax(0)]).tolist()
     names = model.coordinate_names
     if any(far_n):
-        _refuse(model, q, far, far_n, where, time, in_degrees, angle_tolerance)
+        _refuse(model, q, lead, far, far_n, where, time, in_degrees, angle_tolerance)
     if warn and any(beyond_n):
         parts = [f"{names[i]} {int(beyond_n[i])} frames (up to {worst[i]:.3g} "
                  f"{'rad' if model.spec.coordinates[i].motion_type == 'rotational' else 'm'})"
@@ -90,13 +90,13 @@ def check_coordinates(model, q: torch.Tensor, *, where: str, time=None, in_degre
                       f"{len(q)} frames: {'; '.join(parts)}", stacklevel=3)
 
 
-def _refuse(model, q, far, far_n, where, time, in_degrees, angle_tolerance) -> None:
+def _refuse(model, q, lead, far, far_n, where, time, in_degrees, angle_tolerance) -> None:
     names = model.coordinate_names
     bad = [i for i, k in enumerate(far_n) if k]
     first_frame = int(far.any(-1).nonzero()[0, 0])
     i = int(far[first_frame].nonzero()[0, 0])
     lo, hi = float(model.range_lo[i]), float(model.range_hi[i])
-    lead = tuple(q.shape[:-1]) if time is None else (len(time),)
+    lead = lead if time is None else (len(time),)
     listed = ", ".join(f"{names[j]} ({int(far_n[j])} frames)" for j in bad[:8]) + (" ..." if len(bad) > 8 else "")
     msg = (f"{where}: coordinate {names[i]!r} is {float(q[first_frame, i]):.4g} rad at "
            f"{_frame_text(first_frame, lead, time)}, far outside its range [{lo:.4g}, {hi:.4g}] rad of "
