@@ -162,3 +162,24 @@ def test_muscle_kinematics_is_the_dense_moment_arms_selected(fitted):
     assert torch.allclose(l, l_ref)
     assert torch.allclose(v, jvp, atol=1e-12)
     assert torch.allclose(A, r[..., cols].transpose(-1, -2))
+
+
+def test_box_excess_by_hand():
+    """A path fitted on the box [-1, 1] × [0, 4] of coordinates 0 and 2: inside it reads 0; outside,
+    the largest overshoot in half-widths (worked out by hand)."""
+    gen = torch.Generator().manual_seed(1)
+    lo = torch.tensor([-1.0, -5.0, 0.0], dtype=torch.float64)
+    hi = torch.tensor([1.0, 5.0, 4.0], dtype=torch.float64)
+    q = lo + (hi - lo) * torch.rand(2, 300, 3, generator=gen, dtype=torch.float64)
+    l = (0.3 + 0.1 * q[..., 0] + 0.01 * q[..., 2])[..., None]
+    r = torch.zeros(2, 300, 1, 3, dtype=torch.float64)
+    r[..., 0, 0], r[..., 0, 2] = -0.1, -0.01
+    grp, _, _ = _fit_group(q[0], l[0], r[0], q[1], l[1], r[1], [0, 2], [0], lo, hi, 1, 2, 5e-4, 1e-3, ["m"])
+    paths = PolynomialPaths(["m"], 3, [grp], {})
+    probe = torch.tensor([[0.5, 99.0, 2.0],      # inside (coordinate 1 is not fitted)
+                          [1.5, 0.0, 2.0],       # 0.5 beyond x0's half-width 1
+                          [0.0, 0.0, -3.0],      # 3 beyond x2's box [0, 4], half-width 2 -> 1.5
+                          [-2.0, 0.0, 5.0]],     # 1.0 and 0.5: the larger
+                         dtype=torch.float64)
+    assert torch.allclose(paths.box_excess(probe), torch.tensor([0.0, 0.5, 1.5, 1.0], dtype=torch.float64))
+    assert paths.box_excess(probe.reshape(2, 2, 3)).shape == (2, 2)

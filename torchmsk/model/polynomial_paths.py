@@ -177,6 +177,21 @@ class PolynomialPaths(nn.Module):
                                     (rows * self.n_muscles + muscle[take]).to(device))
         return self._row_cache[key]
 
+    def box_excess(self, q: torch.Tensor) -> torch.Tensor:
+        """How far each frame of ``q (..., n_q)`` lies outside the coordinate box the polynomials
+        were fitted in, ``(...,)``: the largest (|q_k − c_k| − h_k) / h_k over every fitted
+        coordinate k (box centre c, half-width h), 0 inside. Beyond the box the lengths only
+        continue linearly: a motion that leaves it (an effect's conversion, a network's output)
+        should be checked, or the paths refitted around it."""
+        qf = q.reshape(-1, q.shape[-1])
+        out = qf.new_zeros(qf.shape[0])
+        for g in range(self.n_groups):
+            coords, *_, center, half, _ = self._group(g)
+            if len(coords):
+                u = ((qf.index_select(-1, coords) - center).abs() - half) / half
+                out = torch.maximum(out, u.amax(-1).clamp(min=0.0))
+        return out.reshape(q.shape[:-1])
+
     @property
     def worst(self) -> dict:
         """The largest held-out errors over all muscles (m)."""
