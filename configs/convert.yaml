@@ -32,3 +32,6 @@ hydra:
     chdir: false
   launcher:
     n_jobs: 2             # parallel conversions of a sweep (each uses `threads` torch threads)
+  callbacks:
+    sweep_summary:        # multirun.csv, summary.md and a plot in the sweep directory (torchmsk.sweep)
+      _target_: torchmsk.sweep.SweepSummary

@@ -1,25 +1,23 @@
-"""The paper's experiments (§8) on the shared captured data, each a ``torchmsk convert`` run.
+"""The paper's experiments (§8) on the shared captured data: each one ``torchmsk convert
++experiment=NAME`` run of a config in ``configs/experiment/`` (the settings live there, not here):
 
-- limp: the subject01 walk with the right leg's muscles at 1/5 of their peak force (``effect=injury``);
-- slope: the subject01 walk up a 30° slope (``effect=slope``: gravity rotated about the walking
+- ``limp``: the subject01 walk with the right leg's muscles at 1/5 of their peak force (``effect=injury``);
+- ``slope30``: the subject01 walk up a 30° slope (``effect=slope``: gravity rotated about the walking
   direction's horizontal normal);
-- spring: the CMU 10_01 soccer kick (BVH → gait2392 by IK) with a spring pulling the kicking
+- ``spring_kick``: the CMU 10_01 soccer kick (BVH → gait2392 by IK) with a spring pulling the kicking
   ankle toward the ground (``effect=spring``);
-- fatigue: the same kick repeated 50 times with Giat's fatigue model (``effect=fatigue``),
+- ``fatigue_kick``: the same kick repeated 50 times with Giat's fatigue model (``effect=fatigue``),
   kick height and trunk sway at repetitions 1, 20 and 50.
-
-The kick window (``configs/motion/kick_10.yaml``) is the kick itself: from the plant of the
-support (left) foot to the landing of the kicking foot.
 
 Each run writes its run directory under ``OUT/<name>`` (resumable: run the script again and
 finished stages and repetitions are kept). Then ``OUT/results.json`` and ``OUT/results.md`` (the
-README's table) collect, per experiment: J and the feasibility numbers (τ_ext RMS, balance RMS,
-ZMP inside) of the retargeted and the converted motion, whether the converted one is feasible by
-the converter's acceptance thresholds (τ_ext RMS <= 1 N·m, balance RMS <= 1 N·m, ZMP inside on
->= 99 % of frames), and the effect's own metrics.
+README's table) collect from each run's ``report.json``: J and the feasibility numbers (τ_ext RMS,
+balance RMS, ZMP inside) of the retargeted and the converted motion, whether the converted one is
+feasible by the converter's acceptance thresholds (τ_ext RMS <= 1 N·m, balance RMS <= 1 N·m, ZMP
+inside on >= 99 % of frames; fatigue: the worst repetition), and the effect's own metrics.
 
 Run:  TORCHMSK_DATA=../shared/data .venv/bin/python scripts/paper_experiments.py
-      [--out renders/paper_experiments] [--only limp,slope] [--jobs 2] [-- extra overrides]
+      [--out renders/paper_experiments] [--only limp,slope30] [--jobs 2] [-- extra overrides]
 """
 from __future__ import annotations
 
@@ -31,33 +29,17 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+from torchmsk.data import config_dir
 from torchmsk.io.storage import atomic_write_text
 
-KICK = ["motion=kick_10"]          # its default window is the kick itself (configs/motion/kick_10.yaml)
-LONG = ["optim.effect.lm_steps=120", "+optim.effect.lbfgs_steps=100"]  # an effect moves the motion
-# further than retargeting does; L-BFGS continues where Levenberg–Marquardt stops at a kink
-EXPERIMENTS = {
-    "limp": ["effect=injury", "effect.strength=0.2", "effect.side=right", *LONG],
-    # 30° from a level walk in one go ends in a local minimum: continuation in 3° stages, every
-    # contact point's lift-off held 0.1 s longer (support further back on the trailing foot), a
-    # friction cone μ = 1 (scripts/slope_diagnostics.py shows the failing frames); L-BFGS only
-    # diverges here, so LM alone. The body must lean ahead of its feet by about COM height × tan θ:
-    # the lean term (the COM's ground point along gravity where the level walk had it) and, before
-    # each stage, a kinematic leaning start. Exact muscle paths: the lean takes the trunk and
-    # ankles outside the range the polynomial paths are fitted to (there they report the
-    # converted walk feasible, the exact paths then give τ_ext RMS 10.8 N·m at 21°)
-    "slope": ["effect=slope", "effect.angle_deg=30", "optim.effect_stages=10", "optim.paths=exact",
-              "optim.effect_contact.double_support_extension=0.1", "optim.effect_contact.extension_points=all",
-              "+optim.effect.friction_coefficient=1.0", "+optim.effect.lean_weight=1000",
-              "+optim.effect.lean_start_steps=100"],
-    # a 100 N/m band, in four continuation stages, on smooth polynomial muscle paths (with the exact
-    # ones, or in two stages, Levenberg–Marquardt stalls at τ_ext RMS 1.7 N·m; 300 N/m: 5 N·m)
-    "spring": [*KICK, "effect=spring", "effect.stiffness=100", "optim.effect_stages=4", "optim.paths=polynomial", *LONG],
-    # smooth polynomial muscle paths inside the optimisation: on the exact ones Levenberg–Marquardt
-    # stalls where gait2392's iliacus/psoas conditional path points make lengths jump
-    "fatigue": [*KICK, "effect=fatigue", "effect.repetitions=50", "effect.save=[1,20,50]", "optim.paths=polynomial"],
-}
+PAPER_ORDER = ("limp", "slope30", "spring_kick", "fatigue_kick")   # the table's row order
 FEASIBLE = {"tau_ext_rms": 1.0, "balance_rms": 1.0, "zmp_inside_fraction": 0.99}
+
+
+def experiments() -> list[str]:
+    """The experiment configs (``configs/experiment/*.yaml``), the paper's first."""
+    names = sorted(p.stem for p in (config_dir() / "experiment").glob("*.yaml"))
+    return [n for n in PAPER_ORDER if n in names] + [n for n in names if n not in PAPER_ORDER]
 
 
 def feasible(r: dict) -> bool:
@@ -66,8 +48,8 @@ def feasible(r: dict) -> bool:
 
 
 def run_one(name: str, out: Path, extra: list[str], threads: int) -> tuple[str, int, float]:
-    cmd = [sys.executable, "-m", "torchmsk.cli.main", "convert", f"hydra.run.dir={out / name}",
-           *EXPERIMENTS[name], f"threads={threads}", "optim.progress=false", *extra]
+    cmd = [sys.executable, "-m", "torchmsk.cli.main", "convert", f"+experiment={name}",
+           f"hydra.run.dir={out / name}", f"threads={threads}", "optim.progress=false", *extra]
     t0 = time.perf_counter()
     with open(out / f"{name}.log", "a") as log:
         log.write(" ".join(cmd) + "\n")
@@ -76,28 +58,31 @@ def run_one(name: str, out: Path, extra: list[str], threads: int) -> tuple[str, 
     return name, rc, time.perf_counter() - t0
 
 
-def effect_summary(name: str, report: dict) -> str:
-    """One line of the effect's own measured change (base: the retargeted motion)."""
-    m = report.get("effect_metrics", {})
-    if name == "limp":
+def effect_summary(report: dict) -> str:
+    """One line of the effect's own measured change (base: the retargeted motion), from what the
+    report holds."""
+    m = report.get("effect_metrics") or {}
+    parts = []
+    if "injury" in m:
         i = m["injury"]
         k = i.get("peak_right_knee_extension_moment_Nm", {})
         rom = "; ".join(f"{c.replace('_range_deg', '')} range {v['base']:.0f} → {v['effect']:.0f}°"
                         for c, v in i.items() if c.endswith("_range_deg") and c[:-len("_range_deg")].endswith("_r"))
-        return (f"{rom}; peak right knee extension moment {k.get('base', float('nan')):.0f} → "
-                f"{k.get('effect', float('nan')):.0f} N·m")
-    if name == "slope":
-        s = m["slope"]
-        return "; ".join(f"{k.replace('_range_deg', '')} range {v['base']:.0f} → {v['effect']:.0f}°" for k, v in s.items())
-    if name == "spring":
+        parts.append(f"{rom}; peak right knee extension moment {k.get('base', float('nan')):.0f} → "
+                     f"{k.get('effect', float('nan')):.0f} N·m")
+    for key in ("slope", "gravity"):
+        if key in m:
+            parts.append("; ".join(f"{k.replace('_range_deg', '')} range {v['base']:.0f} → {v['effect']:.0f}°"
+                                   for k, v in m[key].items()))
+    if "spring" in m:
         h = m["spring"]["min_attachment_height_m"]
-        return f"lowest ankle height {h['base']:.3f} → {h['effect']:.3f} m"
-    if name == "fatigue":
-        rows = {r["repetition"]: r for r in report.get("fatigue", [])}
-        parts = [f"rep {k}: kick height {rows[k]['kick_height_m']:.3f} m, trunk sway {rows[k].get('trunk_sway_deg', float('nan')):.2f}°, "
-                 f"mean force scale {rows[k]['mean_force_scale']:.3f}" for k in (1, 20, 50) if k in rows]
-        return "; ".join(parts)
-    return ""
+        parts.append(f"lowest ankle height {h['base']:.3f} → {h['effect']:.3f} m")
+    if report.get("fatigue"):
+        rows = {r["repetition"]: r for r in report["fatigue"]}
+        parts.append("; ".join(
+            f"rep {k}: kick height {rows[k]['kick_height_m']:.3f} m, trunk sway {rows[k].get('trunk_sway_deg', float('nan')):.2f}°, "
+            f"mean force scale {rows[k]['mean_force_scale']:.3f}" for k in (1, 20, 50) if k in rows))
+    return "; ".join(parts)
 
 
 def collect(out: Path, names: list[str]) -> dict:
@@ -109,7 +94,7 @@ def collect(out: Path, names: list[str]) -> dict:
             continue
         report = json.loads(path.read_text())
         final = report.get("effect") or report["retarget"]
-        if name == "fatigue" and report.get("fatigue"):
+        if report.get("fatigue"):
             reps = report["fatigue"]
             worst = {k: max(r[k] for r in reps) for k in ("tau_ext_rms", "balance_rms")}
             worst["zmp_inside_fraction"] = min(r["zmp_inside_fraction"] for r in reps)
@@ -118,7 +103,7 @@ def collect(out: Path, names: list[str]) -> dict:
         else:
             ok = feasible(final)
         results[name] = {"retarget": report["retarget"], "converted": final, "feasible": ok,
-                         "effect_metrics": report.get("effect_metrics"), "summary": effect_summary(name, report),
+                         "effect_metrics": report.get("effect_metrics"), "summary": effect_summary(report),
                          "fatigue": report.get("fatigue")}
     return results
 
@@ -146,16 +131,16 @@ def table(results: dict) -> str:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--out", default="renders/paper_experiments")
-    ap.add_argument("--only", default=",".join(EXPERIMENTS), help="comma-separated experiment names")
+    ap.add_argument("--only", default=",".join(experiments()), help="comma-separated experiment names")
     ap.add_argument("--jobs", type=int, default=2, help="experiments run in parallel")
     ap.add_argument("--threads", type=int, default=1, help="torch threads per experiment")
     ap.add_argument("--collect-only", action="store_true", help="only gather finished runs' reports")
     args, extra = ap.parse_known_args()
     extra = [e for e in extra if e != "--"]
     names = [n.strip() for n in args.only.split(",") if n.strip()]
-    unknown = set(names) - set(EXPERIMENTS)
+    unknown = set(names) - set(experiments())
     if unknown:
-        ap.error(f"unknown experiments {sorted(unknown)}; choose from {list(EXPERIMENTS)}")
+        ap.error(f"unknown experiments {sorted(unknown)}; choose from {experiments()} (configs/experiment/)")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     if not args.collect_only:

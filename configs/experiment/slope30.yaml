@@ -1,0 +1,26 @@
+# @package _global_
+# The subject01 walk up a 30° slope (§8.2: gravity rotated about the walking direction's
+# horizontal normal).  torchmsk convert +experiment=slope30
+# 30° from a level walk in one go ends in a local minimum: continuation in ten 3° stages, every
+# contact point's lift-off held 0.1 s longer (support further back on the trailing foot), a
+# friction cone μ = 1 (scripts/slope_diagnostics.py shows the failing frames); L-BFGS only
+# diverges here, so Levenberg–Marquardt alone. The body must lean ahead of its feet by about COM
+# height × tan θ: the lean term (the COM's ground point along gravity where the level walk had it)
+# and, before each stage, a kinematic leaning start. Exact muscle paths: the lean takes the trunk
+# and ankles outside the range the polynomial paths are fitted to (there they report the converted
+# walk feasible, the exact paths then give τ_ext RMS 10.8 N·m at 21°).
+defaults:
+  - override /effect: slope
+
+effect:
+  angle_deg: 30
+optim:
+  effect_stages: 10
+  paths: exact
+  effect_contact:
+    double_support_extension: 0.1
+    extension_points: all
+  effect:
+    friction_coefficient: 1.0
+    lean_weight: 1000
+    lean_start_steps: 100
