@@ -42,6 +42,35 @@ def test_min_norm_solver_matches_scipy():
         assert np.abs(sol.x[f].numpy() - ref.x).max() < 1e-5
 
 
+def test_min_norm_solver_with_residuals_on_some_rows_only():
+    """Static optimisation with only residual actuators (the pipeline's weak residual file): the
+    'muscle' rows are reached by muscle columns alone, all starting below their minimum activation
+    (λ = 0), so the undamped Newton matrix is singular there — against scipy's SLSQP."""
+    gen = np.random.default_rng(1)
+    F, n_res, n_mus_rows, nm = 20, 3, 5, 16
+    nq = n_res + n_mus_rows
+    Bm = np.zeros((F, nq, nm))
+    Bm[:, n_res:] = gen.normal(size=(F, n_mus_rows, nm))                 # muscles: their rows only
+    Br = np.zeros((F, nq, n_res))
+    Br[:, :n_res] = np.eye(n_res) + 0.1 * gen.normal(size=(F, n_res, n_res))
+    B = np.concatenate([Bm, Br], -1)
+    n = nm + n_res
+    a_true = gen.uniform(0.01, 0.6, size=(F, nm))
+    tau = np.einsum("fqn,fn->fq", Bm, a_true) + np.concatenate([gen.normal(size=(F, n_res)) * 10,
+                                                                np.zeros((F, n_mus_rows))], -1)
+    lo = np.concatenate([np.full((F, nm), 0.01), -1000 * np.ones((F, n_res))], -1)
+    hi = np.concatenate([np.ones((F, nm)), 1000 * np.ones((F, n_res))], -1)
+    sol = solve_min_norm(*(torch.tensor(a) for a in (B, tau, lo, hi)))
+    assert bool(sol.converged.all()), sol.residual.abs().amax(-1)
+    for f in range(F):
+        cons = {"type": "eq", "fun": lambda x: B[f] @ x - tau[f], "jac": lambda x: B[f]}
+        ref = minimize(lambda x: 0.5 * (x * x).sum(), np.clip(np.zeros(n), lo[f], hi[f]), jac=lambda x: x,
+                       bounds=list(zip(lo[f], hi[f])), constraints=[cons], method="SLSQP",
+                       options={"ftol": 1e-12, "maxiter": 1000})
+        assert ref.success, ref.message
+        assert np.abs(sol.x[f].numpy() - ref.x).max() < 1e-5
+
+
 def test_infeasible_frames_are_reported():
     B = torch.eye(2, dtype=torch.float64)[None]
     sol = solve_min_norm(B, torch.tensor([[3.0, 0.5]], dtype=torch.float64),

@@ -5,8 +5,11 @@ in ``--out-dir``: one column per muscle (named as in the model), then the residu
 actuators. Defaults reproduce OpenSim's formulation: activations squared, rigid tendon, active
 force–length × force–velocity without passive force, activations in [0.01, 1], weak residuals on
 the root body and a reserve on every other coordinate (optimal force 1, controls ±1000) unless
-``--actuators`` files are given. Without ``--external-loads`` the ground reactions are estimated
-by the paper's ground model, as ``torchmsk id`` does.
+``--actuators`` files are given (OpenSim ``<ForceSet>`` files of Coordinate, Point and Torque
+actuators, e.g. the pipeline's residual file; with them, only their actuators and the model's own
+are applied). It prints the actuators it applies, counted by type, and refuses one that names a
+body or coordinate the model lacks before any work. Without ``--external-loads`` the ground
+reactions are estimated by the paper's ground model, as ``torchmsk id`` does.
 """
 from __future__ import annotations
 
@@ -35,20 +38,32 @@ def add_parser(sub) -> None:
 
 
 def run(args) -> int:
-    from ..dynamics.actuators import from_model, read_actuators
+    from ..dynamics.actuators import (check_actuators, default_reserves, describe, from_model,
+                                      read_actuators)
     from ..dynamics.tool import prepare_motion, run_inverse_dynamics
     from ..io.external_loads import read_external_loads
     from ..io.storage import write_storage
     from ..optim.static_opt import static_optimization
     model, mot = load(args)
+    own = from_model(model)
+    files = [(f, read_actuators(f)) for f in args.actuators]
+    actuators = own + [a for _, acts in files for a in acts]
+    if not args.actuators:
+        actuators += default_reserves(model)
+    check_actuators(model, actuators)
+    print(f"actuators applied: {len(actuators)} ({describe(actuators)})")
+    if own:
+        print(f"  model's own: {describe(own)}")
+    for f, acts in files:
+        print(f"  {f}: {describe(acts)}")
+    if not args.actuators:
+        print("  default residuals and reserves (no --actuators): "
+              f"{describe(actuators[len(own):])}")
     time_range = float_list(args.time_range, "--time-range", 2) if args.time_range else None
     prepared = prepare_motion(model, mot, lowpass_hz=args.lowpass, time_range=time_range,
                               missing="default" if args.missing_default else "error",
                               unknown="ignore" if args.ignore_unknown_columns else "error")
     loads = read_external_loads(args.external_loads) if args.external_loads else None
-    actuators = None
-    if args.actuators:
-        actuators = from_model(model) + [a for f in args.actuators for a in read_actuators(f)]
     with torch.no_grad():
         idr = run_inverse_dynamics(model, prepared, external_loads=loads)
         so = static_optimization(model, prepared, idr.tau, actuators=actuators, criterion=args.criterion)

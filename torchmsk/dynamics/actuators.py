@@ -2,108 +2,29 @@
 columns: what each unit of control contributes to every coordinate's generalized force.
 
 Used for static optimisation's residual and reserve actuators. They come from the model's own
-ForceSet or from actuator files (``<ForceSet>`` XML of any format version, like OpenSim's
+ForceSet or from actuator files (:func:`torchmsk.io.actuators.read_actuators`, like OpenSim's
 ``force_set_files``); :func:`default_reserves` makes OpenSim's usual set — weak residual forces and
-moments on the root body and a reserve torque on every other coordinate.
+moments on the root body and a reserve torque on every other coordinate. By virtual work a
+PointActuator's column is J_pᵀ f̂ (J_p the Jacobian of its point), a TorqueActuator's
+(J_ω,A − J_ω,B)ᵀ τ̂, a CoordinateActuator's the unit vector of its coordinate — each folded through
+the model's coordinate couplers onto the independent coordinates.
 """
 from __future__ import annotations
 
-import math
-import os
-from dataclasses import dataclass, field
+from collections import Counter
 
 import torch
 
-from ..errors import ConfigError, ModelError
-from ..io.xmltree import parse_xml
+from ..errors import ConfigError
+from ..io.actuators import Actuator, actuator_from_params, read_actuators
 
-__all__ = ["Actuator", "read_actuators", "from_model", "default_reserves", "generalized_columns"]
-
-
-@dataclass
-class Actuator:
-    """An ideal actuator: generalized force = control × optimal_force × its unit direction."""
-    name: str
-    type: str                   # CoordinateActuator | PointActuator | TorqueActuator
-    optimal_force: float = 1.0
-    min_control: float = -math.inf
-    max_control: float = math.inf
-    coordinate: str = ""
-    body: str = ""
-    point: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    point_is_global: bool = False
-    direction: tuple[float, float, float] = (1.0, 0.0, 0.0)
-    force_is_global: bool = False
-    body_b: str = "ground"
-    where: str = field(default="", repr=False)
-
-
-def _num(value, default):
-    if value is None or value == "":
-        return default
-    if isinstance(value, (int, float)):
-        return float(value)
-    text = str(value).strip().lower()
-    if text in ("inf", "infinity", "+inf"):
-        return math.inf
-    if text in ("-inf", "-infinity"):
-        return -math.inf
-    return float(text)
-
-
-def _vec(value, default):
-    if value is None or value == "":
-        return default
-    if isinstance(value, (list, tuple)):
-        return tuple(float(v) for v in value)
-    return tuple(float(v) for v in str(value).split())
-
-
-def _from_params(name: str, kind: str, p: dict, where: str) -> Actuator:
-    if kind not in ("CoordinateActuator", "PointActuator", "TorqueActuator", "ActivationCoordinateActuator"):
-        raise ModelError(f"{where}: unsupported actuator type {kind!r}")
-    a = Actuator(name, "CoordinateActuator" if kind == "ActivationCoordinateActuator" else kind,
-                 _num(p.get("optimal_force"), 1.0), _num(p.get("min_control"), -math.inf),
-                 _num(p.get("max_control"), math.inf), where=where)
-    if a.type == "CoordinateActuator":
-        a.coordinate = str(p.get("coordinate", "")).strip()
-    elif a.type == "PointActuator":
-        a.body = str(p.get("body", "")).strip()
-        a.point = _vec(p.get("point"), (0.0, 0.0, 0.0))
-        a.point_is_global = str(p.get("point_is_global", "false")).strip().lower() == "true"
-        a.direction = _vec(p.get("direction"), (1.0, 0.0, 0.0))
-        a.force_is_global = str(p.get("force_is_global", "false")).strip().lower() == "true"
-    else:
-        a.body = str(p.get("bodyA", "")).strip()
-        a.body_b = str(p.get("bodyB", "") or "ground").strip() or "ground"
-        a.direction = _vec(p.get("axis"), (1.0, 0.0, 0.0))
-        a.force_is_global = str(p.get("torque_is_global", "true")).strip().lower() == "true"
-    if a.min_control > a.max_control:
-        raise ModelError(f"{where}: actuator {name!r} has min_control > max_control")
-    return a
+__all__ = ["Actuator", "read_actuators", "from_model", "default_reserves", "check_actuators",
+           "describe", "generalized_columns"]
 
 
 def from_model(model) -> list[Actuator]:
     """The model's own ideal actuators (its ForceSet's Coordinate/Point/Torque actuators)."""
-    return [_from_params(a.name, a.type, a.params, a.where) for a in model.spec.actuators]
-
-
-def read_actuators(path: str | os.PathLike) -> list[Actuator]:
-    """Actuators of an OpenSim ``ForceSet`` XML file (e.g. residual or reserve actuators)."""
-    from ..data import resolve
-    path = str(resolve(path))
-    root = parse_xml(path)
-    fs = root if root.tag == "ForceSet" else root.find("ForceSet")
-    if fs is None:
-        raise ModelError(f"{path}: no <ForceSet> element")
-    objects = fs.find("objects")
-    out = []
-    for node in ([] if objects is None else objects.children):
-        if node.bool("isDisabled", False) or not node.bool("appliesForce", True):
-            continue
-        params = {c.tag: c.text for c in node.children if not c.children}
-        out.append(_from_params(node.name or "", node.tag, params, node.where()))
-    return out
+    return [actuator_from_params(a.name, a.type, a.params, a.where) for a in model.spec.actuators]
 
 
 def default_reserves(model, residual_force: float = 1.0, reserve_torque: float = 1.0,
@@ -124,7 +45,7 @@ def default_reserves(model, residual_force: float = 1.0, reserve_torque: float =
         for k, axis in enumerate("XYZ"):
             d = tuple(-1.0 if i == k else 0.0 for i in range(3))
             out.append(Actuator(f"M{axis}", "TorqueActuator", residual_force, -bound, bound, body=body,
-                                direction=d, force_is_global=True))
+                                direction=d, force_is_global=True, body_b="ground"))
         root_coords |= set(j.coordinates)
     dependent = {c.dependent for c in model.spec.couplers}
     for c in model.spec.coordinates:
@@ -135,38 +56,80 @@ def default_reserves(model, residual_force: float = 1.0, reserve_torque: float =
     return out
 
 
-def generalized_columns(model, actuators: list[Actuator], kin) -> torch.Tensor:
-    """Generalized force per unit control of each actuator, ``(..., n_q, n_actuators)``; ``kin``
-    must carry Jacobians (:meth:`Model.kinematics` with ``jacobians=True``)."""
-    lead = kin.q.shape[:-1]
-    cols = []
+def check_actuators(model, actuators: list[Actuator]) -> None:
+    """ConfigError naming the actuator (and its file and line) for a body or coordinate the model
+    lacks, or for two actuators of one name; call it before long work."""
+    seen = Counter(a.name for a in actuators)
+    dup = sorted(n for n, k in seen.items() if k > 1)
+    if dup:
+        raise ConfigError(f"actuator names must be unique; repeated: {dup} (the model's own ForceSet "
+                          f"and the actuator files together)")
     for a in actuators:
-        col = kin.q.new_zeros(lead + (model.n_q,))
+        where = f"{a.where}: " if a.where else ""
         if a.type == "CoordinateActuator":
             if a.coordinate not in model.coordinate_index:
-                raise ConfigError(f"{a.where or a.name}: actuator {a.name!r} names coordinate "
-                                  f"{a.coordinate!r}, which the model does not have")
-            col[..., model.coordinate_index[a.coordinate]] = a.optimal_force
-        else:
-            for b in (a.body, a.body_b):
-                if b not in model.body_index:
-                    raise ConfigError(f"{a.where or a.name}: actuator {a.name!r} names body {b!r}, "
-                                      f"which the model does not have")
-            i = model.body_index[a.body]
-            d = torch.as_tensor(a.direction, dtype=kin.q.dtype, device=kin.q.device)
-            d = d / d.norm()
-            if not a.force_is_global:
-                d = (kin.R[..., i, :, :] @ d[..., None])[..., 0]
-            if a.type == "PointActuator":
-                pt = torch.as_tensor(a.point, dtype=kin.q.dtype, device=kin.q.device)
-                x = pt if a.point_is_global else (kin.R[..., i, :, :] @ pt[..., None])[..., 0] + kin.p[..., i, :]
-                J = model.point_jacobians(kin, torch.tensor([i], device=kin.q.device), x[..., None, :])[..., 0, :, :]
-                col = (J.transpose(-1, -2) @ d[..., None])[..., 0] * a.optimal_force
-            else:
-                j = model.body_index[a.body_b]
-                Jw = kin.Jw[..., i, :, :] - kin.Jw[..., j, :, :]
-                col = (Jw.transpose(-1, -2) @ d[..., None])[..., 0] * a.optimal_force
-        cols.append(col)
-    if not cols:
-        return kin.q.new_zeros(lead + (model.n_q, 0))
-    return torch.stack(cols, -1)
+                raise ConfigError(f"{where}{a.type} {a.name!r} names coordinate {a.coordinate!r}, which "
+                                  f"model {model.spec.name!r} does not have (its coordinates: "
+                                  f"{', '.join(model.coordinate_names)})")
+            continue
+        for role, body in (("body", a.body), ("bodyB", a.body_b)):
+            if body and body not in model.body_index:
+                raise ConfigError(f"{where}{a.type} {a.name!r} names {role} {body!r}, which model "
+                                  f"{model.spec.name!r} does not have (its bodies: "
+                                  f"{', '.join(model.body_names)})")
+
+
+def describe(actuators: list[Actuator]) -> str:
+    """``"3 PointActuator, 3 TorqueActuator"`` — the count by type, in first-seen order."""
+    counts = Counter(a.type for a in actuators)
+    return ", ".join(f"{k} {t}" for t, k in counts.items()) or "none"
+
+
+def _unit(vectors, like: torch.Tensor) -> torch.Tensor:
+    d = torch.as_tensor(vectors, dtype=like.dtype, device=like.device).reshape(-1, 3)
+    return d / d.norm(dim=-1, keepdim=True)
+
+
+def _in_ground(kin, body: torch.Tensor, v: torch.Tensor, is_global: torch.Tensor) -> torch.Tensor:
+    """Vectors ``v (n, 3)`` given in ground where ``is_global`` else in their bodies' frames:
+    ``(..., n, 3)`` in ground."""
+    rotated = (kin.R.index_select(-3, body) @ v[..., None])[..., 0]
+    return torch.where(is_global[:, None], v.expand_as(rotated), rotated)
+
+
+def generalized_columns(model, actuators: list[Actuator], kin) -> torch.Tensor:
+    """Generalized force per unit control of each actuator, ``(..., n_q, n_actuators)`` (control ×
+    optimal force), zero on dependent coordinates; ``kin`` must carry Jacobians
+    (:meth:`Model.kinematics` with ``jacobians=True``)."""
+    check_actuators(model, actuators)
+    q = kin.q
+    lead, dev = q.shape[:-1], q.device
+    cols = q.new_zeros(lead + (len(actuators), model.n_q))
+    kinds = {t: [k for k, a in enumerate(actuators) if a.type == t]
+             for t in ("CoordinateActuator", "PointActuator", "TorqueActuator")}
+    if kinds["CoordinateActuator"]:
+        k = torch.tensor(kinds["CoordinateActuator"], device=dev)
+        c = torch.tensor([model.coordinate_index[actuators[i].coordinate] for i in k.tolist()], device=dev)
+        cols[..., k, c] = 1.0
+    if kinds["PointActuator"]:
+        acts = [actuators[i] for i in kinds["PointActuator"]]
+        body = torch.tensor([model.body_index[a.body] for a in acts], device=dev)
+        point = torch.tensor([a.point for a in acts], dtype=q.dtype, device=dev)
+        local_point = torch.tensor([not a.point_is_global for a in acts], device=dev)
+        x = torch.where(local_point[:, None], (kin.R.index_select(-3, body) @ point[..., None])[..., 0]
+                        + kin.p.index_select(-2, body), point.expand(lead + point.shape))
+        f = _in_ground(kin, body, _unit([a.direction for a in acts], q),
+                       torch.tensor([a.force_is_global for a in acts], device=dev))
+        J = model.point_jacobians(kin, body, x)                               # (..., n, 3, n_q)
+        cols[..., kinds["PointActuator"], :] = (f[..., None, :] @ J)[..., 0, :]
+    if kinds["TorqueActuator"]:
+        acts = [actuators[i] for i in kinds["TorqueActuator"]]
+        body_a = torch.tensor([model.body_index[a.body] for a in acts], device=dev)
+        body_b = torch.tensor([model.body_index[a.body_b or "ground"] for a in acts], device=dev)
+        t = _in_ground(kin, body_a, _unit([a.direction for a in acts], q),
+                       torch.tensor([a.force_is_global for a in acts], device=dev))
+        Jw = kin.Jw.index_select(-3, body_a) - kin.Jw.index_select(-3, body_b)   # ground's Jw is 0
+        cols[..., kinds["TorqueActuator"], :] = (t[..., None, :] @ Jw)[..., 0, :]
+    scale = torch.tensor([a.optimal_force for a in actuators], dtype=q.dtype, device=dev)
+    cols = model.fold_couplers(q, cols * scale[:, None])
+    return cols.transpose(-1, -2)

@@ -55,7 +55,7 @@ def static_optimization(model, prepared, tau: torch.Tensor, *, muscles=None, act
             the model's own plus :func:`~torchmsk.dynamics.actuators.default_reserves`.
         criterion: ``"activation-squared"`` (OpenSim) or ``"crowninshield"`` (the paper).
     """
-    from ..dynamics.actuators import default_reserves, from_model, generalized_columns
+    from ..dynamics.actuators import check_actuators, default_reserves, from_model, generalized_columns
     from ..dynamics.rnea import fold_generalized
     from ..muscle.hill import HillMuscles
     if criterion not in ("activation-squared", "crowninshield"):
@@ -68,12 +68,13 @@ def static_optimization(model, prepared, tau: torch.Tensor, *, muscles=None, act
                               passive=paper).to(model.dtype)
     if actuators is None:
         actuators = from_model(model) + default_reserves(model)
+    check_actuators(model, actuators)
     q, qd = prepared.q, prepared.qd
     kin = model.kinematics(q, jacobians=True)
     l_mt, r = model.moment_arms(q)
     v_mt = -(r @ qd[..., None])[..., 0]
     tau = fold_generalized(model, q, tau)
-    cols = generalized_columns(model, actuators, kin)                         # (T, n_q, n_a)
+    cols = generalized_columns(model, actuators, kin)                         # (T, n_q, n_a), folded
     keep = ~model.dependent                                                   # coupled rows are folded
     lo_a = torch.tensor([a.min_control for a in actuators], dtype=q.dtype, device=q.device)
     hi_a = torch.tensor([a.max_control for a in actuators], dtype=q.dtype, device=q.device)
