@@ -137,8 +137,8 @@ def run_bvh_ik(model, bvh, bvh_map, **options) -> IKResult:
     options.setdefault("bounds", "all")
     if "coordinates" not in options:
         options["coordinates"] = bvh_coordinate_targets(model, bvh_map)
-    result = solve_ik(model, targets, body, local, weights, **options)
-    result.time = bvh.time
+    result = solve_ik(model, targets, body, local, weights, marker_names=names, time=bvh.time,
+                      **options)
     result.marker_names = names
     return result
 

@@ -1,6 +1,7 @@
 """Records, model points and the batched projected Levenberg–Marquardt of :mod:`torchmsk.optim.ik`."""
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -18,11 +19,32 @@ class CoordinateTargets:
     weight: torch.Tensor
 
 
+#: Per-frame outcomes of :func:`~torchmsk.optim.ik.solve_ik` (``IKResult.status``):
+#:
+#: - ``solved``: the visible markers (and coordinate tasks) determine the pose, the solver
+#:   converged, and the frame's error does not stand out from the trial's (no detectable local
+#:   minimum);
+#: - ``undetermined``: too few visible markers to determine the pose (a free coordinate that no
+#:   visible marker moves, or a rank-deficient Gauss–Newton matrix at the solution); ``q`` is
+#:   NaN there (``undetermined="skip"``);
+#: - ``interpolated``: an undetermined frame in a short gap, filled from the solved frames on
+#:   either side (``undetermined="interpolate"``);
+#: - ``suspect``: solved, but the error stands out from the trial's even after restarts from the
+#:   neighbours, the default pose and a coarse global solve (a local minimum that could not be
+#:   left, or a frame whose markers disagree with the model);
+#: - ``not_converged``: the iteration limit came first.
+STATUSES = ("solved", "undetermined", "interpolated", "suspect", "not_converged")
+
+
 @dataclass
 class IKResult:
-    """``q (T, n_q)`` (rad, m, model order; couplers enforced), per-frame marker errors (m) of the
-    markers used — ``errors (T, M)`` (NaN where unseen), ``rms (T,)``, ``max (T,)`` — and the
-    objective ``cost (T,)``, ``converged (T,)``, the LM ``iterations`` run and ``time (T,)``."""
+    """``q (T, n_q)`` (rad, m, model order; couplers enforced; NaN rows for frames left out),
+    per-frame marker errors (m) over the markers seen in that frame — ``errors (T, M)`` (NaN
+    where unseen), ``rms (T,)``, ``max (T,)`` (NaN where no marker is seen) — the objective
+    ``cost (T,)``, ``converged (T,)`` (True only for ``solved`` frames), the LM ``iterations``
+    run, ``status (T,)`` (strings of :data:`STATUSES`), ``seen (T,)`` the number of weighted
+    markers seen per frame, ``unobserved`` the coordinates no marker or task observes in any
+    frame (held at ``q0``), and ``time (T,)``."""
     q: torch.Tensor
     errors: torch.Tensor
     rms: torch.Tensor
@@ -32,6 +54,24 @@ class IKResult:
     iterations: int
     marker_names: list[str] = field(default_factory=list)
     time: np.ndarray | None = None
+    status: np.ndarray | None = None
+    seen: torch.Tensor | None = None
+    unobserved: list[str] = field(default_factory=list)
+
+    @property
+    def solved(self) -> np.ndarray:
+        """``(T,)`` True where :attr:`status` is ``solved``."""
+        return self.status == "solved"
+
+    def summary(self) -> dict:
+        """Frame counts per status, and the marker error over the ``solved`` frames only
+        (``rms_mean``, ``max``; m; NaN when none is solved)."""
+        counts = {s: int((self.status == s).sum()) for s in STATUSES}
+        ok = torch.as_tensor(self.solved, device=self.rms.device)
+        rms = self.rms[ok]
+        return {"frames": len(self.status), **counts,
+                "rms_mean": float(rms.mean()) if len(rms) else math.nan,
+                "max": float(self.max[ok].max()) if len(rms) else math.nan}
 
 
 # ---- model side ------------------------------------------------------------------------------------
@@ -112,7 +152,8 @@ def _evaluate(model, q, prob: _Problem, rows: torch.Tensor | None = None):
 
 def _lm(model, q: torch.Tensor, prob: _Problem, free: torch.Tensor, iterations: int,
         tolerance: float, rows: torch.Tensor | None = None):
-    """Projected LM from ``q (B, n_q)`` with the coordinates ``free (n_q,)`` optimised; ``rows``
+    """Projected LM from ``q (B, n_q)`` with the coordinates ``free (n_q,)`` (or per guess,
+    ``(B, n_q)``) optimised; ``rows``
     are the frames of ``prob`` that the ``B`` guesses belong to (default: all frames).
 
     Frames that have converged drop out of the batch, so late iterations cost little.
@@ -128,7 +169,8 @@ def _lm(model, q: torch.Tensor, prob: _Problem, free: torch.Tensor, iterations: 
         qa, ga, Ha, mua = q[idx], g[idx], H[idx], mu[idx]
         at_lo = (qa <= prob.lo + 1e-12) & (ga > 0)
         at_hi = (qa >= prob.hi - 1e-12) & (ga < 0)
-        m = (free & ~at_lo & ~at_hi).to(q.dtype)                           # (b, n) active set
+        fa = free if free.dim() == 1 else free[idx]
+        m = (fa & ~at_lo & ~at_hi).to(q.dtype)                             # (b, n) active set
         Hm = Ha * m[:, :, None] * m[:, None, :]
         d = torch.diagonal(Hm, dim1=-2, dim2=-1)
         A = Hm + torch.diag_embed(mua[:, None] * (d + 1e-9) + (1.0 - m) + 1e-12)

@@ -2,10 +2,12 @@
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 import torch
-from .core import _Problem, _evaluate, _lm
+
+from .core import CoordinateTargets, _Problem, _evaluate, _lm
 
 
 # ---- warm starts --------------------------------------------------------------------------------------
@@ -187,3 +189,169 @@ def _repair(model, q, cost, converged, prob, free, iterations, tolerance):
     return q, cost, converged, changed, its
 
 
+
+
+# ---- a coarse global solve, body by body -------------------------------------------------------------
+def _observes(model, body: torch.Tensor, local: torch.Tensor, free: torch.Tensor) -> torch.Tensor:
+    """``(M, n_q)`` True where free coordinate ``k`` moves point ``m`` (a nonzero Jacobian column
+    at the default pose or at a pose 0.3 rad / m away from it: a coordinate whose joint function
+    is constant moves nothing)."""
+    q = model.default_pose()
+    out = torch.zeros(len(body), model.n_q, dtype=torch.bool, device=q.device)
+    for shift in (0.0, 0.3):
+        _, _, J = model.point_kinematics(q + shift, body, local)          # (M, 3, n)
+        out |= J.abs().amax(-2) > 1e-12
+    return out & free
+
+
+@dataclass
+class _Unit:
+    """Bodies solved together in the coarse global solve: their markers ``(k,)`` fix the
+    coordinates ``(c,)`` between them and the nearest marker-bearing ancestor (``parent``)."""
+    markers: torch.Tensor
+    coords: torch.Tensor
+    parent: int
+    depth: int = 0
+
+
+def _units(model, prob: _Problem, free: torch.Tensor) -> list[_Unit]:
+    """The marker-bearing bodies as a tree of :class:`_Unit` (parents first).
+
+    A body's coordinates are those that move its markers less those that move its nearest
+    marker-bearing ancestor's; bodies with the same set are one unit, as are siblings that share
+    coordinates (a marker-less body between them). A unit whose markers cannot determine its
+    coordinates (the Jacobian at the default pose loses rank: one marker on a ball joint) takes its
+    children in."""
+    used = torch.nonzero((prob.sqrt_w > 0).any(0))[:, 0]
+    moves = _observes(model, prob.body[used], prob.local[used], free)       # (Mu, n)
+    bodies = prob.body[used]
+    sets: dict[tuple[int, ...], list[int]] = {}
+    for b in torch.unique(bodies).tolist():
+        rows = torch.nonzero(bodies == b)[:, 0]
+        key = tuple(torch.nonzero(moves[rows].any(0))[:, 0].tolist())
+        if key:
+            sets.setdefault(key, []).extend(used[rows].tolist())
+    keys = sorted(sets, key=len)
+    parent = {}
+    for k in keys:
+        below = [a for a in keys if len(a) < len(k) and set(a) < set(k)]
+        parent[k] = max(below, key=len) if below else None
+    # units: own coordinates; siblings sharing some are merged
+    groups: list[dict] = []
+    for k in keys:
+        own = set(k) - set(parent[k] or ())
+        for g in groups:
+            if g["parent"] == parent[k] and g["coords"] & own:
+                g["coords"] |= own
+                g["markers"] += sets[k]
+                g["keys"].append(k)
+                break
+        else:
+            groups.append({"parent": parent[k], "coords": own, "markers": list(sets[k]), "keys": [k]})
+    owner = {k: i for i, g in enumerate(groups) for k in g["keys"]}
+    units = [_Unit(torch.tensor(sorted(g["markers"]), device=free.device),
+                   torch.tensor(sorted(g["coords"]), device=free.device),
+                   -1 if g["parent"] is None else owner[g["parent"]]) for g in groups]
+    for u in reversed(units):        # a body welded to its parent: its markers help the parent's
+        if not len(u.coords) and u.parent >= 0:
+            p = units[u.parent]
+            p.markers, u.markers = torch.cat([p.markers, u.markers]), u.markers[:0]
+    _, _, J = model.point_kinematics(model.default_pose(), prob.body, prob.local)
+    for i, u in enumerate(units):                    # parents come first (sorted by set size)
+        while len(u.coords):
+            children = [c for c, v in enumerate(units) if v.parent == i and len(v.coords)]
+            Ju = J[u.markers][:, :, u.coords].reshape(-1, len(u.coords))
+            s = torch.linalg.svdvals(Ju)
+            if len(s) >= len(u.coords) and float(s[-1]) > 1e-6 * float(s[0]) or not children:
+                break
+            for c in children:                       # too few markers: solve with the children
+                v = units[c]
+                u.markers = torch.cat([u.markers, v.markers])
+                u.coords = torch.unique(torch.cat([u.coords, v.coords]))
+                v.markers, v.coords = v.markers[:0], v.coords[:0]
+                for w in units:
+                    if w.parent == c:
+                        w.parent = i
+    for u in units:
+        u.depth = 0 if u.parent < 0 else units[u.parent].depth + 1
+    return [u for u in units if len(u.coords)]
+
+
+def _sample_box(model, free: torch.Tensor, heading: int | None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Where random starts are drawn, ``lo, hi (n_q,)``: the model's ranges (whatever the IK's
+    bounds), a full turn for rotations whose range is wider or missing and for the root's
+    heading (a subject may face any way), nothing for other unbounded translations."""
+    lo, hi = model.range_lo.clone(), model.range_hi.clone()
+    angle = _angles(model)
+    wide = (hi - lo > 2 * math.pi) | ~torch.isfinite(hi - lo)
+    q0 = model.default_pose()
+    lo = torch.where(wide & angle, q0 - math.pi, torch.where(wide, q0, lo))
+    hi = torch.where(wide & angle, q0 + math.pi, torch.where(wide, q0, hi))
+    if heading is not None:
+        lo[heading], hi[heading] = q0[heading] - math.pi, q0[heading] + math.pi
+    return lo, hi
+
+
+def _global_restart(model, q: torch.Tensor, cost: torch.Tensor, converged: torch.Tensor,
+                    prob: _Problem, free: torch.Tensor, rows: torch.Tensor, n_starts: int,
+                    iterations: int, tolerance: float):
+    """A coarse global solve of the frames ``rows``, body by body down the tree of
+    :func:`_units`: each unit's coordinates from ``n_starts`` random starts in the model's ranges
+    (and the current solution), fitted to the unit's own markers with its ancestors held, the best
+    kept per unit and frame; then all coordinates together. Frames keep what is better.
+
+    Returns (q, cost, converged, LM iterations run)."""
+    units = _units(model, prob, free)
+    if not units or len(rows) == 0:
+        return q, cost, converged, 0
+    root, heading = _root_coordinates(model)
+    shift = torch.zeros_like(free)
+    shift[_root_translations(model)] = True
+    lo_s, hi_s = _sample_box(model, free, heading)
+    gen = torch.Generator().manual_seed(0)
+    R, n, K = len(rows), model.n_q, n_starts + 1
+    qr = q[rows].clone()
+    its = 0
+    c = prob.coords
+    for depth in sorted({u.depth for u in units}):
+        stage = [u for u in units if u.depth == depth]
+        U = len(stage)
+        markers = torch.unique(torch.cat([u.markers for u in stage]))
+        own = torch.stack([torch.isin(markers, u.markers) for u in stage])          # (U, Ms)
+        mask = torch.zeros(U, n, dtype=torch.bool, device=q.device)
+        for i, u in enumerate(stage):
+            mask[i, u.coords] = True
+        starts = qr.expand(U, K, R, n).clone()
+        u01 = torch.rand(U, K - 1, R, n, generator=gen, dtype=q.dtype).to(q.device)
+        starts[:, 1:] = torch.where(mask[:, None, None], lo_s + u01 * (hi_s - lo_s), starts[:, 1:])
+        starts = torch.minimum(torch.maximum(starts, prob.lo), prob.hi).flatten(0, 2)   # (B, n)
+        sw = prob.sqrt_w[rows][:, markers]                                            # (R, Ms)
+        sw = (sw[None, None] * own[:, None, None]).expand(U, K, R, -1).flatten(0, 2)
+        stage_free = mask[:, None, None].expand(U, K, R, n).flatten(0, 2)
+        tasks = None
+        if c is not None and len(c.index):
+            value = c.value.expand(len(prob.targets), -1) if c.value.dim() == 1 else c.value
+            in_unit = mask[:, c.index]                                                # (U, Kc)
+            v = torch.where(in_unit[:, None, None], value[rows][None, None],
+                            starts.view(U, K, R, n)[..., c.index])
+            tasks = CoordinateTargets(c.index, v.flatten(0, 2), c.weight)
+        sub = _Problem(prob.targets[rows][:, markers].repeat(U * K, 1, 1), prob.body[markers],
+                       prob.local[markers], sw, tasks, prob.lo, prob.hi, 0.0)
+        if bool((stage_free & shift).any()):      # the root's translation: one Gauss–Newton step
+            starts, _, _, it = _lm(model, starts, sub, stage_free & shift, 1, 1e-6)
+            its += it
+        qs, cs, _, it = _lm(model, starts, sub, stage_free, iterations, tolerance)
+        its += it
+        best = cs.view(U, K, R).argmin(1)                                           # (U, R)
+        pick = qs.view(U, K, R, n)[torch.arange(U)[:, None], best, torch.arange(R)]   # (U, R, n)
+        for i in range(U):
+            qr[:, mask[i]] = pick[i][:, mask[i]]
+    qr = model.enforce_couplers(qr)
+    qn, cn, conv, it = _lm(model, qr, prob, free, iterations, tolerance, rows)
+    its += it
+    better = cn < cost[rows] * (1 - 1e-9)
+    r = rows[better]
+    q = q.index_copy(0, r, qn[better])
+    cost = cost.index_copy(0, r, cn[better])
+    converged = converged.index_copy(0, r, conv[better])
+    return q, cost, converged, its

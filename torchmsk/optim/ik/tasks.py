@@ -29,9 +29,10 @@ def run_ik(model, data, marker_weights: dict[str, float] | None = None, coordina
         time_range: (start, end) s; frames nearest to them, as OpenSim's tool.
         missing_markers: ``"error"`` when a weighted marker is missing from the model, or
             ``"ignore"``.
-        options: passed to :func:`solve_ik`.
+        options: passed to :func:`solve_ik` (``undetermined``, ``max_gap``, ...).
     Returns:
-        :class:`IKResult` with ``time`` and ``marker_names`` set.
+        :class:`IKResult` with ``time`` and ``marker_names`` set; ``status`` says which frames
+        were solved (the mean marker error over the solved ones: ``result.summary()``).
     """
     import warnings
     if time_range is not None:
@@ -63,8 +64,8 @@ def run_ik(model, data, marker_weights: dict[str, float] | None = None, coordina
     targets = torch.as_tensor(data.select(names).xyz, dtype=dtype, device=device)
     weights = torch.tensor([weighted[n] for n in names], dtype=dtype, device=device)
     coords = coordinate_targets(model, coordinate_tasks, data.time, coordinate_data)
-    result = solve_ik(model, targets, body, local, weights, coordinates=coords, **options)
-    result.time = np.asarray(data.time, float)
+    result = solve_ik(model, targets, body, local, weights, coordinates=coords, marker_names=names,
+                      time=np.asarray(data.time, float), **options)
     result.marker_names = names
     return result
 
