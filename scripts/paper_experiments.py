@@ -85,6 +85,77 @@ def effect_summary(report: dict) -> str:
     return "; ".join(parts)
 
 
+def _contact_labels(path: Path) -> tuple:
+    """(T, K) contact labels and (K,) feet (0 right, 1 left) of a ``ground.json``."""
+    import torch
+    doc = json.loads(path.read_text())
+    if "contact" not in doc or "contact_points" not in doc:
+        raise SystemExit(f"{path}: no contact labels (contact, contact_points)")
+    foot = [0 if n.endswith("_r") else 1 if n.endswith("_l") else None for n in doc["contact_points"]]
+    if None in foot:
+        raise SystemExit(f"{path}: contact point names must end in _r or _l: {doc['contact_points']}")
+    return torch.tensor(doc["contact"], dtype=torch.bool), torch.tensor(foot)
+
+
+def natural(run_dir: Path, name: str) -> dict:
+    """Naturalness (torchmsk.metrics.naturalness) of the captured, base (retargeted) and converted
+    motions of a run directory, from its files alone, and the issue's bands for the experiment.
+    The converted motion's contact schedule is its ground.json's; the captured and base motions
+    have the captured one (the converter keeps it), found again from the captured motion as the
+    run found it (the run's contact thresholds, ground height and ground velocity)."""
+    import torch
+    from omegaconf import OmegaConf
+
+    from torchmsk.dynamics.contact import GroundContact
+    from torchmsk.io.motion import read_motion
+    from torchmsk.io.storage import read_storage
+    from torchmsk.metrics.naturalness import EXPERIMENT_KIND, check_bands, naturalness
+    from torchmsk.model.model import load_model
+    from torchmsk.render.rundir import read_run_dir
+
+    run = read_run_dir(run_dir)
+    model = load_model(run.model_file)
+    cfg = OmegaConf.load(run_dir / ".hydra" / "config.yaml")
+    kind = EXPERIMENT_KIND.get(name)
+    common = dict(kind=kind, gravity=run.gravity, ground_height=float(run.info.get("ground_height", 0.0)),
+                  ground_velocity=run.info.get("ground_velocity"))
+
+    def motion(path):
+        m = read_motion(path)
+        return m.time, m.to_model(model)
+
+    t_cap, q_cap = motion(run_dir / "motion_captured.mot")
+    c = GroundContact(model, height_threshold=float(cfg.contact.height_threshold),
+                      speed_threshold=float(cfg.contact.speed_threshold), ground_velocity=common["ground_velocity"])
+    c.plane.point.copy_(common["ground_height"] * c.plane.normal)
+    captured_contact = c.phases_from_motion(c.positions(model.kinematics(q_cap)), t_cap)
+    g0 = dict(common, gravity=model.gravity)          # the capture and the base walk on the model's own ground
+    captured = naturalness(model, t_cap, q_cap, contact=captured_contact, contact_foot=c.foot, **g0)
+    t_base, q_base = motion(run_dir / "motion_original.mot")
+    base = naturalness(model, t_base, q_base, contact=captured_contact, contact_foot=c.foot,
+                       reference_q=q_cap, **g0)
+
+    def converted(folder: Path) -> dict:
+        t, q = motion(folder / "motion_converted.mot")
+        contact, foot = _contact_labels(folder / "ground.json")
+        act = None
+        if (folder / "activations.sto").is_file():
+            s = read_storage(folder / "activations.sto")
+            cols = [s.labels.index(m) for m in model.muscle_names if m in s.labels]
+            act = torch.as_tensor(s.data[:, cols])
+        reference = q_cap if name == "slope30" else q_base
+        return naturalness(model, t, q, contact=contact, contact_foot=foot, reference_q=reference,
+                           activations=act, **common)
+
+    reps = [converted(run.repetitions[k]) for k in sorted(run.repetitions)]
+    result = converted(run_dir) if (run_dir / "motion_converted.mot").is_file() else reps[-1]
+    bands = check_bands(result, name, base=base, captured=captured, repetitions=reps or None) \
+        if name in EXPERIMENT_KIND else []
+    return {"captured": captured, "base": base, "converted": result,
+            "repetitions": dict(zip(sorted(run.repetitions), reps)),
+            "bands": [{"name": n, "value": v, "band": list(b), "ok": ok} for n, v, b, ok in bands]}
+
+
 def collect(out: Path, names: list[str]) -> dict:
     results = {}
     for name in names:
@@ -102,19 +173,40 @@ def collect(out: Path, names: list[str]) -> dict:
             ok = feasible(worst)
         else:
             ok = feasible(final)
+        nat = natural(out / name, name)
         results[name] = {"retarget": report["retarget"], "converted": final, "feasible": ok,
+                         "natural": all(b["ok"] for b in nat["bands"]) if nat["bands"] else None,
                          "effect_metrics": report.get("effect_metrics"), "summary": effect_summary(report),
-                         "fatigue": report.get("fatigue")}
+                         "fatigue": report.get("fatigue"), "naturalness": nat}
     return results
+
+
+def _number(value) -> str:
+    return "absent" if value is None else f"{value:.3g}"
+
+
+def _band(lo, hi) -> str:
+    return f"[{'' if lo is None else f'{lo:g}'}, {'' if hi is None else f'{hi:g}'}]"
+
+
+def _natural_cell(r: dict) -> str:
+    bands = r["naturalness"]["bands"]
+    if not bands:
+        return "(no bands)"
+    failed = [b for b in bands if not b["ok"]]
+    if not failed:
+        return f"yes ({len(bands)} bands)"
+    shown = "; ".join(f"{b['name']} {_number(b['value'])} ∉ {_band(*b['band'])}" for b in failed)
+    return f"no: {shown}"
 
 
 def table(results: dict) -> str:
     lines = ["| experiment | retarget J → (τ_ext, balance RMS N·m) | effect J initial → final | "
-             "τ_ext RMS N·m | balance RMS N·m | ZMP inside | feasible | measured effect |",
-             "|---|---|---|---|---|---|---|---|"]
+             "τ_ext RMS N·m | balance RMS N·m | ZMP inside | feasible | natural (issue #16 bands) | measured effect |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for name, r in results.items():
         if "converted" not in r:
-            lines.append(f"| {name} | {r['status']} | | | | | | |")
+            lines.append(f"| {name} | {r['status']} | | | | | | | |")
             continue
         a, c = r["retarget"], r["converted"]
         tau = c.get("worst_tau_ext_rms", c["tau_ext_rms"])
@@ -124,7 +216,7 @@ def table(results: dict) -> str:
         lines.append(
             f"| {name} | {a['J_initial']:.3g} → {a['J_final']:.3g} ({a['tau_ext_rms']:.2f}, {a['balance_rms']:.2f}) | "
             f"{c['J_initial']:.3g} → {c['J_final']:.3g} | {tau:.2f}{worst} | {bal:.2f}{worst} | "
-            f"{100 * ins:.1f} %{worst} | {'yes' if r['feasible'] else 'no'} | {r['summary']} |")
+            f"{100 * ins:.1f} %{worst} | {'yes' if r['feasible'] else 'no'} | {_natural_cell(r)} | {r['summary']} |")
     return "\n".join(lines)
 
 
@@ -153,7 +245,7 @@ def main() -> int:
     md = table(results)
     atomic_write_text(out / "results.md", md + "\n")
     print(md)
-    return 0 if all(r.get("feasible") for r in results.values()) else 1
+    return 0 if all(r.get("feasible") and r.get("natural") is not False for r in results.values()) else 1
 
 
 if __name__ == "__main__":

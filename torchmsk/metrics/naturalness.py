@@ -50,7 +50,7 @@ import torch
 
 from ..errors import ConfigError, MotionError
 
-__all__ = ["naturalness", "check_bands", "BANDS", "EXPERIMENT_BANDS"]
+__all__ = ["naturalness", "check_bands", "BANDS", "EXPERIMENT_BANDS", "EXPERIMENT_KIND"]
 
 _RAD = 180.0 / math.pi
 _TORSO = ("torso", "thorax", "trunk")
@@ -444,6 +444,7 @@ def _kick(model, t, q, p, ref, n, ground_height, kind) -> dict:
 
 
 # ---- the "done when" bands of the paper experiments ------------------------------------------
+EXPERIMENT_KIND = {"slope30": "uphill", "limp": "walk", "spring_kick": "kick", "fatigue_kick": "kick"}
 EXPERIMENT_BANDS = {
     "slope30": "lumbar extension within 20 deg of its captured mean; torso within 45 deg of vertical; "
                "peak hip flexion <= 100 deg; no coordinate on its model limit for more than 10 % of the frames",
@@ -495,7 +496,7 @@ def check_bands(metrics: Mapping, experiment: str, *, base: Mapping | None = Non
         if base is None:
             raise ConfigError("check_bands('limp') needs base= (the base conversion's naturalness)")
         a, b = _value(metrics, "stance_asymmetry_pp", "metrics"), _value(base, "stance_asymmetry_pp", "base")
-        rows.append(_row("stance_asymmetry_pp: |limp| - |base|", None if None in (a, b) else abs(a) - abs(b), 5.0, None))
+        rows.append(_row("stance_asymmetry_pp: abs(limp) - abs(base)", None if None in (a, b) else abs(a) - abs(b), 5.0, None))
         a = _value(metrics, "knee_flexion_r_swing_peak_deg", "metrics")
         b = _value(base, "knee_flexion_r_swing_peak_deg", "base")
         rows.append(_row("knee_flexion_r_swing_peak_deg: limp - base", None if None in (a, b) else a - b, None, 0.0))
