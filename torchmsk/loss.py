@@ -41,6 +41,23 @@ DEFAULT_WEIGHTS = {"tau_ext": 1.0, "balance": 1.0, "pull": 1.0, "limits": 100.0,
                    "penetration": 100.0}
 
 
+# the curve family of each OpenSim muscle class; classes without curves of their own
+# (RigidTendonMuscle) take the smooth De Groote family
+MUSCLE_FAMILY = {"Thelen2003Muscle": "thelen2003", "Millard2012EquilibriumMuscle": "millard2012",
+                 "Millard2012AccelerationMuscle": "millard2012", "DeGrooteFregly2016Muscle": "degroote2016",
+                 "RigidTendonMuscle": "degroote2016"}
+
+
+def model_family(model) -> str:
+    """The curve family of the model's own muscle class (:data:`MUSCLE_FAMILY`)."""
+    types = sorted({m.type for m in model.spec.muscles})
+    families = {MUSCLE_FAMILY[t] for t in types}              # the reader admits these classes only
+    if len(families) > 1:
+        raise ConfigError(f"model {model.spec.name!r} mixes muscle classes {types}: pass family= "
+                          f"(degroote2016, thelen2003 or millard2012)")
+    return families.pop() if families else "degroote2016"
+
+
 def finite_differences(q: torch.Tensor, dt: float) -> tuple[torch.Tensor, torch.Tensor]:
     """q̇, q̈ of ``q (..., T, n)`` on a uniform grid: second-order central differences inside,
     second-order one-sided ones at both ends. T >= 3."""
@@ -72,6 +89,12 @@ class LossParts:
     skate: torch.Tensor          # Σ over contact points in contact of their slip speed² (m²/s²)
     penetration: torch.Tensor    # Σ over contact points of (depth below ground)² (m²)
     contact: torch.Tensor        # (B, T, K) bool: the contact used
+    # diagnostics (not in the loss): mean over muscles of a², a = (f − f_min)/(f_max − f_min) from
+    # the QP's forces (the activation itself with rigid tendons); the ZMP's distance outside the
+    # support polygon (m, 0 inside or in flight); frames with support (any contact point in contact)
+    effort: torch.Tensor | None = None
+    zmp_distance: torch.Tensor | None = None
+    support: torch.Tensor | None = None
 
 
 class PhysiologicalLoss(nn.Module):
@@ -79,8 +102,17 @@ class PhysiologicalLoss(nn.Module):
 
     Args:
         model: a :class:`torchmsk.Model` (move it with ``.to(device, dtype)`` first).
-        family: muscle curve family (``degroote2016``, ``thelen2003``, ``millard2012``).
+        family: muscle curve family (``degroote2016``, ``thelen2003``, ``millard2012``), or
+            ``"model"`` (default): the model's own muscle class's (:func:`model_family`).
         tendon: ``"rigid"`` (default: fast, no equilibrium iterations) or ``"elastic"``.
+        passive: include the passive fibre force in the muscle force bounds; default: only with
+            elastic tendons. A rigid tendon puts all of a musculotendon's stretch into its fibres
+            and so stretches long-tendon fibres (soleus, gastrocnemii) into passive forces no
+            muscle has: the defaults (model's curves, rigid tendon, no passive force) are OpenSim
+            static optimisation's muscle model. On the real subject01 walk (6 Hz, own scaled
+            model, six 60-frame windows) τ_ext RMS is 9.0 N·m at the defaults; 95.4 N·m with
+            rigid tendons and passive force, 20.7 N·m with rigid tendons on De Groote curves,
+            8.1 N·m with elastic tendons and passive force (De Groote).
         weights: overrides of :data:`DEFAULT_WEIGHTS`.
         gravity: ``(3,)`` (default the model's).
         strength: per-muscle strength factors ``(n_muscles,)`` (fatigue, injury), or a mapping
@@ -111,8 +143,8 @@ class PhysiologicalLoss(nn.Module):
             kernels). Needs inductor's C++ compiler on CPU.
     """
 
-    def __init__(self, model, *, family: str = "degroote2016", tendon: str = "rigid",
-                 weights: dict | None = None, gravity=None, strength=None, ground_height=0.0,
+    def __init__(self, model, *, family: str = "model", tendon: str = "rigid",
+                 passive: bool | None = None, weights: dict | None = None, gravity=None, strength=None, ground_height=0.0,
                  ground_velocity=(0.0, 0.0, 0.0), height_threshold: float = 0.04,
                  speed_threshold: float = 0.6, split: str = "zmp", regularization: float = 0.0,
                  ground="auto", paths="exact", compile: bool = False):
@@ -122,7 +154,12 @@ class PhysiologicalLoss(nn.Module):
             raise ConfigError(f"unknown loss weights {sorted(unknown)}; the parts are {sorted(DEFAULT_WEIGHTS)}")
         self.weights = {**DEFAULT_WEIGHTS, **(weights or {})}
         self.model = model
-        muscles = HillMuscles(model.spec.muscles, family=family, tendon=tendon).to(model.dtype)
+        if tendon not in ("rigid", "elastic"):
+            raise ConfigError(f"tendon must be 'rigid' or 'elastic', got {tendon!r}")
+        passive = (tendon == "elastic") if passive is None else bool(passive)
+        family = model_family(model) if family == "model" else family
+        muscles = HillMuscles(model.spec.muscles, family=family, tendon=tendon,
+                              passive=passive).to(model.dtype)
         if strength is not None:
             if isinstance(strength, dict):
                 idx = select_muscles(muscles.names, strength.get("muscles"), strength.get("pattern"),
@@ -187,7 +224,9 @@ class PhysiologicalLoss(nn.Module):
                                      warm_start=False)
             zero = torch.zeros_like(limits)
             parts = LossParts(self._tau_ext(terms, B, T), zero, zero,
-                              limits, zero, zero, torch.zeros(B, T, 0, dtype=torch.bool, device=q.device))
+                              limits, zero, zero, torch.zeros(B, T, 0, dtype=torch.bool, device=q.device),
+                              effort=self._effort(terms, B, T), zmp_distance=zero,
+                              support=torch.zeros(B, T, dtype=torch.bool, device=q.device))
             return self._combine(parts, return_parts)
         kin = self.feasibility.kinematics(q.reshape(flat))
         x = self.contact.positions(kin).reshape(B, T, -1, 3)
@@ -221,8 +260,19 @@ class PhysiologicalLoss(nn.Module):
             limits=limits,
             skate=((slip ** 2).sum(-1) * contact.to(q.dtype)).sum(-1),
             penetration=(torch.relu(-h) ** 2).sum(-1),
-            contact=contact)
+            contact=contact,
+            effort=self._effort(terms, B, T),
+            zmp_distance=(terms.balance.zmp - terms.balance.cop).detach().norm(dim=-1).reshape(B, T)
+            * contact.any(-1).to(q.dtype),
+            support=contact.any(-1))
         return self._combine(parts, return_parts)
+
+    @staticmethod
+    def _effort(terms, B: int, T: int) -> torch.Tensor:
+        with torch.no_grad():
+            span = (terms.f_max - terms.f_min).clamp(min=1e-9)
+            a = ((terms.muscle_force - terms.f_min) / span).clamp(0.0, 1.0)
+            return (a ** 2).mean(-1).reshape(B, T)
 
     def _tau_ext(self, terms, B: int, T: int) -> torch.Tensor:
         return (2.0 * terms.qp_value).reshape(B, T) / self.mass ** 2
