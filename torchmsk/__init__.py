@@ -14,7 +14,7 @@ from .io import Motion, read_motion, windows, write_motion
 # The numeric names load on first use (PEP 562), so that ``import torchmsk.io`` — file formats,
 # no torch — works where torch is not installed (tests/test_layering.py checks it).
 _LAZY = {"PhysiologicalLoss": ".loss", "Model": ".model", "load_model": ".model",
-         "PolynomialPaths": ".model.polynomial_paths"}
+         "PolynomialPaths": ".model.polynomial_paths", "scale": ".optim.scale_tool"}
 _SUBPACKAGES = {"model", "muscle", "dynamics", "optim", "loss", "effects", "compiling"}
 
 
@@ -27,6 +27,6 @@ def __getattr__(name: str):
 
 __version__ = "0.1.0"
 
-__all__ = ["load_model", "Model", "read_motion", "write_motion", "Motion", "windows",
+__all__ = ["load_model", "Model", "scale", "read_motion", "write_motion", "Motion", "windows",
            "PhysiologicalLoss", "PolynomialPaths", "resolve", "TorchmskError", "ModelError", "MotionError",
            "DataNotFoundError", "ConfigError", "__version__"]

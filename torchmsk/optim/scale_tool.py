@@ -132,9 +132,10 @@ def _check_placer(setup: ScaleSetup, model, data: MarkerData, rows: np.ndarray) 
                           f"to false or use the trial the setup was written for")
     not_in_model = [n for n in tracked if n not in model.marker_names]
     if not_in_model:
+        hint = ("the setup names no <marker_set_file> to add them" if setup.marker_set_file is None
+                else f"nor does its marker set {setup.marker_set_file}")
         raise ModelError(f"{setup.file}: <MarkerPlacer> IKMarkerTasks {not_in_model} name markers "
-                         f"that model {model.spec.name!r} (with the setup's marker set) does not "
-                         f"have")
+                         f"that model {model.spec.name!r} ({model.spec.file}) does not have; {hint}")
     used = tracked + [m.name for m in model.spec.markers
                       if not m.fixed and m.name in data.names and m.name not in tracked]
     xyz = data.select(used).xyz[rows]
