@@ -125,51 +125,76 @@ def read_bvh(path: str | os.PathLike) -> BVH:
                 raise MotionError(f"{path}:{line}: expected a number, got {tok!r}") from None
         return np.array(vals)
 
-    pending_end = False
+    # stack: the open braces, each a joint index or END_SITE; opening: what the next "{" opens
+    END_SITE = -2
+    opening: int | None = None
     while i < len(toks):
         line, tok = toks[i]
         key = tok.upper()
+        if opening is not None and tok != "{":
+            raise MotionError(f"{path}:{line}: expected '{{' after the joint or End Site, got {tok!r}")
         if key in ("ROOT", "JOINT"):
             _, name = expect(i + 1, "a joint name")
-            joints.append(BVHJoint(name, stack[-1] if stack else -1, np.zeros(3), []))
             if key == "ROOT" and stack:
                 raise MotionError(f"{path}:{line}: ROOT inside another joint")
+            if key == "JOINT" and (not stack or stack[-1] == END_SITE):
+                raise MotionError(f"{path}:{line}: JOINT {name!r} outside a joint's braces")
+            if any(j.name == name for j in joints):
+                raise MotionError(f"{path}:{line}: a second joint named {name!r}")
+            joints.append(BVHJoint(name, stack[-1] if stack else -1, np.zeros(3), []))
+            opening = len(joints) - 1
             i += 2
         elif key == "END":
-            pending_end = True
-            i += 2                                  # "End Site"
+            if not stack or stack[-1] == END_SITE or expect(i + 1, "'Site'")[1].upper() != "SITE":
+                raise MotionError(f"{path}:{line}: 'End Site' must follow 'End' inside a joint's braces")
+            opening = END_SITE
+            i += 2
         elif tok == "{":
-            stack.append(-2 if pending_end else len(joints) - 1)
+            if opening is None:
+                raise MotionError(f"{path}:{line}: '{{' without a joint or End Site before it")
+            stack.append(opening)
+            opening = None
             i += 1
         elif tok == "}":
             if not stack:
                 raise MotionError(f"{path}:{line}: unbalanced '}}'")
             stack.pop()
-            pending_end = False
             i += 1
         elif key == "OFFSET":
+            if not stack:
+                raise MotionError(f"{path}:{line}: OFFSET outside a joint's braces")
             v = numbers(i + 1, 3)
-            if pending_end:
-                parent = next(s for s in reversed(stack) if s >= 0)
-                joints[parent].end_site = v
+            if not np.all(np.isfinite(v)):
+                raise MotionError(f"{path}:{line}: OFFSET {v.tolist()} is not finite")
+            if stack[-1] == END_SITE:
+                joints[stack[-2]].end_site = v
             else:
                 joints[stack[-1]].offset = v
             i += 4
         elif key == "CHANNELS":
+            if not stack or stack[-1] == END_SITE:
+                raise MotionError(f"{path}:{line}: CHANNELS outside a joint's braces")
             _, count = expect(i + 1, "a channel count")
             try:
                 n = int(count)
             except ValueError:
                 raise MotionError(f"{path}:{line}: CHANNELS count {count!r} is not an integer") from None
+            if not 0 <= n <= 6:
+                raise MotionError(f"{path}:{line}: CHANNELS count {n} is not in 0..6")
             names = [expect(i + 2 + m, "a channel name")[1] for m in range(n)]
             bad = [c for c in names if c.lower() not in
                    ("xposition", "yposition", "zposition", "xrotation", "yrotation", "zrotation")]
             if bad:
                 raise MotionError(f"{path}:{line}: unknown channels {bad}")
+            if len({c.lower() for c in names}) != n:
+                raise MotionError(f"{path}:{line}: a channel appears twice in {names}")
             joints[stack[-1]].channels = names
             i += 2 + n
         else:
             raise MotionError(f"{path}:{line}: unexpected {tok!r} in the hierarchy")
+    if stack or opening is not None:
+        raise MotionError(f"{path}: the hierarchy ends with {len(stack) + (opening is not None)} "
+                          f"unclosed brace(s)")
     if not joints:
         raise MotionError(f"{path}: the hierarchy has no joints")
     offset_line = text[:text.index("MOTION")].count("\n") + 1
@@ -177,29 +202,38 @@ def read_bvh(path: str | os.PathLike) -> BVH:
     frames, frame_time, k = None, None, 0
     while k < len(lines) and (frames is None or frame_time is None):
         s = lines[k].strip()
-        if s.lower().startswith("frames:"):
-            frames = int(s.split(":", 1)[1])
-        elif s.lower().startswith("frame time:"):
-            frame_time = float(s.split(":", 1)[1])
-        elif s:
-            raise MotionError(f"{path}:{offset_line + k}: expected 'Frames:' and 'Frame Time:', "
-                              f"got {s[:40]!r}")
+        where = f"{path}:{offset_line + k}"
+        try:
+            if s.lower().startswith("frames:"):
+                frames = int(s.split(":", 1)[1])
+            elif s.lower().startswith("frame time:"):
+                frame_time = float(s.split(":", 1)[1])
+            elif s:
+                raise MotionError(f"{where}: expected 'Frames:' and 'Frame Time:', got {s[:40]!r}")
+        except ValueError:
+            raise MotionError(f"{where}: expected a number in {s[:40]!r}") from None
         k += 1
     if frames is None or frame_time is None:
         raise MotionError(f"{path}: the MOTION section lacks 'Frames:' or 'Frame Time:'")
+    if frames < 1 or not (np.isfinite(frame_time) and frame_time > 0):
+        raise MotionError(f"{path}: 'Frames: {frames}' must be >= 1 and 'Frame Time: {frame_time}' "
+                          f"a positive number of seconds")
     n_ch = sum(len(j.channels) for j in joints)
-    rows = [l for l in lines[k:] if l.strip()]
+    rows = [(offset_line + m, l) for m, l in enumerate(lines[k:], start=k) if l.strip()]
     if len(rows) < frames:
         raise MotionError(f"{path}: header says Frames: {frames} but {len(rows)} rows follow")
-    widths = sorted({len(r.split()) for r in rows[:frames]})
-    if widths != [n_ch]:
-        bad = next(k for k, r in enumerate(rows[:frames]) if len(r.split()) != n_ch)
-        raise MotionError(f"{path}: motion frame {bad + 1} has {len(rows[bad].split())} values "
-                          f"but the hierarchy declares {n_ch} channels")
-    try:
-        motion = np.array([[float(x) for x in r.split()] for r in rows[:frames]], dtype=float)
-    except ValueError:
-        raise MotionError(f"{path}: non-numeric value in the motion rows") from None
+    motion = np.empty((frames, n_ch))
+    for f, (lineno, r) in enumerate(rows[:frames]):
+        values = r.split()
+        if len(values) != n_ch:
+            raise MotionError(f"{path}:{lineno}: motion frame {f + 1} has {len(values)} values "
+                              f"but the hierarchy declares {n_ch} channels")
+        try:
+            motion[f] = [float(x) for x in values]
+        except ValueError:
+            raise MotionError(f"{path}:{lineno}: non-numeric value in motion frame {f + 1}") from None
+        if not np.all(np.isfinite(motion[f])):
+            raise MotionError(f"{path}:{lineno}: motion frame {f + 1} holds NaN/inf values")
     return BVH(joints, frame_time, motion, path)
 
 

@@ -77,6 +77,8 @@ def read_storage(path: str | os.PathLike) -> Storage:
     if not labels or labels[0].lower() != "time":
         raise MotionError(f"{path}:{rows[0][0]}: the first column must be 'time', got {labels[:1]}")
     n = len(labels)
+    if len(rows) < 2:
+        raise MotionError(f"{path}:{rows[0][0]}: no data rows after the column labels")
     values = np.empty((len(rows) - 1, n))
     for r, (lineno, line) in enumerate(rows[1:]):
         parts = line.split()
@@ -87,6 +89,9 @@ def read_storage(path: str | os.PathLike) -> Storage:
         except ValueError:
             raise MotionError(f"{path}:{lineno}: non-numeric value in row {line[:80]!r}") from None
     time = values[:, 0].copy()
+    if not np.all(np.isfinite(time)):
+        k = int(np.argmax(~np.isfinite(time)))
+        raise MotionError(f"{path}:{rows[k + 1][0]}: time is {time[k]}; every row needs a finite time")
     if len(time) > 1 and not np.all(np.diff(time) > 0):
         k = int(np.argmax(~(np.diff(time) > 0)))
         raise MotionError(f"{path}: time does not increase at row {k + 2} (t={time[k + 1]} after {time[k]})")

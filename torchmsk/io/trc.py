@@ -181,7 +181,12 @@ def read_trc(path: str | os.PathLike, *, units: str | None = None, up: str | Non
         raise MotionError(f"{path}: no data rows after the two header lines of column labels")
     table = np.asarray(rows, dtype=float)
     time = table[:, 1].copy()
-    rate = float(header.get("DataRate", "nan") or "nan")
+    try:
+        rate = float(header.get("DataRate", "nan") or "nan")
+    except ValueError:
+        raise MotionError(f"{path}:3: DataRate {header['DataRate']!r} is not a number") from None
+    if not rate > 0:
+        rate = float("nan")           # unusable: the rate then comes from the Time column
     if not np.all(np.isfinite(time)):
         if not np.isfinite(rate):
             raise MotionError(f"{path}: the Time column has gaps and the header gives no DataRate")

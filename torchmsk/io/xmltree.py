@@ -6,6 +6,7 @@ OpenSim files (.osim models, ExternalLoads, tool setups) are read through :func:
 """
 from __future__ import annotations
 
+import math
 import os
 import xml.parsers.expat
 from dataclasses import dataclass, field
@@ -61,9 +62,10 @@ class Node:
         c = self.find(tag)
         return default if c is None else c.text
 
-    def floats(self, tag: str, n: int | None = None, default: list[float] | None = None
-               ) -> list[float]:
-        """Whitespace-separated numbers of child ``tag`` (exactly ``n`` of them when given)."""
+    def floats(self, tag: str, n: int | None = None, default: list[float] | None = None, *,
+               allow_inf: bool = False) -> list[float]:
+        """Whitespace-separated numbers of child ``tag`` (exactly ``n`` of them when given);
+        NaN is an error, and so is ±inf unless ``allow_inf`` (a coordinate's open range)."""
         c = self.find(tag)
         if c is None:
             if default is None:
@@ -75,6 +77,8 @@ class Node:
             raise c.error(f"expected numbers in <{tag}>, got {c.text!r}") from None
         if n is not None and len(values) != n:
             raise c.error(f"expected {n} numbers in <{tag}>, got {len(values)}: {c.text!r}")
+        if any(math.isnan(v) or (math.isinf(v) and not allow_inf) for v in values):
+            raise c.error(f"<{tag}> must hold finite numbers, got {c.text!r}")
         return values
 
     def float(self, tag: str, default: float | None = None) -> float:
@@ -124,6 +128,10 @@ def parse_xml(path: str | os.PathLike) -> Node:
     except xml.parsers.expat.ExpatError as e:
         raise ModelError(f"{path}:{e.lineno}: malformed XML ({xml.parsers.expat.errors.messages.get(e.code, e)}, "
                          f"line {e.lineno}, column {e.offset}); fix the file or re-save it from OpenSim") from None
+    except (LookupError, ValueError) as e:      # an unknown encoding in the XML declaration
+        raise ModelError(f"{path}:1: cannot decode the XML ({e}); save it as UTF-8") from None
+    except OSError as e:
+        raise ModelError(f"cannot read {path}: {e}") from None
     if not root:
         raise ModelError(f"{path}: empty XML document")
     return root[0]

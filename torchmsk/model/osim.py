@@ -94,7 +94,7 @@ class _Reader:
             more = f" and {len(found) - 3} more" if len(found) > 3 else ""
             items.append(f"<{tag}> ({found[0][1]}) {', '.join(named)}{more}")
         tags = list(by_tag)
-        msg = (f"{self.path}:{self.unknowns[0][0].line}: {len(self.unknowns)} element(s) of {len(tags)} "
+        msg = (f"{self.unknowns[0][0].where()}: {len(self.unknowns)} element(s) of {len(tags)} "
                f"type(s) torchmsk cannot read faithfully: {'; '.join(items)}. Pass skip={tags!r} (CLI: "
                f"{' '.join('--skip ' + t for t in tags)}) to load the model without them, or remove "
                f"them from the file")
@@ -277,7 +277,7 @@ class _Reader:
         self.check_children(node, {"default_value", "default_speed_value", "range", "clamped",
                                    "locked", "prescribed_function", "prescribed",
                                    "is_free_to_satisfy_constraints", "motion_type"})
-        rng = node.floats("range", 2, [-math.inf, math.inf])
+        rng = node.floats("range", 2, [-math.inf, math.inf], allow_inf=True)
         if rng[0] > rng[1]:
             raise node.error(f"coordinate range is reversed: {rng}")
         return CoordinateSpec(node.name or "", joint, "coupled",
