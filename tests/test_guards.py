@@ -248,3 +248,16 @@ def test_every_unknown_element_type_at_once(data_root, tmp_path, capsys):
     assert "EllipticJoint" in err and "FancyForce" in err and "fancy_b" in err
     spec = torchmsk.model.read_osim(path, skip=["EllipticJoint", "FancyForce"])
     assert sum("FancyForce" in s for s in spec.skipped) == 2
+
+
+def test_loss_refuses_degrees_unless_check_false(data_root):
+    """The issue's loss of 2.96e240: degrees given to PhysiologicalLoss as radians stop with the
+    sample and frame; check=False lets them through (documented opt-out)."""
+    arm = torchmsk.load_model(data_root / "opensim-models/Models/Arm26/arm26.osim")
+    q = torch.zeros(2, 6, arm.n_q, dtype=arm.dtype)
+    q[..., arm.coordinate_index["r_elbow_flex"]] = 0.8
+    q[1, 4, arm.coordinate_index["r_elbow_flex"]] = 95.0               # degrees
+    with pytest.raises(MotionError, match=r"PhysiologicalLoss q: coordinate 'r_elbow_flex' is 95 rad at frame 1, 4"):
+        torchmsk.PhysiologicalLoss(arm)(q, fps=60.0)
+    out = torchmsk.PhysiologicalLoss(arm, check=False)(q, fps=60.0)
+    assert out.shape == (2,)

@@ -32,6 +32,7 @@ from torch import nn
 
 from .dynamics.contact import GroundContact, GroundPlane
 from .errors import ConfigError, MotionError
+from .model.guards import check_coordinates
 from .muscle.hill import HillMuscles, select_muscles
 from .optim.feasibility import PULL_LEVER, Feasibility
 
@@ -141,14 +142,19 @@ class PhysiologicalLoss(nn.Module):
             muscle bounds): about 1.4× faster forwards and backwards on CPU (BENCHMARKS.md) after
             a first call that compiles (about a minute; seconds once inductor's cache holds the
             kernels). Needs inductor's C++ compiler on CPU.
+        check: refuse implausible coordinates (:func:`torchmsk.model.guards.check_coordinates`:
+            a rotational coordinate beyond 2π or three range widths outside its range, e.g.
+            degrees passed as radians) with a MotionError naming sample and frame; one reduction
+            per call, skipped inside ``torch.compile``. ``check=False`` turns it off.
     """
 
     def __init__(self, model, *, family: str = "model", tendon: str = "rigid",
                  passive: bool | None = None, weights: dict | None = None, gravity=None, strength=None, ground_height=0.0,
                  ground_velocity=(0.0, 0.0, 0.0), height_threshold: float = 0.04,
                  speed_threshold: float = 0.6, split: str = "zmp", regularization: float = 0.0,
-                 ground="auto", paths="exact", compile: bool = False):
+                 ground="auto", paths="exact", compile: bool = False, check: bool = True):
         super().__init__()
+        self.check = check
         unknown = set(weights or {}) - set(DEFAULT_WEIGHTS)
         if unknown:
             raise ConfigError(f"unknown loss weights {sorted(unknown)}; the parts are {sorted(DEFAULT_WEIGHTS)}")
@@ -206,6 +212,8 @@ class PhysiologicalLoss(nn.Module):
         if not torch.isfinite(q).all():
             b, t = (~torch.isfinite(q)).any(-1).nonzero()[0].tolist()
             raise MotionError(f"q has NaN/inf values (first at sample {b}, frame {t})")
+        if self.check:
+            check_coordinates(self.model, q, where="PhysiologicalLoss q", warn=False)
 
     def forward(self, q: torch.Tensor, fps: float, contact: torch.Tensor | None = None,
                 return_parts: bool = False):
