@@ -83,6 +83,19 @@ def test_two_job_sweep_writes_both_runs_and_the_summary(data_root, tmp_path):
     png = sweep / "summary_effect.strength.png"
     assert png.is_file() and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
+    # the paper script's naturalness of a run directory, from its files: lumbar means read off the
+    # .mot columns (degrees) directly
+    from torchmsk.io.storage import read_storage
+    nat = _paper_experiments().natural(jobs[0], "limp")
+    lumbar = {f: read_storage(jobs[0] / f"motion_{f}.mot") for f in ("captured", "converted")}
+    mean = {f: s.data[:, s.labels.index("lumbar_extension")].mean() for f, s in lumbar.items()}
+    assert nat["base"]["lumbar_extension_reference_mean_deg"]["value"] == pytest.approx(mean["captured"], abs=1e-6)
+    assert nat["converted"]["lumbar_extension_mean_deg"]["value"] == pytest.approx(mean["converted"], abs=1e-6)
+    assert nat["converted"]["effort_mean_a2"]["value"] > 0                       # activations.sto read
+    assert [b["name"].split(":")[0] for b in nat["bands"]] == [
+        "stance_asymmetry_pp", "knee_flexion_r_swing_peak_deg", "lumbar_extension_vs_reference_max_deg",
+        "torso_forward_lean_vs_reference_max_deg"]
+
 
 def test_failed_jobs_are_rows_with_their_error_and_the_exit_status_is_1(data_root, tmp_path):
     sweep = tmp_path / "sweep"
@@ -135,13 +148,17 @@ def test_experiment_config_composes_what_the_script_passed(name):
     assert json.dumps(by_config, sort_keys=True) == json.dumps(_compose(SCRIPT_OVERRIDES[name]), sort_keys=True)
 
 
-def test_experiment_configs_are_the_scripts_experiments():
+def _paper_experiments():
     import importlib.util
     spec = importlib.util.spec_from_file_location("paper_experiments",
                                                   Path(__file__).parents[1] / "scripts" / "paper_experiments.py")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
-    assert sorted(module.experiments()) == sorted(SCRIPT_OVERRIDES)
+    return module
+
+
+def test_experiment_configs_are_the_scripts_experiments():
+    assert sorted(_paper_experiments().experiments()) == sorted(SCRIPT_OVERRIDES)
 
 
 def test_hydra_flags_move_before_the_overrides():
@@ -152,3 +169,55 @@ def test_hydra_flags_move_before_the_overrides():
     assert hydra_argv(["--info", "a=1"]) == ["--info", "a=1"]
     assert hydra_argv(["a=1", "--info", "defaults"]) == ["--info", "defaults", "a=1"]
     assert hydra_argv(["~key", "--cfg=job", "--bogus", "x=1"]) == ["--cfg=job", "--bogus", "~key", "x=1"]
+
+
+def _job(sweep: Path, num: int, overrides: list[str], report: dict | None = None, error: str | None = None) -> Path:
+    d = sweep / f"{num}_job"
+    (d / ".hydra").mkdir(parents=True)
+    (d / ".hydra" / "hydra.yaml").write_text(yaml.safe_dump({"hydra": {"job": {"num": num},
+                                                                       "overrides": {"task": overrides}}}))
+    if report is not None:
+        (d / "report.json").write_text(json.dumps(report))
+    if error is not None:
+        (d / "error.txt").write_text(error)
+    return d
+
+
+def test_summary_of_a_hand_made_sweep(tmp_path):
+    """Rows from hand-written job directories: flattened metrics, failures with their first error
+    line or the missing report, a plot with a line per other varying override, exit status 1."""
+    from omegaconf import OmegaConf
+
+    from torchmsk.sweep import SweepSummary, summarize_sweep
+    sweep = tmp_path / "sweep"
+
+    def report(j, zmp):
+        return {"J_initial": 10.0, "J_final": j, "tau_ext_rms": j / 10, "balance_rms": 0.0, "zmp_inside_fraction": zmp,
+                "wall_s": 1.0, "effect_metrics": {"injury": {"knee_range_deg": {"base": 60.0, "effect": 30.0 + j}}},
+                "naturalness": {"torso_tilt_max_deg": {"value": 12.5, "unit": "deg", "band": None}}}
+    _job(sweep, 0, ["effect=injury", "effect.strength=0.2"], report(1.0, 1.0))
+    _job(sweep, 1, ["effect=injury", "effect.strength=0.6"], report(2.0, 0.9))
+    _job(sweep, 2, ["effect=limp_slope", "effect.strength=0.2"], report(3.0, 0.8))
+    _job(sweep, 3, ["effect=limp_slope", "effect.strength=0.6"], error="ConfigError: bad thing\n\nTraceback ...")
+    _job(sweep, 10, ["effect=limp_slope", "effect.strength=0.9"])
+    s = summarize_sweep(sweep)
+    assert s["failed"] == 2
+    rows = list(csv.DictReader((sweep / "multirun.csv").open()))
+    assert [r["job"] for r in rows] == ["0", "1", "2", "3", "10"]           # numerically, not as text
+    assert [r["status"] for r in rows] == ["ok", "ok", "ok", "failed", "failed"]
+    assert rows[3]["error"] == "ConfigError: bad thing"
+    assert "no report.json" in rows[4]["error"]
+    assert float(rows[1]["effect_metrics.injury.knee_range_deg.effect"]) == 32.0
+    assert float(rows[2]["naturalness.torso_tilt_max_deg.value"]) == 12.5
+    assert rows[0]["effect"] == "injury" and rows[2]["effect.strength"] == "0.2"
+    assert s["plot"] == sweep / "summary_effect.strength.png" and s["plot"].is_file()
+    md = (sweep / "summary.md").read_text()
+    assert "5 jobs, 3 finished, 2 failed" in md and "job 3 (`3_job`): ConfigError: bad thing" in md
+    with pytest.raises(SystemExit) as e:
+        SweepSummary().on_multirun_end(OmegaConf.create({"hydra": {"sweep": {"dir": str(sweep)}}}))
+    assert e.value.code == 1
+    # two numeric overrides varying: no single value to plot against
+    other = tmp_path / "other"
+    _job(other, 0, ["a=1", "b=1"], report(1.0, 1.0))
+    _job(other, 1, ["a=2", "b=3"], report(2.0, 1.0))
+    assert summarize_sweep(other)["plot"] is None

@@ -12,8 +12,9 @@ directory:
   report's ``effect_metrics`` and ``naturalness``, flattened to dotted column names
   (``effect_metrics.injury.knee_angle_r_range_deg.effect``);
 - ``summary.md``: the same as a Markdown table;
-- ``summary_<key>.png`` when exactly one override varies and all its values are numbers: every
-  result column that varies across the finished jobs against that value.
+- ``summary_<key>.png`` when exactly one of the varying overrides has numbers for values: every
+  result column that varies across the finished jobs against that value (one line per
+  combination of the other varying overrides).
 
 If any job failed, the sweep ends with exit status 1 after writing the summary.
 """
@@ -129,16 +130,18 @@ def _cell(value) -> str:
     return str(value).replace("|", "\\|")
 
 
-def _swept_numeric_key(rows: list[dict], keys: list[str]) -> str | None:
-    """The one override key whose value differs between jobs, if all its values are numbers."""
+def _swept_numeric_key(rows: list[dict], keys: list[str]) -> tuple[str | None, list[str]]:
+    """(the one varying override key whose values are all numbers, the other varying keys)."""
     varying = [k for k in keys if len({r.get(k) for r in rows}) > 1]
-    if len(varying) != 1:
-        return None
-    values = [_number(r.get(varying[0])) for r in rows]
-    return varying[0] if all(v is not None for v in values) else None
+    numeric = [k for k in varying if all(_number(r.get(k)) is not None for r in rows)]
+    if len(numeric) != 1:
+        return None, []
+    return numeric[0], [k for k in varying if k != numeric[0]]
 
 
-def _plot(path: Path, rows: list[dict], key: str, columns: list[str]) -> Path | None:
+def _plot(path: Path, rows: list[dict], key: str, groups: list[str], columns: list[str]) -> Path | None:
+    """Every result column that varies across the finished jobs against ``key``: one line per
+    combination of the other varying overrides ``groups``."""
     ok = [r for r in rows if r["status"] == "ok"]
     panels = [c for c in columns if c != "wall_s"
               and all(_number(r.get(c)) is not None for r in ok) and len({_number(r.get(c)) for r in ok}) > 1]
@@ -148,17 +151,22 @@ def _plot(path: Path, rows: list[dict], key: str, columns: list[str]) -> Path | 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     panels = panels[:_MAX_PANELS]
-    ok.sort(key=lambda r: _number(r[key]))
-    x = [_number(r[key]) for r in ok]
+    lines: dict[tuple, list[dict]] = {}
+    for r in sorted(ok, key=lambda r: _number(r[key])):
+        lines.setdefault(tuple(r.get(g) for g in groups), []).append(r)
     n = len(panels)
     ncol = min(3, n)
     nrow = math.ceil(n / ncol)
     fig, axes = plt.subplots(nrow, ncol, figsize=(4.2 * ncol, 3.0 * nrow), squeeze=False)
     for ax, c in zip(axes.flat, panels):
-        ax.plot(x, [_number(r[c]) for r in ok], "o-")
+        for label, rs in lines.items():
+            ax.plot([_number(r[key]) for r in rs], [_number(r[c]) for r in rs], "o-",
+                    label=" ".join(f"{g}={v}" for g, v in zip(groups, label)) or None)
         ax.set_xlabel(key)
         ax.set_title(c, fontsize=8)
         ax.grid(alpha=0.3)
+        if groups:
+            ax.legend(fontsize=6)
     for ax in list(axes.flat)[n:]:
         ax.set_visible(False)
     fig.tight_layout()
@@ -182,8 +190,8 @@ def summarize_sweep(sweep_dir) -> dict:
     csv_path = sweep_dir / "multirun.csv"
     csv_path.write_text(buf.getvalue(), encoding="utf-8")
 
-    swept = _swept_numeric_key(rows, keys)
-    plot = _plot(sweep_dir / f"summary_{swept}.png", rows, swept, results) if swept else None
+    swept, groups = _swept_numeric_key(rows, keys)
+    plot = _plot(sweep_dir / f"summary_{swept}.png", rows, swept, groups, results) if swept else None
     failed = sum(r["status"] != "ok" for r in rows)
     md = [f"# Sweep {sweep_dir}", "",
           f"{len(rows)} jobs, {len(rows) - failed} finished, {failed} failed. All columns: `multirun.csv`.", ""]
