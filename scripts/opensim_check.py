@@ -147,14 +147,16 @@ def effect_body(info: dict) -> tuple[dict, list | None]:
     from run.json — the body and world the converted motion was made for. Fatigue changes the
     strengths per repetition and is not reproduced here."""
     import torchmsk
-    from torchmsk.effects import World, apply_effects, effect_list
+    from torchmsk.effects import Body, World
     from torchmsk.muscle.hill import HillMuscles
-    effects = [e for e in effect_list(info.get("effect") or {"name": "none"}) if e["name"] == "injury"]
+    from torchmsk.pipeline.config import parse_effects
+    effects = [e for e in parse_effects(info.get("effect") or {"name": "none"}) if e.name == "injury"]
     strength = {}
     if effects:
         model = torchmsk.load_model(info["model"])
         muscles = HillMuscles(model.spec.muscles)
-        apply_effects(effects, model, muscles, World(model.gravity.clone()))
+        for e in effects:
+            e.apply(Body(model, muscles), World(model.gravity.clone()))
         strength = {n: float(f) for n, f in zip(muscles.names, muscles.strength) if abs(float(f) - 1.0) > 1e-12}
     g = [float(x) for x in info.get("gravity", [])]
     g0 = [float(x) for x in info.get("gravity_original", g)]

@@ -32,34 +32,42 @@ UNLOADED = 1.0   # N: a normal ground force at or below this leaves the ZMP unde
 def load_run(run_dir: Path, stage: str):
     from omegaconf import OmegaConf
 
-    from torchmsk.effects import World, apply_effects, blend, effect_list
+    from torchmsk.effects import Body, World, blend
     from torchmsk.optim.trajectory import BSplineTrajectory
-    from torchmsk.pipeline import _effect_contact, _restore_trajectory, load_problem
+    from torchmsk.pipeline import load_problem, parse_config
+    from torchmsk.pipeline.stages import effect_contact
 
     cfg = OmegaConf.to_container(OmegaConf.load(run_dir / ".hydra" / "config.yaml"), resolve=True)
-    problem = load_problem(cfg)
+    config = parse_config(cfg)
+    problem = load_problem(config)
     state = torch.load(run_dir / "checkpoint.pt", weights_only=False)["stages"]
     if stage not in state:
         raise SystemExit(f"{run_dir}/checkpoint.pt has no stage {stage!r}; it has {sorted(state)}")
-    knot = float(cfg["optim"].get("knot_spacing", 0.05))
-    like = BSplineTrajectory.fit(problem.times, problem.q, knot_spacing=knot)
+    like = BSplineTrajectory.fit(problem.times, problem.q, knot_spacing=config.optim.knot_spacing)
     traj = _restore_trajectory(state[stage], like)
     model = problem.model
-    base = World(model.gravity.clone())
+    base = World(model.gravity.clone(), [], problem.contact.plane, model.kinematics(problem.q[:1]))
     world, muscles = base, problem.muscles
     if stage != "retarget":
-        effects = effect_list(cfg.get("effect") or {"name": "none"})
         muscles = copy.deepcopy(problem.muscles)
-        world = World(model.gravity.clone())
-        apply_effects(effects, model, muscles, world, kin0=model.kinematics(problem.q[:1]),
-                      plane=problem.contact.plane)
-        n = int(cfg["optim"].get("effect_stages", 1))
+        world = World(model.gravity.clone(), [], base.ground, base.start)
+        for e in config.effects:
+            e.apply(Body(model, muscles), world)
+        n = config.optim.effect_stages
         k = int(stage.rsplit("_", 1)[1]) if stage.startswith("effect_stage_") else n
         world, strength = blend(base, world, problem.muscles.strength, muscles.strength, k / n)
         muscles = copy.deepcopy(muscles)
         muscles.strength.copy_(strength)
-        problem, _ = _effect_contact(problem, cfg["optim"], problem.footprints)   # its contact schedule
+        phases, _ = effect_contact(problem, config.optim.effect_contact, problem.footprints)  # its contact schedule
+        problem.phases = phases
     return cfg, problem, traj, world, muscles, problem.phases.bool()
+
+
+def _restore_trajectory(done: dict, like):
+    """A finished stage's trajectory from the run's checkpoint.pt (torchmsk.pipeline.checkpoint)."""
+    traj = copy.deepcopy(like)
+    traj.load_state_dict(done["trajectory"])
+    return traj
 
 
 def evaluate(problem, traj, world, muscles, phases):
@@ -179,7 +187,6 @@ def diagnose(run_dir: Path, stage: str = "effect", plot: str | None = None, quie
             "pull_frames": int((m & (pull > 1.0)).sum())}
     # the lean still missing: the COM's ground point along gravity behind (-) the retargeted walk's
     # along the model's own gravity (what optim.lean_weight pulls toward)
-    from torchmsk.pipeline import _restore_trajectory
     state = torch.load(run_dir / "checkpoint.pt", weights_only=False)["stages"]
     if stage != "retarget" and "retarget" in state:
         ref_traj = _restore_trajectory(state["retarget"], traj)

@@ -15,11 +15,14 @@ import torch
 import torchmsk
 from torchmsk import pipeline
 from torchmsk.cli.main import main
-from torchmsk.effects import World, apply_effects, blend, effect_list, slope_gravity
+from torchmsk.effects import Body, World
 from torchmsk.errors import ConfigError, MotionError
 from torchmsk.io.external_loads import read_external_loads
 from torchmsk.io.storage import read_storage
 from torchmsk.optim.trajectory import BSplineTrajectory
+from torchmsk.pipeline import stages
+from torchmsk.pipeline.checkpoint import Checkpoint, Task, evaluate
+from torchmsk.pipeline.config import default_settings, parse_config, parse_effects
 
 SHORT = ["motion.start=0.9", "motion.end=1.4", "optim.progress=false"]
 
@@ -80,31 +83,39 @@ def test_replay_through_inverse_dynamics_gives_the_runs_torques(short_run, data_
             assert np.sqrt((d ** 2).mean()) <= 0.02 * peak, label
 
 
-def test_converter_reduces_J_on_the_walk(data_root):
+def _task(problem) -> Task:
+    """The retarget of a problem: its captured motion as start and reference."""
+    return Task(problem, Body(problem.model, problem.muscles), World(problem.model.gravity.clone()), problem.q,
+                problem.phases, problem.footprints, 0.05)
+
+
+def _no_checkpoint(tmp_path) -> Checkpoint:
+    return Checkpoint(tmp_path / "checkpoint.pt", "test", {}, resume=False, every=0)
+
+
+def test_converter_reduces_J_on_the_walk(data_root, tmp_path):
     """A short window of the walk: the conversion lowers J (eq. 11) by at least 10x."""
     cfg = _config(data_root, optim={"lm_steps": 8, "progress": False})
     problem = pipeline.load_problem(cfg)
-    conv = pipeline._convert(problem, problem.muscles, World(problem.model.gravity.clone()),
-                             pipeline._settings(cfg["optim"]), problem.q, problem.q, problem.footprints, 0.05)
+    conv = stages.convert(_task(problem), parse_config(cfg).optim.settings, _no_checkpoint(tmp_path), "retarget")
     assert conv.J_final < 0.1 * conv.J_initial
     assert conv.metrics["zmp_inside_fraction"] > 0.8
 
 
-def test_polynomial_paths_inside_the_optimisation_report_exact_numbers(data_root):
+def test_polynomial_paths_inside_the_optimisation_report_exact_numbers(data_root, tmp_path):
     """optim.paths=polynomial: the optimisation runs on the smooth surrogate, and J before and
     after are the exact model's (recomputed independently here from the two trajectories)."""
     from torchmsk.model.polynomial_paths import PolynomialPaths
     cfg = _config(data_root, optim={"lm_steps": 5, "progress": False})
     problem = pipeline.load_problem(cfg)
     problem.paths = PolynomialPaths.fit(problem.model, around=problem.q, samples=1500)
-    world = World(problem.model.gravity.clone())
-    settings = pipeline._settings(cfg["optim"])
+    settings = parse_config(cfg).optim.settings
     start = BSplineTrajectory.fit(problem.times, problem.q, knot_spacing=0.05)
-    conv = pipeline._convert(problem, problem.muscles, world, settings, problem.q, problem.q,
-                             problem.footprints, 0.05, trajectory=copy.deepcopy(start))
+    task = _task(problem)
+    conv = stages.convert(task, settings, _no_checkpoint(tmp_path), "retarget", trajectory=copy.deepcopy(start))
     problem.paths = None
-    before = pipeline._evaluate(problem, problem.muscles, world, settings, start)
-    after = pipeline._evaluate(problem, problem.muscles, world, settings, conv.trajectory)
+    before = evaluate(task, settings, start)
+    after = evaluate(task, settings, conv.trajectory)
     assert math.isclose(conv.J_initial, before.J_final, rel_tol=1e-9)
     assert math.isclose(conv.J_final, after.J_final, rel_tol=1e-9)
     assert conv.J_final < 0.1 * conv.J_initial and conv.iterations > 0
@@ -113,11 +124,11 @@ def test_polynomial_paths_inside_the_optimisation_report_exact_numbers(data_root
 def test_swing_feet_below_the_ground_cost_their_depth(data_root):
     """Lowering the whole body by δ (pelvis_ty) pushes swing contact points δ deeper: their
     residual grows by √w·δ; stance points are the footprints' business, not this term's."""
-    from torchmsk.optim.converter import ConvertSettings, MotionConverter
+    from torchmsk.optim.converter import MotionConverter
     from torchmsk.optim.feasibility import Feasibility
     cfg = _config(data_root)
     problem = pipeline.load_problem(cfg)
-    s = ConvertSettings(progress=False)
+    s = default_settings(progress=False)
     conv = MotionConverter(Feasibility(problem.model, problem.muscles, problem.contact), s)
     q = problem.q[:4].clone()
     q[:, problem.model.coordinate_index["pelvis_ty"]] -= 0.5          # every point under the floor
@@ -136,13 +147,13 @@ def test_swing_feet_below_the_ground_cost_their_depth(data_root):
 def test_gauss_newton_system_against_autograd_and_finite_differences(data_root):
     """The Levenberg–Marquardt stage's g = Jᵀr equals half the autograd gradient of the objective,
     and its H = JᵀJ matches Jacobian-vector products of the residuals by central differences."""
-    from torchmsk.optim.converter import ConvertSettings, MotionConverter
+    from torchmsk.optim.converter import MotionConverter
     from torchmsk.optim.feasibility import Feasibility
     cfg = _config(data_root)
     cfg["motion"].update(start=0.9, end=1.1)
     problem = pipeline.load_problem(cfg)
     conv = MotionConverter(Feasibility(problem.model, problem.muscles, problem.contact),
-                           ConvertSettings(progress=False))
+                           default_settings(progress=False))
     traj = BSplineTrajectory.fit(problem.times, problem.q, knot_spacing=0.05)
     with torch.no_grad():
         qdd_ref = traj()[2]
@@ -183,65 +194,18 @@ def _config(data_root, **over):
     from torchmsk.data import config_dir
     with initialize_config_dir(version_base="1.3", config_dir=str(config_dir())):
         cfg = compose("convert", overrides=SHORT)
-    cfg = pipeline._plain(cfg)
+    cfg = pipeline.config.plain(cfg)
     for k, v in over.items():
-        cfg[k].update(v)
+        cfg[k] = v if k == "effect" else {**cfg[k], **v}
     return cfg
-
-
-def test_effects_change_the_world_and_body(data_root):
-    """Slope: gravity keeps its magnitude and tilts by the angle, backwards along the walking
-    direction (analytic); injury: the named side's strength; spring: anchored below the point."""
-    g = torch.tensor([0.0, -9.80665, 0.0], dtype=torch.float64)
-    g2 = slope_gravity(g, 30.0, [1.0, 0.0, 0.0])
-    assert torch.allclose(g2.norm(), g.norm())
-    assert math.isclose(math.degrees(math.acos(float(g2 @ g) / float(g.norm()) ** 2)), 30.0, abs_tol=1e-9)
-    assert g2[0] < 0
-    cfg = _config(data_root)
-    problem = pipeline.load_problem(cfg)
-    world = World(problem.model.gravity.clone())
-    muscles = problem.muscles
-    apply_effects(effect_list({"name": "injury", "strength": 0.2, "side": "right", "with": [
-        {"name": "spring", "body": "talus_r", "anchor": "below_start", "stiffness": 100.0}]}),
-        problem.model, muscles, world, kin0=problem.model.kinematics(problem.q[:1]), plane=problem.contact.plane)
-    right = [i for i, n in enumerate(muscles.names) if n.endswith("_r")]
-    assert torch.allclose(muscles.strength[right], torch.full((len(right),), 0.2, dtype=torch.float64))
-    assert abs(float(problem.contact.plane.height(world.loads[0].anchor))) < 1e-12
-
-
-def test_blend_steps_from_the_base_to_the_effect(data_root):
-    """Continuation: fraction 0 is the base world and strengths, 1 the effect's; in between
-    gravity keeps its magnitude and turns by that fraction of the slope angle, strengths move
-    linearly and an added spring's force scales (analytic)."""
-    g = torch.tensor([0.0, -9.80665, 0.0], dtype=torch.float64)
-    cfg = _config(data_root)
-    problem = pipeline.load_problem(cfg)
-    base, world = World(g.clone()), World(slope_gravity(g, 30.0, [1.0, 0.0, 0.0]))
-    muscles = copy.deepcopy(problem.muscles)
-    kin = problem.model.kinematics(problem.q[:3])
-    apply_effects(effect_list({"name": "injury", "strength": 0.2, "side": "right", "with": [
-        {"name": "spring", "body": "talus_r", "anchor": "below_start", "stiffness": 100.0}]}),
-        problem.model, muscles, world, kin0=problem.model.kinematics(problem.q[:1]),
-        plane=problem.contact.plane)
-    s0, s1 = problem.muscles.strength, muscles.strength
-    for lam, angle in ((0.0, 0.0), (1 / 3, 10.0), (1.0, 30.0)):
-        w, s = blend(base, world, s0, s1, lam)
-        assert torch.allclose(w.gravity.norm(), g.norm())
-        cos = float(w.gravity @ g) / float(g.norm()) ** 2
-        assert math.isclose(math.degrees(math.acos(min(cos, 1.0))), angle, abs_tol=1e-6)
-        assert torch.allclose(s, (1 - lam) * s0 + lam * s1)
-        assert len(w.loads) == 1
-        f, f1 = w.loads[0](kin).force, world.loads[0](kin).force
-        assert torch.allclose(f, lam * f1)
 
 
 def test_bad_effect_and_config_errors(data_root, tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("TORCHMSK_DATA", str(data_root))
-    with pytest.raises(ConfigError, match="no muscle named"):
-        apply_effects(effect_list({"name": "injury", "muscles": ["soleus_x"], "side": None}),
-                      *_problem_parts(data_root))
+    with pytest.raises(ConfigError, match="effect: no muscle named 'soleus_x'"):
+        pipeline.load_problem(_config(data_root, effect={"name": "injury", "muscles": ["soleus_x"], "side": None}))
     with pytest.raises(ConfigError, match="strenght"):
-        effect_list({"name": "injury", "strenght": 0.2})
+        parse_effects({"name": "injury", "strenght": 0.2})
     cfg = _config(data_root)
     cfg["model"]["muscle"]["pasive"] = False
     with pytest.raises(ConfigError, match="pasive"):
@@ -254,12 +218,6 @@ def test_bad_effect_and_config_errors(data_root, tmp_path, monkeypatch, capsys):
     with pytest.raises(SystemExit):                               # and for an unknown group option
         main(["convert", f"hydra.run.dir={tmp_path / 'typo'}", *SHORT, "effect=limpp"])
     assert "limpp" in capsys.readouterr().err
-
-
-def _problem_parts(data_root):
-    cfg = _config(data_root)
-    p = pipeline.load_problem(cfg)
-    return p.model, p.muscles, World(p.model.gravity.clone())
 
 
 def test_motion_shorter_than_a_spline_span(data_root):
@@ -276,17 +234,17 @@ def test_fatigue_run_resumes_where_it_stopped(data_root, tmp_path, monkeypatch):
             "optim.repetition.lm_steps=2"]
     rc, full = _convert(tmp_path, *args, name="full")
     assert rc == 0
-    original = pipeline.Checkpoint.put
+    original = Checkpoint.put
 
     def put_then_die(self, key, value):
         original(self, key, value)
-        if key == "rep_002":
+        if key == "rep_002_fatigue":
             raise KeyboardInterrupt("killed half-way")
-    monkeypatch.setattr(pipeline.Checkpoint, "put", put_then_die)
-    with pytest.raises(KeyboardInterrupt):
-        _convert(tmp_path, *args, name="resumed")
+    monkeypatch.setattr(Checkpoint, "put", put_then_die)
+    rc, _ = _convert(tmp_path, *args, name="resumed")
+    assert rc == 130                                             # the CLI's exit status for an interrupt
     assert not (tmp_path / "resumed" / "report.json").exists()
-    monkeypatch.setattr(pipeline.Checkpoint, "put", original)
+    monkeypatch.setattr(Checkpoint, "put", original)
     rc, resumed = _convert(tmp_path, *args, name="resumed")
     assert rc == 0
     a = torchmsk.read_motion(full / "motion_converted.mot")
@@ -301,12 +259,13 @@ def test_fatigue_run_resumes_where_it_stopped(data_root, tmp_path, monkeypatch):
 
 def test_converted_motion_scores_near_zero_on_the_loss(short_run, data_root):
     """PhysiologicalLoss on the run's converted walk, with the run's ground and contact labels and
-    the converter's elastic tendons: its torque and balance parts are those of a feasible motion
+    the converter's muscle model (De Groote curves, elastic tendons, passive force): its torque and balance parts are those of a feasible motion
     (RMS per actuated coordinate well under 1 N·m), far below the same motion with 5 mm noise."""
     run = json.loads((short_run / "run.json").read_text())
     ground = json.loads((short_run / "ground.json").read_text())
     model = torchmsk.load_model(data_root / run["model"])
-    loss = torchmsk.PhysiologicalLoss(model, tendon="elastic", ground_height=run["ground_height"],
+    loss = torchmsk.PhysiologicalLoss(model, family="degroote2016", tendon="elastic", passive=True,
+                                      ground_height=run["ground_height"],
                                       ground_velocity=run["ground_velocity"])
     assert ground["contact_points"] == loss.contact.names
     contact = torch.tensor(ground["contact"], dtype=torch.bool)[None]

@@ -15,7 +15,9 @@ import yaml
 
 from torchmsk.dynamics.contact import extend_stance
 from torchmsk.errors import ConfigError
-from torchmsk.pipeline import Problem, _effect_contact
+from torchmsk.pipeline import Problem
+from torchmsk.pipeline.config import config_hash, default_settings, parse_config
+from torchmsk.pipeline.stages import effect_contact
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 
@@ -76,7 +78,7 @@ def test_zero_extension_is_the_identity_and_negative_is_an_error():
 
 def test_effect_contact_options_are_off_by_default():
     """The shipped config leaves the schedule alone: default.yaml's effect_contact values are the
-    identity, and with them (or without the group) the pipeline hands back the same problem and
+    identity, and with them the pipeline hands back the captured schedule and the same
     footprints; an unknown key is a ConfigError naming the group."""
     optim = yaml.safe_load((CONFIGS / "optim" / "default.yaml").read_text())
     assert optim["effect_contact"] == {"double_support_extension": 0.0, "extension_points": "last",
@@ -89,25 +91,25 @@ def test_effect_contact_options_are_off_by_default():
     contact.foot, contact.ground_velocity, contact.estimated_ground_velocity = foot, None, None
     contact.names = ["heel_r", "toe_r", "heel_l", "toe_l"]
     problem = Problem(None, None, contact, times.numpy(), None, on, prints, "synthetic")
-    for cfg in (optim, {}):
-        p, f = _effect_contact(problem, cfg, prints)
-        assert p is problem and f is prints
-    p, f = _effect_contact(problem, {"effect_contact": {"double_support_extension": 0.15}}, prints)
-    assert p is not problem and int(p.phases.sum()) > int(on.sum())
-    with pytest.raises(ConfigError, match="effect_contact"):
-        _effect_contact(problem, {"effect_contact": {"toe_walk": 1}}, prints)
+    shipped = parse_config({}).optim.effect_contact
+    phases, f = effect_contact(problem, shipped, prints)
+    assert phases is on and f is prints
+    longer = parse_config({"optim": {"effect_contact": {"double_support_extension": 0.15}}}).optim.effect_contact
+    phases, f = effect_contact(problem, longer, prints)
+    assert int(phases.sum()) > int(on.sum())
+    with pytest.raises(ConfigError, match="optim.effect_contact has no key"):
+        parse_config({"optim": {"effect_contact": {"toe_walk": 1}}})
 
 
 def test_default_effect_contact_keeps_the_checkpoint_hash():
     """Runs checkpointed before the option existed still resume: the config hash with the default
     group equals the hash without it (and differs once an option is set)."""
-    from torchmsk.pipeline import _config_hash
     base = {"model": {"file": "m.osim"}, "optim": {"lm_steps": 60}}
     with_default = {"model": {"file": "m.osim"}, "optim": {"lm_steps": 60, "effect_contact": {
         "double_support_extension": 0.0, "extension_points": "last", "heel_stance_fraction": 1.0}}}
-    assert _config_hash(base) == _config_hash(with_default)
+    assert config_hash(parse_config(base)) == config_hash(parse_config(with_default))
     with_default["optim"]["effect_contact"]["double_support_extension"] = 0.1
-    assert _config_hash(base) != _config_hash(with_default)
+    assert config_hash(parse_config(base)) != config_hash(parse_config(with_default))
 
 
 def test_heel_stance_fraction_lifts_the_heels_late_in_stance():
@@ -133,12 +135,12 @@ def test_friction_excess_is_the_force_outside_the_cone():
     without contact counts 0. The option is off by default (μ = 0)."""
     from types import SimpleNamespace
 
-    from torchmsk.optim.converter import ConvertSettings, MotionConverter
-    assert ConvertSettings().friction_coefficient == 0.0
+    from torchmsk.optim.converter import MotionConverter
+    assert default_settings().friction_coefficient == 0.0
     optim = yaml.safe_load((CONFIGS / "optim" / "default.yaml").read_text())
     assert optim["friction_coefficient"] == 0.0
     conv = MotionConverter.__new__(MotionConverter)
-    conv.settings = ConvertSettings(friction_coefficient=0.5)
+    conv.settings = default_settings(friction_coefficient=0.5)
     plane = SimpleNamespace(normal=torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64))
     conv.feasibility = SimpleNamespace(contact=SimpleNamespace(plane=plane))
     f = torch.tensor([[30.0, 40.0, 0.0], [10.0, 40.0, 0.0], [10.0, -5.0, 0.0], [30.0, 40.0, 0.0]],
@@ -171,9 +173,9 @@ def _lean_converter(model, gravity, weight=1.0, plane=None):
     from types import SimpleNamespace
 
     from torchmsk.dynamics.contact import GroundPlane
-    from torchmsk.optim.converter import ConvertSettings, MotionConverter
+    from torchmsk.optim.converter import MotionConverter
     conv = MotionConverter.__new__(MotionConverter)
-    conv.settings = ConvertSettings(lean_weight=weight)
+    conv.settings = default_settings(lean_weight=weight)
     plane = plane if plane is not None else GroundPlane((0.0, 1.0, 0.0), (0.0, 0.0, 0.0))
     conv.feasibility = SimpleNamespace(model=model, contact=SimpleNamespace(plane=plane),
                                        gravity=torch.as_tensor(gravity, dtype=torch.float64))
@@ -198,9 +200,8 @@ def test_lean_offset_is_height_times_tan_of_the_slope():
     lateral axis (a slope rising along +x): its ground point along gravity lies h·tan θ behind the
     reference's (along the model's vertical gravity), so the offset is (0, −h tan θ) in the
     plane's (z, x) coordinates; a COM already h·tan θ ahead has no offset; an unchanged world and
-    q = q_ref give zero. The option is off by default (ConvertSettings and default.yaml)."""
-    from torchmsk.optim.converter import ConvertSettings
-    assert ConvertSettings().lean_weight == 0.0
+    q = q_ref give zero. The option is off by default (default.yaml, as parsed)."""
+    assert default_settings().lean_weight == 0.0
     optim = yaml.safe_load((CONFIGS / "optim" / "default.yaml").read_text())
     assert optim["lean_weight"] == 0.0
     theta, h = math.radians(30.0), 0.95
@@ -236,13 +237,12 @@ def test_default_lean_weight_keeps_the_checkpoint_hash():
     """Runs checkpointed before the options existed still resume: lean_weight and
     lean_start_steps 0 (top level or in optim.effect) hash like no key; a set weight changes the
     hash."""
-    from torchmsk.pipeline import _config_hash
     base = {"model": {"file": "m.osim"}, "optim": {"lm_steps": 60, "effect": {"lm_steps": None}}}
     zero = {"model": {"file": "m.osim"}, "optim": {"lm_steps": 60, "lean_weight": 0.0, "lean_start_steps": 0,
                                                    "effect": {"lm_steps": None, "lean_weight": 0}}}
-    assert _config_hash(base) == _config_hash(zero)
+    assert config_hash(parse_config(base)) == config_hash(parse_config(zero))
     zero["optim"]["effect"]["lean_weight"] = 1000.0
-    assert _config_hash(base) != _config_hash(zero)
+    assert config_hash(parse_config(base)) != config_hash(parse_config(zero))
 
 
 def test_lean_start_leans_over_the_feet_on_their_footprints(data_root):
@@ -254,7 +254,7 @@ def test_lean_start_leans_over_the_feet_on_their_footprints(data_root):
 
     from torchmsk.dynamics.contact import GroundContact
     from torchmsk.model.model import load_model
-    from torchmsk.optim.converter import ConvertSettings, MotionConverter
+    from torchmsk.optim.converter import MotionConverter
     from torchmsk.optim.trajectory import BSplineTrajectory
     model = load_model(data_root / "opensim-models/Pipelines/Gait2392_Simbody/OutputReference/subject01_simbody.osim")
     contact = GroundContact(model)
@@ -269,7 +269,7 @@ def test_lean_start_leans_over_the_feet_on_their_footprints(data_root):
     g = 9.80665 * torch.tensor([-math.sin(theta), -math.cos(theta), 0.0], dtype=torch.float64)
     conv = MotionConverter.__new__(MotionConverter)
     MotionConverter.__init__(conv, SimpleNamespace(model=model, contact=contact, gravity=g),
-                             ConvertSettings(lean_weight=1e3, lean_start_steps=60))
+                             default_settings(lean_weight=1e3, lean_start_steps=60))
     h = float(contact.plane.height(model.center_of_mass(q[:1]))[0])
     gap0 = conv.lean_offset(q, q)[:, 1]
     assert torch.allclose(gap0, torch.full((T,), -h * math.tan(theta), dtype=torch.float64), atol=1e-9)

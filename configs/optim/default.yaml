@@ -26,6 +26,8 @@ lean_weight: 0.0          # (N m)^2 per m^2 of the centre of mass's ground point
 lean_start_steps: 0       # with lean_weight > 0: L-BFGS iterations on the kinematic terms alone (footprints,
                           # ranges, reference, accelerations, lean) before each conversion: a leaning start
 progress: true
+checkpoint_every: 5       # LM/Adam/L-BFGS iterations between saves of the conversion in progress to RUN_DIR/checkpoint.pt
+                          # (also saved on SIGTERM/SIGINT; 0: only finished stages); does not change the result
 paths: exact              # muscle paths inside the optimisation: exact, or polynomial (PolynomialPaths fitted around
                           # the captured motion: smooth where conditional path points make lengths jump, and
                           # faster); the reported numbers always come from the exact paths

@@ -13,6 +13,7 @@ import os
 import numpy as np
 import torch
 
+from ..dynamics.labels import coordinate_force_labels
 from .common import add_model_args, float_list, load, time_range
 
 
@@ -29,11 +30,6 @@ def add_parser(sub) -> None:
                    help="double-support split of the estimated ground wrench (com: the paper's rule)")
     p.add_argument("--out", required=True, help="output .sto")
     p.set_defaults(run=run)
-
-
-def coordinate_force_labels(model) -> list[str]:
-    return [c.name + ("_moment" if c.motion_type == "rotational" else "_force")
-            for c in model.spec.coordinates]
 
 
 def run(args) -> int:

@@ -1,141 +1,111 @@
-"""Effects: what changes between the motion the body performs and the one it must perform next
-(paper §3 step 2). An effect changes the body (muscle strength: injury, fatigue) or the world
-(gravity: slope, any vector; external loads: springs) — never the solver.
+"""The effect interface (paper §3 step 2): what changes between the motion the body performs and
+the one it must perform next. An effect changes the body (muscle strengths) or the world (gravity,
+external loads) — never the solver.
 
-Each effect is a plain mapping (a Hydra config node) with a ``name`` and its parameters; ``with``
-lists further effects to combine. :func:`apply_effects` applies them to a :class:`World` and a
-:class:`~torchmsk.muscle.hill.HillMuscles`; fatigue, which needs the motion's activation history,
-is driven by the pipeline and only validated here.
+An effect is a frozen dataclass of its parameters with a registered ``name``; its defaults live in
+``configs/effect/<name>.yaml`` (the Hydra group option) and nowhere else: the pipeline's config
+(:mod:`torchmsk.pipeline.config`) reads them, validates every value from the field's type and
+metadata (``ge``/``gt``/``le``/``lt`` bounds, ``choices``) and then calls :meth:`Effect.check`
+against the loaded model. A new effect is one Python file with a :func:`register_effect` class and
+one YAML file.
 """
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
 from dataclasses import dataclass, field
+from pathlib import Path
+from typing import ClassVar
 
 import torch
 from torch import nn
 
-from .dynamics.loads import Spring
-from .dynamics.rnea import BodyLoads
-from .errors import ConfigError
-from .muscle.hill import select_muscles
+from ..data import config_dir
+from ..dynamics.rnea import BodyLoads
+from ..errors import ConfigError
 
-__all__ = ["World", "apply_effects", "effect_list", "EFFECTS"]
+__all__ = ["Body", "World", "Outcome", "Effect", "register_effect", "effect_class", "EFFECTS", "blend",
+           "coordinate_ranges"]
 
-EFFECTS = ("none", "injury", "slope", "spring", "gravity", "fatigue")
+EFFECTS: dict[str, type["Effect"]] = {}
 
-_KEYS = {
-    "none": set(),
-    "injury": {"strength", "side", "muscles", "pattern"},
-    "slope": {"angle_deg", "direction"},
-    "spring": {"body", "point", "anchor", "stiffness", "rest_length"},
-    "gravity": {"vector"},
-    "fatigue": {"repetitions", "rest", "model", "criterion", "save"},
-}
+
+@dataclass
+class Body:
+    """The body an effect may change: the model and its muscles (strengths)."""
+    model: object
+    muscles: object                   # HillMuscles
 
 
 @dataclass
 class World:
-    """The environment of a conversion: gravity and external loads (modules -> BodyLoads)."""
+    """The environment of a conversion: gravity ``(3,)``, external loads (modules → BodyLoads),
+    and where the motion is: the ground plane and the model's kinematics at the motion's first
+    frame (for loads placed relative to the motion; None where unknown)."""
     gravity: torch.Tensor
     loads: list = field(default_factory=list)
+    ground: object = None             # GroundPlane
+    start: object = None              # Kinematics of frame 0
 
 
-def effect_list(effect: Mapping) -> list[dict]:
-    """The effect and the ones it combines (``with``), as plain dicts, validated."""
-    first = {k: v for k, v in dict(effect).items() if k != "with"}
-    out = [first] + [dict(e) for e in (effect.get("with") or [])]
-    for e in out:
-        name = e.get("name")
-        if name not in EFFECTS:
-            raise ConfigError(f"effect.name={name!r}; the effects are {', '.join(EFFECTS)}")
-        unknown = set(e) - {"name"} - _KEYS[name]
-        if unknown:
-            raise ConfigError(f"effect {name!r} has no parameter(s) {sorted(unknown)}; it takes "
-                              f"{sorted(_KEYS[name])}")
-    if sum(e["name"] == "fatigue" for e in out) > 1:
-        raise ConfigError("only one fatigue effect can be combined")
-    return [e for e in out if e["name"] != "none"]
+@dataclass
+class Outcome:
+    """A conversion with the body and world it was made for (what :meth:`Effect.metrics` compares)."""
+    conversion: object                # torchmsk.optim.converter.Conversion
+    body: Body
+    world: World
 
 
-def _vector(value, key: str) -> list[float]:
-    try:
-        v = [float(x) for x in value]
-    except (TypeError, ValueError):
-        raise ConfigError(f"{key} must be three numbers, got {value!r}") from None
-    if len(v) != 3 or not all(math.isfinite(x) for x in v):
-        raise ConfigError(f"{key} must be three finite numbers, got {value!r}")
-    return v
+class Effect:
+    """Base of the effects: a frozen dataclass of parameters with a registered ``name``."""
+    name: ClassVar[str]
+
+    @classmethod
+    def config_file(cls) -> Path:
+        """The YAML file that holds the defaults of this effect's parameters."""
+        return config_dir() / "effect" / f"{cls.name}.yaml"
+
+    def check(self, model, key: str) -> None:
+        """Check names and values against the loaded model (before any optimisation); ``key``:
+        the config key of this effect (``effect``, ``effect.with[0]``) for the messages."""
+
+    def validate(self, key: str) -> None:
+        """Checks between parameters (after each value was validated on its own)."""
+
+    def apply(self, body: Body, world: World) -> str:
+        """Change the body and/or the world in place; returns a one-line description."""
+        raise NotImplementedError
+
+    def metrics(self, base: Outcome, result: Outcome) -> dict:
+        """The effect's measurable change from the unmodified conversion ``base``."""
+        return {}
 
 
-def slope_gravity(gravity: torch.Tensor, angle_deg: float, direction) -> torch.Tensor:
-    """Gravity for walking up a slope of ``angle_deg`` along ``direction`` on the unchanged ground:
-    g' = |g| (−sin θ d − cos θ u), u the up direction (−g/|g|), d the walking direction made
-    horizontal."""
-    g = gravity
-    up = -g / g.norm()
-    d = torch.as_tensor(direction, dtype=g.dtype, device=g.device)
-    d = d - (d @ up) * up
-    if d.norm() < 1e-9:
-        raise ConfigError("slope direction is vertical; give a horizontal walking direction")
-    d = d / d.norm()
-    th = math.radians(angle_deg)
-    return g.norm() * (-math.sin(th) * d - math.cos(th) * up)
+def register_effect(cls: type[Effect]) -> type[Effect]:
+    """Register an effect class by its ``name`` (a class decorator)."""
+    name = getattr(cls, "name", None)
+    if not isinstance(name, str) or not name or name == "none":
+        raise ConfigError(f"{cls.__name__}: an effect needs a name other than 'none'")
+    if name in EFFECTS and EFFECTS[name].__qualname__ != cls.__qualname__:
+        raise ConfigError(f"effect {name!r} is registered twice ({EFFECTS[name].__name__}, {cls.__name__})")
+    EFFECTS[name] = cls
+    return cls
 
 
-def apply_effects(effects: list[dict], model, muscles, world: World, *, kin0=None, plane=None) -> list[str]:
-    """Apply non-fatigue effects; returns a one-line description of each.
+def effect_class(name, key: str = "effect.name") -> type[Effect]:
+    if name not in EFFECTS:
+        raise ConfigError(f"{key}={name!r}; the effects are none, {', '.join(sorted(EFFECTS))}")
+    return EFFECTS[name]
 
-    Args:
-        kin0: the model's kinematics at the motion's first frame (for spring anchors placed
-            relative to the motion); plane: the ground plane (same).
-    """
-    said = []
-    for e in effects:
-        name = e["name"]
-        if name == "injury":
-            strength = float(e.get("strength", 0.2))
-            idx = select_muscles(muscles.names, e.get("muscles") or [], e.get("pattern"), e.get("side"))
-            if not idx:
-                raise ConfigError("effect injury selects no muscle: give side, muscles or pattern")
-            current = muscles.strength[idx]
-            muscles.set_strength(current * strength, idx)
-            said.append(f"injury: {len(idx)} muscles at {strength:g} of their peak force")
-        elif name == "slope":
-            angle = float(e.get("angle_deg", 30.0))
-            if not -89.0 < angle < 89.0:
-                raise ConfigError(f"slope angle_deg must be within (-89, 89), got {angle}")
-            world.gravity = slope_gravity(world.gravity, angle, _vector(e.get("direction", [1, 0, 0]),
-                                                                       "effect.direction"))
-            said.append(f"slope: {angle:g} degrees (gravity {world.gravity.tolist()})")
-        elif name == "gravity":
-            world.gravity = torch.tensor(_vector(e.get("vector"), "effect.vector"),
-                                         dtype=world.gravity.dtype, device=world.gravity.device)
-            said.append(f"gravity: {world.gravity.tolist()}")
-        elif name == "spring":
-            body = str(e.get("body", "talus_r"))
-            point = _vector(e.get("point", [0.0, 0.0, 0.0]), "effect.point")
-            anchor = e.get("anchor", "below_start")
-            spring = Spring(model, body, point, (0.0, 0.0, 0.0), float(e.get("stiffness", 300.0)),
-                            float(e.get("rest_length", 0.0)))
-            if isinstance(anchor, str):
-                if anchor != "below_start" or kin0 is None or plane is None:
-                    raise ConfigError(f"effect.anchor={anchor!r}: give [x, y, z] or below_start")
-                x0 = spring.position(kin0).reshape(-1, 3)[0]
-                spring.anchor.copy_(x0 - plane.height(x0) * plane.normal)
-            else:
-                spring.anchor.copy_(torch.tensor(_vector(anchor, "effect.anchor"), dtype=model.dtype))
-            world.loads.append(spring)
-            said.append(f"spring: {spring.stiffness:g} N/m from {body} to {spring.anchor.tolist()}")
-        elif name == "fatigue":
-            reps = int(e.get("repetitions", 50))
-            if reps < 1:
-                raise ConfigError(f"fatigue repetitions must be >= 1, got {reps}")
-            if float(e.get("rest", 0.0)) < 0:
-                raise ConfigError("fatigue rest must be >= 0 s")
-            said.append(f"fatigue: {reps} repetitions, {e.get('model', 'giat')} model")
-    return said
+
+def coordinate_ranges(base: Outcome, result: Outcome, names) -> dict:
+    """Each named coordinate's range of motion (deg) in ``base`` and ``result``."""
+    model = base.body.model
+
+    def span(conv, name):
+        v = conv.q[:, model.coordinate_index[name]]
+        return float((v.max() - v.min()) * 180.0 / math.pi)
+    return {f"{n}_range_deg": {"base": span(base.conversion, n), "effect": span(result.conversion, n)}
+            for n in names if n in model.coordinate_index}
 
 
 class _ScaledLoad(nn.Module):
@@ -152,9 +122,9 @@ class _ScaledLoad(nn.Module):
 
 def blend(base_world: World, world: World, base_strength: torch.Tensor, strength: torch.Tensor,
           fraction: float) -> tuple[World, torch.Tensor]:
-    """The world and muscle strengths a ``fraction`` of the way from the base to the effect — the
-    steps of a continuation that applies a strong effect gradually: gravity turns (and scales)
-    from the base's to the effect's, strengths move linearly, external loads scale."""
+    """The world and muscle strengths ``(M,)`` a ``fraction`` of the way from the base to the
+    effect — the steps of a continuation that applies a strong effect gradually: gravity turns
+    (and scales) from the base's to the effect's, strengths move linearly, external loads scale."""
     lam = float(fraction)
     g0, g1 = base_world.gravity, world.gravity
     n0, n1 = g0.norm(), g1.norm()
@@ -170,4 +140,4 @@ def blend(base_world: World, world: World, base_strength: torch.Tensor, strength
             g = (torch.sin((1 - lam) * theta) * u0 + torch.sin(lam * theta) * u1) / torch.sin(theta) * magnitude
     loads = [_ScaledLoad(l, lam) for l in world.loads if not any(l is b for b in base_world.loads)]
     loads = list(base_world.loads) + loads
-    return World(g, loads), (1 - lam) * base_strength + lam * strength
+    return World(g, loads, world.ground, world.start), (1 - lam) * base_strength + lam * strength

@@ -31,35 +31,37 @@ from .trajectory import BSplineTrajectory
 __all__ = ["ConvertSettings", "Conversion", "MotionConverter", "feasibility_metrics"]
 
 
-@dataclass
+@dataclass(frozen=True)
 class ConvertSettings:
-    """Optimisation settings (the ``optim`` config group)."""
-    adam_steps: int = 0                 # Adam steps first
-    adam_lr: float = 2e-3
-    lm_steps: int = 60                  # then Levenberg–Marquardt iterations
-    lm_damping: float = 1e-3            # its initial damping (relative to the Gauss–Newton diagonal)
-    lbfgs_steps: int = 0                # then L-BFGS
-    lbfgs_history: int = 20
-    footprint_weight: float = 1e5       # (N·m)² per m² of footprint drift (and of swing depth below ground), per contact point
-    tracking_weight: float = 10.0       # (N·m)² per rad² (or m²) away from the reference
-    acceleration_weight: float = 1e-3   # (N·m)² per (rad/s²)² of acceleration away from the reference
-    limit_weight: float = 1e5           # (N·m)² per rad² beyond a coordinate's range
-    time_weight: float = 1e4            # (N·m)² per relative change² of the duration
-    free_end_time: bool = True
-    translation_scale: float = 0.1      # m of a translation per rad of a rotation in the variables
-    target_tau_ext_rms: float = 0.5     # stop early once all three targets are met
-    target_balance_rms: float = 0.5
-    target_inside: float = 0.995
-    inside_tolerance: float = 1e-3      # m: a ZMP this close to the support polygon counts as inside
-    friction_coefficient: float = 0.0   # μ > 0: a ground force outside the friction cone |f_t| <= μ f_n costs
-                                        # like a pulling force (0: no friction limit, the paper's ground)
-    lean_weight: float = 0.0            # (N·m)² per m² of the centre of mass's ground point along the world's
-                                        # gravity away from the reference's along the model's own gravity
+    """Optimisation settings (the ``optim`` config group). Their defaults are those of
+    ``configs/optim/default.yaml`` (:func:`torchmsk.pipeline.config.default_settings`); the
+    metadata give each value's range (checked where the config is parsed)."""
+    adam_steps: int = field(metadata={"ge": 0})            # Adam steps first
+    adam_lr: float = field(metadata={"gt": 0.0})
+    lm_steps: int = field(metadata={"ge": 0})              # then Levenberg–Marquardt iterations
+    lm_damping: float = field(metadata={"gt": 0.0})        # its initial damping (relative to the Gauss–Newton diagonal)
+    lbfgs_steps: int = field(metadata={"ge": 0})           # then L-BFGS
+    lbfgs_history: int = field(metadata={"ge": 1})
+    footprint_weight: float = field(metadata={"ge": 0.0})  # (N·m)² per m² of footprint drift (and of swing depth below ground), per contact point
+    tracking_weight: float = field(metadata={"ge": 0.0})   # (N·m)² per rad² (or m²) away from the reference
+    acceleration_weight: float = field(metadata={"ge": 0.0})  # (N·m)² per (rad/s²)² of acceleration away from the reference
+    limit_weight: float = field(metadata={"ge": 0.0})      # (N·m)² per rad² beyond a coordinate's range
+    time_weight: float = field(metadata={"ge": 0.0})       # (N·m)² per relative change² of the duration
+    free_end_time: bool
+    translation_scale: float = field(metadata={"gt": 0.0})  # m of a translation per rad of a rotation in the variables
+    target_tau_ext_rms: float = field(metadata={"ge": 0.0})  # stop early once all three targets are met
+    target_balance_rms: float = field(metadata={"ge": 0.0})
+    target_inside: float = field(metadata={"ge": 0.0, "le": 1.0})
+    inside_tolerance: float = field(metadata={"ge": 0.0})  # m: a ZMP this close to the support polygon counts as inside
+    friction_coefficient: float = field(metadata={"ge": 0.0})  # μ > 0: a ground force outside the friction cone
+                                        # |f_t| <= μ f_n costs like a pulling force (0: no friction limit, the paper's ground)
+    lean_weight: float = field(metadata={"ge": 0.0})       # (N·m)² per m² of the centre of mass's ground point along the
+                                        # world's gravity away from the reference's along the model's own gravity
                                         # (0: off; a rotated gravity, a slope, then asks for the lean it needs)
-    lean_start_steps: int = 0           # with lean_weight > 0: L-BFGS iterations on the kinematic residuals alone
-                                        # (footprints, ranges, reference, accelerations, lean) before the
+    lean_start_steps: int = field(metadata={"ge": 0})      # with lean_weight > 0: L-BFGS iterations on the kinematic
+                                        # residuals alone (footprints, ranges, reference, accelerations, lean) before the
                                         # optimisation: a leaning initial guess (0: off)
-    progress: bool = True
+    progress: bool = field(metadata={"hash": False})
 
 
 @dataclass
@@ -108,12 +110,12 @@ class MotionConverter:
 
     Args:
         feasibility: the feasibility module.
-        settings: :class:`ConvertSettings`.
+        settings: :class:`ConvertSettings` (the shipped ones: :func:`torchmsk.pipeline.config.default_settings`).
     """
 
-    def __init__(self, feasibility: Feasibility, settings: ConvertSettings | None = None):
+    def __init__(self, feasibility: Feasibility, settings: ConvertSettings):
         self.feasibility = feasibility
-        self.settings = settings or ConvertSettings()
+        self.settings = settings
         m = feasibility.model
         self._lo = m.range_lo
         self._hi = m.range_hi
@@ -328,9 +330,20 @@ class MotionConverter:
             out.append(step[n].reshape(()))
         return out
 
+    def _warm_start(self) -> dict:
+        """The feasibility module's warm starts (the last QP forces and fibre lengths): the next
+        evaluation starts from them, so an exact continuation needs them too."""
+        return {k: getattr(self.feasibility, k, None) for k in _WARM}
+
+    def _set_warm_start(self, warm: dict | None) -> None:
+        for k in _WARM:
+            if hasattr(self.feasibility, k):
+                setattr(self.feasibility, k, None if warm is None else warm.get(k))
+
     def convert(self, times, q_init: torch.Tensor, q_ref: torch.Tensor, contact: torch.Tensor,
                 footprints: torch.Tensor, *, knot_spacing: float = 0.05,
-                trajectory: BSplineTrajectory | None = None, label: str = "convert") -> Conversion:
+                trajectory: BSplineTrajectory | None = None, label: str = "convert",
+                resume: dict | None = None, checkpoint=None) -> Conversion:
         """Convert a motion.
 
         Args:
@@ -340,6 +353,15 @@ class MotionConverter:
             contact: ``(T, K)`` bool contact of the contact points (held fixed).
             footprints: ``(T, K, 3)`` where the contact points must stay while in contact.
             trajectory: continue from this trajectory instead of fitting ``q_init``.
+            resume: a state that ``checkpoint`` was given by an interrupted conversion of the same
+                inputs and settings: the conversion continues from it exactly (same iterations,
+                same result as if it had not been interrupted).
+            checkpoint: called after every iteration as ``checkpoint(state)`` with a function
+                that returns the conversion's state (trajectory, optimiser state, damping, best
+                value, history, warm starts); the caller decides when to build and keep it.
+
+        The final motion is evaluated from cold warm starts, so a conversion's reported terms equal
+        a fresh evaluation of its trajectory (what a resumed run computes).
         """
         s = self.settings
         t0 = time.perf_counter()
@@ -348,123 +370,240 @@ class MotionConverter:
                                                    scale=torch.where(self._rot, 1.0, s.translation_scale).to(q_init.dtype))
         if not s.free_end_time:
             traj.log_duration.requires_grad_(False)
-        tf_ref = float(times[-1])
         contact = contact.bool()
         with torch.no_grad():  # the reference's accelerations, from its own spline fit
             qdd_ref = BSplineTrajectory.fit(times, q_ref, knot_spacing=knot_spacing)()[2]
-        params = [p for p in traj.parameters() if p.requires_grad]
-        if params and s.lean_weight > 0 and s.lean_start_steps > 0 and (s.adam_steps or s.lm_steps or s.lbfgs_steps):
-            self.lean_start(traj, q_ref, contact, footprints, qdd_ref)
-        history: list[dict] = []
-        with torch.no_grad():
-            total0, J0, terms0, *_ = self.objective(traj, q_ref, contact, footprints, tf_ref, qdd_ref)
-        bar = None
-        if s.progress:
-            from tqdm import tqdm
-            bar = tqdm(total=s.adam_steps + s.lm_steps + s.lbfgs_steps, desc=label, unit="it", leave=False)
-
-        def record(total, J, terms, times_, stage):
-            m = feasibility_metrics(terms, contact, times_.detach(), s.inside_tolerance)
-            history.append({"iteration": len(history), "stage": stage, "objective": float(total), **m})
-            if bar is not None:
-                bar.set_postfix(J=f"{m['J']:.3g}", tau_ext=f"{m['tau_ext_rms']:.2f}",
-                                s=f"{m['balance_rms']:.2f}", inside=f"{m['zmp_inside_fraction']:.2f}")
-                bar.update(1)
-            return m
-
-        def done(m):
-            return (m["tau_ext_rms"] <= s.target_tau_ext_rms and m["balance_rms"] <= s.target_balance_rms
-                    and m["zmp_inside_fraction"] >= s.target_inside and m["J"] <= 0.01 * float(J0))
-
-        stop = False
-        best_value, best = float(total0), [p.detach().clone() for p in params]
-
-        def keep_best(value):
-            nonlocal best_value, best
-            if math.isfinite(value) and value < best_value:
-                best_value, best = value, [p.detach().clone() for p in params]
-        if params and s.adam_steps:
-            opt = torch.optim.Adam(params, lr=s.adam_lr)
-            # a short warm-up, then a cosine decay: large early steps would jolt the accelerations
-            sched = (torch.optim.lr_scheduler.OneCycleLR(
-                opt, max_lr=s.adam_lr, total_steps=s.adam_steps, pct_start=max(0.1, 2.5 / s.adam_steps),
-                final_div_factor=20.0) if s.adam_steps >= 5 else None)
-            for _ in range(s.adam_steps):
-                opt.zero_grad()
-                total, J, terms, *_rest, times_ = self.objective(traj, q_ref, contact, footprints, tf_ref, qdd_ref)
-                keep_best(float(total.detach()))  # the parameters that gave this value
-                total.backward()
-                opt.step()
-                if sched is not None:
-                    sched.step()
-                if done(record(total.detach(), J.detach(), terms, times_, "adam")):
-                    stop = True
-                    break
-        if params and s.lm_steps and not stop:
-            damping = s.lm_damping
+        run = _Run(self, traj, q_ref, contact, footprints, float(times[-1]), qdd_ref, label, checkpoint)
+        steps = s.adam_steps + s.lm_steps + s.lbfgs_steps
+        if resume is not None:
+            run.restore(resume)
+        else:
+            if run.params and s.lean_weight > 0 and s.lean_start_steps > 0 and steps:
+                self.lean_start(traj, q_ref, contact, footprints, qdd_ref)
+            self._set_warm_start(None)
             with torch.no_grad():
-                current = float(self.objective(traj, q_ref, contact, footprints, tf_ref, qdd_ref)[0])
-            for _ in range(s.lm_steps):
-                H, g = self._gauss_newton_system(traj, q_ref, contact, footprints, tf_ref, qdd_ref)
-                saved = [p.detach().clone() for p in params]
-                accepted = None
-                while damping < 1e10:
-                    with torch.no_grad():
-                        for p, p0, dp in zip(params, saved, self._lm_step(traj, H, g, damping)):
-                            p.copy_(p0 + dp)
-                        trial = self.objective(traj, q_ref, contact, footprints, tf_ref, qdd_ref)
-                    value = float(trial[0])
-                    if math.isfinite(value) and value < current:
-                        accepted = trial
-                        damping = max(damping / 3.0, 1e-9)
-                        break
-                    damping *= 4.0
-                if accepted is None:        # no decrease at any damping: a (local) minimum
-                    with torch.no_grad():
-                        for p, p0 in zip(params, saved):
-                            p.copy_(p0)
-                    break
-                total, J, terms, *_rest, times_ = accepted
-                improvement = (current - float(total)) / max(current, 1e-300)
-                current = float(total)
-                keep_best(current)
-                if done(record(total, J, terms, times_, "lm")):
-                    stop = True
-                    break
-                if improvement < 1e-6:
-                    break
-        if params and s.lbfgs_steps and not stop:
-            opt = torch.optim.LBFGS(params, lr=1.0, max_iter=1, history_size=s.lbfgs_history,
-                                    line_search_fn="strong_wolfe")
-            for _ in range(s.lbfgs_steps):
-                state = {}
-
-                def closure():
-                    opt.zero_grad()
-                    total, J, terms, *_rest, times_ = self.objective(traj, q_ref, contact, footprints, tf_ref, qdd_ref)
-                    total.backward()
-                    for p in params:  # L-BFGS flattens gradients with view()
-                        p.grad = p.grad.contiguous()
-                    state.update(total=total.detach(), J=J.detach(), terms=terms, times=times_)
-                    return total
-                try:
-                    opt.step(closure)
-                except ValueError:       # a line-search trial left the feasible domain (NaN)
-                    break
-                value = float(state["total"])
-                if not math.isfinite(value):
-                    break
-                keep_best(value)
-                m = record(state["total"], state["J"], state["terms"], state["times"], "lbfgs")
-                if done(m):
-                    break
+                initial = run.objective()
+            run.start(float(initial[0]), float(initial[1]))
+        if s.progress and steps:
+            from tqdm import tqdm
+            run.bar = tqdm(total=steps, desc=label, unit="it", leave=False, initial=len(run.history))
+        for phase in _PHASES:
+            if run.stop or not run.params:
+                break
+            if run.resumed_phase is None or _PHASES.index(phase) >= _PHASES.index(run.resumed_phase):
+                getattr(self, f"_{phase}")(run)
         with torch.no_grad():            # the best parameters seen (optimisers may end worse)
-            for p, b in zip(params, best):
+            for p, b in zip(run.params, run.best):
                 p.copy_(b)
-        if bar is not None:
-            bar.close()
-        with torch.no_grad():
-            total, J, terms, q, qd, qdd, times_ = self.objective(traj, q_ref, contact, footprints, tf_ref, qdd_ref)
+        if run.bar is not None:
+            run.bar.close()
+        if steps == 0 and resume is None:    # nothing moved: the first (cold) evaluation is the last
+            total, J, terms, q, qd, qdd, times_ = initial
+        else:
+            self._set_warm_start(None)
+            with torch.no_grad():
+                total, J, terms, q, qd, qdd, times_ = run.objective()
         metrics = feasibility_metrics(terms, contact, times_, s.inside_tolerance)
-        return Conversion(traj, times_, q, qd, qdd, terms, float(J0), float(J), float(total0),
-                          float(total), len(history), time.perf_counter() - t0, history, metrics)
+        return Conversion(traj, times_, q, qd, qdd, terms, run.J0, float(J), run.total0,
+                          float(total), len(run.history), run.elapsed + time.perf_counter() - t0,
+                          run.history, metrics)
+
+    def _adam(self, run: "_Run") -> None:
+        """Adam steps with a short warm-up, then a cosine decay (large early steps would jolt the
+        accelerations)."""
+        s = self.settings
+        if not s.adam_steps:
+            return
+        opt = torch.optim.Adam(run.params, lr=s.adam_lr)
+        sched = (torch.optim.lr_scheduler.OneCycleLR(
+            opt, max_lr=s.adam_lr, total_steps=s.adam_steps, pct_start=max(0.1, 2.5 / s.adam_steps),
+            final_div_factor=20.0) if s.adam_steps >= 5 else None)
+        first = 0
+        if (r := run.resumed("adam")) is not None:
+            opt.load_state_dict(r["optimizer"])
+            if sched is not None:
+                sched.load_state_dict(r["scheduler"])
+            first = r["step"]
+        for k in range(first, s.adam_steps):
+            opt.zero_grad()
+            total, J, terms, *_rest, times_ = run.objective()
+            run.keep_best(float(total.detach()))  # the parameters that gave this value
+            total.backward()
+            opt.step()
+            if sched is not None:
+                sched.step()
+            run.stop = run.done(run.record(total.detach(), J.detach(), terms, times_, "adam"))
+            run.iterated("adam", s.adam_steps if run.stop else k + 1, optimizer=opt.state_dict(),
+                         scheduler=None if sched is None else sched.state_dict())
+            if run.stop:
+                return
+
+    def _lm(self, run: "_Run") -> None:
+        """Levenberg–Marquardt iterations: a step is accepted when it lowers the objective (the
+        damping then shrinks by 3, else grows by 4 and the step is tried again); the stage ends
+        at a (local) minimum, on a relative improvement below 1e-6 or once feasible."""
+        s = self.settings
+        if not s.lm_steps:
+            return
+        params = run.params
+        if (r := run.resumed("lm")) is not None:
+            damping, current, first = r["damping"], r["current"], r["step"]
+        else:
+            damping, first = s.lm_damping, 0
+            with torch.no_grad():
+                current = float(run.objective()[0])
+        for k in range(first, s.lm_steps):
+            H, g = self._gauss_newton_system(run.traj, run.q_ref, run.contact, run.footprints, run.tf_ref,
+                                             run.qdd_ref)
+            saved = [p.detach().clone() for p in params]
+            accepted = None
+            while damping < 1e10:
+                with torch.no_grad():
+                    for p, p0, dp in zip(params, saved, self._lm_step(run.traj, H, g, damping)):
+                        p.copy_(p0 + dp)
+                    trial = run.objective()
+                value = float(trial[0])
+                if math.isfinite(value) and value < current:
+                    accepted = trial
+                    damping = max(damping / 3.0, 1e-9)
+                    break
+                damping *= 4.0
+            if accepted is None:        # no decrease at any damping: a (local) minimum
+                with torch.no_grad():
+                    for p, p0 in zip(params, saved):
+                        p.copy_(p0)
+                return
+            total, J, terms, *_rest, times_ = accepted
+            improvement = (current - float(total)) / max(current, 1e-300)
+            current = float(total)
+            run.keep_best(current)
+            run.stop = run.done(run.record(total, J, terms, times_, "lm"))
+            last = run.stop or improvement < 1e-6
+            run.iterated("lm", s.lm_steps if last else k + 1, damping=damping, current=current)
+            if last:
+                return
+
+    def _lbfgs(self, run: "_Run") -> None:
+        """L-BFGS iterations (strong-Wolfe line search) through autograd."""
+        s = self.settings
+        if not s.lbfgs_steps:
+            return
+        params = run.params
+        opt = torch.optim.LBFGS(params, lr=1.0, max_iter=1, history_size=s.lbfgs_history,
+                                line_search_fn="strong_wolfe")
+        first = 0
+        if (r := run.resumed("lbfgs")) is not None:
+            opt.load_state_dict(r["optimizer"])
+            first = r["step"]
+        for k in range(first, s.lbfgs_steps):
+            state = {}
+
+            def closure():
+                opt.zero_grad()
+                total, J, terms, *_rest, times_ = run.objective()
+                total.backward()
+                for p in params:  # L-BFGS flattens gradients with view()
+                    p.grad = p.grad.contiguous()
+                state.update(total=total.detach(), J=J.detach(), terms=terms, times=times_)
+                return total
+            try:
+                opt.step(closure)
+            except ValueError:       # a line-search trial left the feasible domain (NaN)
+                return
+            value = float(state["total"])
+            if not math.isfinite(value):
+                return
+            run.keep_best(value)
+            last = run.done(run.record(state["total"], state["J"], state["terms"], state["times"], "lbfgs"))
+            run.iterated("lbfgs", s.lbfgs_steps if last else k + 1, optimizer=opt.state_dict())
+            if last:
+                return
+
+
+_PHASES = ("adam", "lm", "lbfgs")
+_WARM = ("_x0", "_fibers")
+
+
+def cpu_state(x):
+    """Tensors (in nested containers) detached and copied to the CPU: a checkpoint's state."""
+    if isinstance(x, torch.Tensor):
+        return x.detach().cpu().clone()
+    if isinstance(x, dict):
+        return {k: cpu_state(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return type(x)(cpu_state(v) for v in x)
+    return x
+
+
+class _Run:
+    """One conversion in progress: its inputs, the best parameters seen, the history and the
+    stopping test, shared by the three optimiser stages; :meth:`state` and :meth:`restore` make
+    it resumable."""
+
+    def __init__(self, converter: MotionConverter, traj, q_ref, contact, footprints, tf_ref, qdd_ref,
+                 label, checkpoint):
+        self.converter, self.traj = converter, traj
+        self.q_ref, self.contact, self.footprints, self.tf_ref, self.qdd_ref = q_ref, contact, footprints, tf_ref, qdd_ref
+        self.label, self.checkpoint = label, checkpoint
+        self.params = [p for p in traj.parameters() if p.requires_grad]
+        self.history: list[dict] = []
+        self.stop, self.bar, self.elapsed = False, None, 0.0
+        self.resumed_phase, self._resume, self._t0 = None, None, time.perf_counter()
+
+    def objective(self):
+        return self.converter.objective(self.traj, self.q_ref, self.contact, self.footprints, self.tf_ref,
+                                        self.qdd_ref)
+
+    def start(self, total0: float, J0: float) -> None:
+        self.total0, self.J0 = total0, J0
+        self.best_value, self.best = total0, [p.detach().clone() for p in self.params]
+
+    def keep_best(self, value: float) -> None:
+        if math.isfinite(value) and value < self.best_value:
+            self.best_value, self.best = value, [p.detach().clone() for p in self.params]
+
+    def record(self, total, J, terms, times_, stage) -> dict:
+        s = self.converter.settings
+        m = feasibility_metrics(terms, self.contact, times_.detach(), s.inside_tolerance)
+        self.history.append({"iteration": len(self.history), "stage": stage, "objective": float(total), **m})
+        if self.bar is not None:
+            self.bar.set_postfix(J=f"{m['J']:.3g}", tau_ext=f"{m['tau_ext_rms']:.2f}",
+                                 s=f"{m['balance_rms']:.2f}", inside=f"{m['zmp_inside_fraction']:.2f}")
+            self.bar.update(1)
+        return m
+
+    def done(self, m: dict) -> bool:
+        s = self.converter.settings
+        return (m["tau_ext_rms"] <= s.target_tau_ext_rms and m["balance_rms"] <= s.target_balance_rms
+                and m["zmp_inside_fraction"] >= s.target_inside and m["J"] <= 0.01 * self.J0)
+
+    def resumed(self, phase: str) -> dict | None:
+        """The resumed state if the conversion was interrupted in ``phase`` (once)."""
+        if self._resume is None or self.resumed_phase != phase:
+            return None
+        r, self._resume = self._resume, None
+        return r
+
+    def iterated(self, phase: str, step: int, **optimizer) -> None:
+        """An iteration is done: offer the state (``step``: the phase's next iteration)."""
+        if self.checkpoint is not None:
+            self.checkpoint(lambda: self.state(phase, step, optimizer))
+
+    def state(self, phase: str, step: int, optimizer: dict) -> dict:
+        return cpu_state({"label": self.label, "trajectory": self.traj.state_dict(), "phase": phase, "step": step,
+                     "stop": self.stop, "J0": self.J0, "total0": self.total0, "best_value": self.best_value,
+                     "best": self.best, "history": [dict(h) for h in self.history],
+                     "warm": self.converter._warm_start(),
+                     "elapsed": self.elapsed + time.perf_counter() - self._t0, **optimizer})
+
+    def restore(self, state: dict) -> None:
+        traj, device = self.traj, self.traj.delta.device
+        traj.load_state_dict(state["trajectory"])
+        self.start(state["total0"], state["J0"])
+        self.best_value = state["best_value"]
+        self.best = [b.to(device) for b in state["best"]]
+        self.history = [dict(h) for h in state["history"]]
+        self.stop, self.elapsed = state["stop"], state["elapsed"]
+        self.converter._set_warm_start({k: None if v is None else v.to(device)
+                                        for k, v in state["warm"].items()})
+        self.resumed_phase, self._resume = state["phase"], state
