@@ -1,3 +1,7 @@
-"""Physical-plausibility metrics of motions (joint positions or model motions), with their published
-definitions: :mod:`.plausibility`."""
+"""Metrics of motions (joint positions or model motions), with their published definitions:
+physical plausibility (:mod:`.plausibility`)."""
 from __future__ import annotations
+
+from .plausibility import JOINT_METRICS, MODEL_METRICS, joint_metrics, model_metrics
+
+__all__ = ["joint_metrics", "model_metrics", "JOINT_METRICS", "MODEL_METRICS"]
