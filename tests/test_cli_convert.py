@@ -56,6 +56,14 @@ def test_cfg_job_prints_the_composed_config_and_runs_nothing(tmp_path):
     assert not run_dir.exists()
 
 
+def test_conflicting_hydra_flags_are_a_usage_error(tmp_path):
+    r = _torchmsk("convert", "effect=injury", "-m", "effect.strength=0.2,0.4", "--cfg", "job",
+                  f"hydra.sweep.dir={tmp_path / 'sweep'}")
+    assert r.returncode == 1
+    assert r.stderr.startswith("torchmsk convert: error:") and "Only one of" in r.stderr
+    assert not (tmp_path / "sweep").exists()
+
+
 def test_two_job_sweep_writes_both_runs_and_the_summary(data_root, tmp_path):
     sweep = tmp_path / "sweep"
     # -m after an override, as a user types it

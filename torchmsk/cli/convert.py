@@ -17,9 +17,11 @@ failed.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 from ..data import config_dir
+from ..errors import ConfigError
 
 
 def add_parser(sub) -> None:
@@ -43,6 +45,10 @@ def run(args) -> int:
     sys.argv = ["torchmsk convert", *hydra_argv(args.overrides)]
     try:
         _main()   # Hydra's own errors and a sweep with failed jobs exit (SystemExit) from here
+    except ValueError as e:  # Hydra's check of its flags (e.g. -m with --cfg) runs outside its reporting
+        if os.environ.get("HYDRA_FULL_ERROR") == "1":
+            raise
+        raise ConfigError(f"{' '.join(args.overrides)}: {e}") from None
     finally:
         sys.argv = argv
     return status["code"]
