@@ -10,12 +10,18 @@ scaled model every body's mass, mass centre and inertia, every joint frame's tra
 base body, every marker's body and location, every muscle's optimal fibre and tendon slack length,
 every wrap object's translation and size, and the static pose the MarkerPlacer's IK found.
 
+It also writes ``tests/data/opensim/rajagopal_scale_tool.json``: ScaleTool with a manual
+``ScaleSet`` (``<ScaleSet file="scaleSet_applied_walk.xml"/>``, the Rajagopal pipeline's applied
+factors: non-uniform on the pelvis and feet, which carry wrap cylinders and ellipsoids),
+``preserve_mass_distribution`` false, no subject mass, no MarkerPlacer, on the generic
+``Models/Rajagopal/Rajagopal2016.osim`` — the same description of the scaled model.
+
 Note what it shows about ``OutputReference/subject01_simbody.osim``: OpenSim 4.6 scales optimal
 fibre and tendon slack lengths (``Muscle::postScale``), the shipped reference (written by an older
 OpenSim) keeps the generic values.
 
-``--check FILE.osim`` (a model written by ``torchmsk scale``): loads it with OpenSim 4.6
-(``Model`` + ``initSystem``) and writes ``tests/data/opensim/subject01_scale_tool_check.json``:
+``--check FILE.osim [--case rajagopal]`` (a model written by ``torchmsk scale``): loads it with
+OpenSim 4.6 (``Model`` + ``initSystem``) and writes ``tests/data/opensim/<case>_scale_tool_check.json``:
 that it loaded, its OpenSim version and the largest differences from OpenSim's own ScaleTool
 output (masses, marker locations, muscle lengths, joint frames, path lengths at the default pose).
 
@@ -59,6 +65,34 @@ def run_scale_tool(root: Path, work: Path) -> Path:
     return work / "subject01_simbody.osim"
 
 
+RAJAGOPAL_SETUP = """<?xml version="1.0" encoding="UTF-8" ?>
+<OpenSimDocument Version="40000"><ScaleTool name="rajagopal_manual">
+  <mass>-1</mass>
+  <GenericModelMaker><model_file>Rajagopal2016.osim</model_file></GenericModelMaker>
+  <ModelScaler>
+    <scaling_order> manualScale </scaling_order>
+    <ScaleSet file="scaleSet_applied_walk.xml"/>
+    <preserve_mass_distribution>false</preserve_mass_distribution>
+    <output_model_file>scaled.osim</output_model_file>
+  </ModelScaler>
+</ScaleTool></OpenSimDocument>
+"""
+
+
+def rajagopal_manual(root: Path, work: Path) -> dict:
+    """ScaleTool with the Rajagopal pipeline's applied ScaleSet as a manual scale."""
+    shutil.copy(root / "opensim-models/Models/Rajagopal/Rajagopal2016.osim", work / "Rajagopal2016.osim")
+    shutil.copy(root / "opensim-models/Pipelines/Rajagopal/Scale/scaleSet_applied_walk.xml",
+                work / "scaleSet_applied_walk.xml")
+    (work / "setup.xml").write_text(RAJAGOPAL_SETUP)
+    if not osim.ScaleTool(str(work / "setup.xml")).run():
+        raise SystemExit("OpenSim's ScaleTool failed on the Rajagopal setup")
+    return {"generator": "scripts/make_scale_reference.py", "opensim_version": osim.GetVersionAndDate(),
+            "setup": RAJAGOPAL_SETUP, "generic_model": "opensim-models/Models/Rajagopal/Rajagopal2016.osim",
+            "scale_set": "opensim-models/Pipelines/Rajagopal/Scale/scaleSet_applied_walk.xml",
+            "placed": describe(work / "scaled.osim")}
+
+
 def describe(path: Path) -> dict:
     """What the tests compare, of a scaled model file (OpenSim's reading of it)."""
     model = osim.Model(str(path))
@@ -72,10 +106,14 @@ def describe(path: Path) -> dict:
         for w in b.getWrapObjectSet():
             entry = {"body": b.getName(), "type": w.getConcreteClassName(),
                      "translation": _v(w.get_translation())}
-            for prop in ("radius", "length", "dimensions"):
-                if w.hasProperty(prop):
-                    value = w.getPropertyByName(prop).toString().strip("() ")
-                    entry[prop] = [float(x) for x in value.replace(",", " ").split()]
+            kind = w.getConcreteClassName()
+            typed = getattr(osim, kind).safeDownCast(w)       # toString() keeps 6 digits only
+            if kind in ("WrapCylinder", "WrapSphere"):
+                entry["radius"] = [round(typed.get_radius(), 12)]
+            if kind == "WrapCylinder":
+                entry["length"] = [round(typed.get_length(), 12)]
+            if kind == "WrapEllipsoid":
+                entry["dimensions"] = _v(typed.get_dimensions())
             out["wrap_objects"][w.getName()] = entry
     for j in model.getJointSet():
         out["joints"][j.getName()] = {
@@ -125,9 +163,9 @@ def make_reference(root: Path) -> dict:
     return ref
 
 
-def check(root: Path, written: Path) -> None:
+def check(root: Path, written: Path, case: str) -> None:
     """OpenSim 4.6 loads torchmsk's file; its numbers against OpenSim's own ScaleTool output."""
-    ref = json.load(open(OUT / "subject01_scale_tool.json"))["placed"]
+    ref = json.load(open(OUT / f"{case}_scale_tool.json"))["placed"]
     got = describe(written)
 
     def worst(section, key, relative=False):
@@ -152,7 +190,7 @@ def check(root: Path, written: Path) -> None:
               "max_abs_length_default_pose_m": worst("muscles", "length_default_pose"),
               "max_abs_wrap_translation_m": worst("wrap_objects", "translation")}
     assert all(math.isfinite(v) for v in report.values() if isinstance(v, float))
-    with open(OUT / "subject01_scale_tool_check.json", "w") as f:
+    with open(OUT / f"{case}_scale_tool_check.json", "w") as f:
         json.dump(report, f, indent=1, sort_keys=True)
     print(json.dumps(report, indent=1))
 
@@ -162,14 +200,20 @@ def main() -> None:
     parser.add_argument("--data", type=Path,
                         default=Path(os.environ.get("TORCHMSK_DATA", REPO.parent / "shared" / "data")))
     parser.add_argument("--check", type=Path, help="a model written by torchmsk scale")
+    parser.add_argument("--case", choices=("subject01", "rajagopal"), default="subject01")
     args = parser.parse_args()
     osim.Logger.setLevelString("error")
     OUT.mkdir(parents=True, exist_ok=True)
     if args.check:
-        check(args.data, args.check.resolve())
+        check(args.data, args.check.resolve(), args.case)
     else:
         ref = make_reference(args.data)
         print("wrote", OUT / "subject01_scale_tool.json", len(ref["placed"]["markers"]), "markers")
+        with tempfile.TemporaryDirectory() as tmp:
+            raj = rajagopal_manual(args.data, Path(tmp))
+        with open(OUT / "rajagopal_scale_tool.json", "w") as f:
+            json.dump(raj, f, indent=0, sort_keys=True)
+        print("wrote", OUT / "rajagopal_scale_tool.json", len(raj["placed"]["wrap_objects"]), "wrap objects")
 
 
 if __name__ == "__main__":

@@ -393,3 +393,47 @@ def test_shipped_setups_that_cannot_run(data_root):
     assert "static_walk_2.trc, which does not exist (pass --static" in msg
     with pytest.raises(ConfigError, match=r"gait2392_simbody\.osim, which does not exist \(pass --model"):
         scale_tool.scale(data_root / S01 / "subject01_Setup_Scale.xml")
+
+
+def test_rajagopal_manual_scale_matches_opensim(data_root, tmp_path):
+    """A manual ScaleSet (Rajagopal's applied factors, non-uniform on the pelvis and feet, given as
+    ``<ScaleSet file=...>``) on Rajagopal2016: every body's mass, inertia and mass centre, joint
+    frame, wrap object (40: cylinders and ellipsoids, turned in their bodies), marker and muscle
+    length as OpenSim 4.6's ScaleTool made them (scripts/make_scale_reference.py); the written file
+    read back has OpenSim's path lengths at the default pose."""
+    ref = json.load(open(REF / "rajagopal_scale_tool.json"))
+    setup = ref["setup"].replace("Rajagopal2016.osim", str(data_root / ref["generic_model"]))
+    setup = setup.replace("scaleSet_applied_walk.xml", str(data_root / ref["scale_set"]))
+    (tmp_path / "setup.xml").write_text(setup)
+    result = torchmsk.scale(tmp_path / "setup.xml", out=tmp_path / "scaled.osim")
+    want = ref["placed"]
+    spec = result.model.spec
+    for b in spec.bodies:
+        r = want["bodies"][b.name]
+        assert b.mass == pytest.approx(r["mass"], rel=1e-10), b.name
+        np.testing.assert_allclose(b.inertia, r["inertia"], atol=1e-11, err_msg=b.name)
+        np.testing.assert_allclose(b.mass_center, r["mass_center"], atol=1e-11, err_msg=b.name)
+        for w in b.wrap_objects:
+            rw = want["wrap_objects"][w.name]
+            np.testing.assert_allclose(w.frame.p, rw["translation"], atol=1e-11, err_msg=w.name)
+            if w.kind == "ellipsoid":
+                np.testing.assert_allclose(w.dimensions, rw["dimensions"], atol=1e-11, err_msg=w.name)
+            else:
+                assert w.radius == pytest.approx(rw["radius"][0], abs=1e-11), w.name
+            if w.kind == "cylinder":
+                assert w.length == pytest.approx(rw["length"][0], abs=1e-11), w.name
+    assert sum(len(b.wrap_objects) for b in spec.bodies) == len(want["wrap_objects"]) == 40
+    for j in spec.joints:
+        np.testing.assert_allclose(j.parent.p, want["joints"][j.name]["parent"], atol=1e-11)
+        np.testing.assert_allclose(j.child.p, want["joints"][j.name]["child"], atol=1e-11)
+    for m in spec.markers:
+        np.testing.assert_allclose(m.location, want["markers"][m.name]["location"], atol=1e-11)
+    for m in spec.muscles:
+        for key in ("optimal_fiber_length", "tendon_slack_length"):
+            assert m.params[key] == pytest.approx(want["muscles"][m.name][key], rel=1e-9), m.name
+    back = torchmsk.load_model(tmp_path / "scaled.osim")
+    lengths = back.muscle_lengths(back.default_pose()).numpy()
+    np.testing.assert_allclose(lengths, [want["muscles"][n]["length_default_pose"] for n in back.muscle_names],
+                               atol=1e-10)
+    q = back.default_pose() + 0.1
+    torch.testing.assert_close(back.markers(q), result.model.markers(q), rtol=0, atol=1e-13)
