@@ -10,7 +10,9 @@ scaled model every body's mass, mass centre and inertia, every joint frame's tra
 base body, every marker's body and location, every muscle's optimal fibre and tendon slack length,
 every wrap object's translation and size, and the static pose the MarkerPlacer's IK found.
 
-It also writes ``tests/data/opensim/rajagopal_scale_tool.json``: ScaleTool with a manual
+It also writes ``tests/data/opensim/rajagopal_scale_tool.json`` (and ``hamner_scale_tool.json``:
+made-up non-uniform factors on FullBodyModel_Hamner2010_v2_0's pelvis, femur, torso and arm, the
+mass distribution preserved at 80 kg): ScaleTool with a manual
 ``ScaleSet`` (``<ScaleSet file="scaleSet_applied_walk.xml"/>``, the Rajagopal pipeline's applied
 factors: non-uniform on the pelvis and feet, which carry wrap cylinders and ellipsoids),
 ``preserve_mass_distribution`` false, no subject mass, no MarkerPlacer, on the generic
@@ -79,18 +81,42 @@ RAJAGOPAL_SETUP = """<?xml version="1.0" encoding="UTF-8" ?>
 """
 
 
-def rajagopal_manual(root: Path, work: Path) -> dict:
-    """ScaleTool with the Rajagopal pipeline's applied ScaleSet as a manual scale."""
-    shutil.copy(root / "opensim-models/Models/Rajagopal/Rajagopal2016.osim", work / "Rajagopal2016.osim")
-    shutil.copy(root / "opensim-models/Pipelines/Rajagopal/Scale/scaleSet_applied_walk.xml",
-                work / "scaleSet_applied_walk.xml")
-    (work / "setup.xml").write_text(RAJAGOPAL_SETUP)
+HAMNER_SETUP = """<?xml version="1.0" encoding="UTF-8" ?>
+<OpenSimDocument Version="40000"><ScaleTool name="hamner_manual">
+  <mass>80</mass>
+  <GenericModelMaker><model_file>FullBodyModel_Hamner2010_v2_0.osim</model_file></GenericModelMaker>
+  <ModelScaler>
+    <scaling_order> manualScale </scaling_order>
+    <ScaleSet><objects>
+      <Scale><scales>1.1 0.9 1.2</scales><segment>pelvis</segment><apply>true</apply></Scale>
+      <Scale><scales>1.05 1.05 1.05</scales><segment>femur_r</segment><apply>true</apply></Scale>
+      <Scale><scales>0.95 1.1 1.0</scales><segment>torso</segment><apply>true</apply></Scale>
+      <Scale><scales>1.1 1.1 1.1</scales><segment>humerus_r</segment><apply>true</apply></Scale>
+    </objects></ScaleSet>
+    <preserve_mass_distribution>true</preserve_mass_distribution>
+    <output_model_file>scaled.osim</output_model_file>
+  </ModelScaler>
+</ScaleTool></OpenSimDocument>
+"""
+
+#: ModelScaler-only cases: the setup, and the files it names (data keys), copied beside it
+MANUAL_CASES = {
+    "rajagopal": (RAJAGOPAL_SETUP, {"generic_model": "opensim-models/Models/Rajagopal/Rajagopal2016.osim",
+                                    "scale_set": "opensim-models/Pipelines/Rajagopal/Scale/scaleSet_applied_walk.xml"}),
+    "hamner": (HAMNER_SETUP, {"generic_model": "opensim-models/Models/Hamner/FullBodyModel_Hamner2010_v2_0.osim"}),
+}
+
+
+def manual_case(root: Path, work: Path, case: str) -> dict:
+    """ScaleTool with a manual ScaleSet only (``MANUAL_CASES``)."""
+    setup, files = MANUAL_CASES[case]
+    for key in files.values():
+        shutil.copy(root / key, work / Path(key).name)
+    (work / "setup.xml").write_text(setup)
     if not osim.ScaleTool(str(work / "setup.xml")).run():
-        raise SystemExit("OpenSim's ScaleTool failed on the Rajagopal setup")
+        raise SystemExit(f"OpenSim's ScaleTool failed on the {case} setup")
     return {"generator": "scripts/make_scale_reference.py", "opensim_version": osim.GetVersionAndDate(),
-            "setup": RAJAGOPAL_SETUP, "generic_model": "opensim-models/Models/Rajagopal/Rajagopal2016.osim",
-            "scale_set": "opensim-models/Pipelines/Rajagopal/Scale/scaleSet_applied_walk.xml",
-            "placed": describe(work / "scaled.osim")}
+            "setup": setup, **files, "placed": describe(work / "scaled.osim")}
 
 
 def describe(path: Path) -> dict:
@@ -200,7 +226,7 @@ def main() -> None:
     parser.add_argument("--data", type=Path,
                         default=Path(os.environ.get("TORCHMSK_DATA", REPO.parent / "shared" / "data")))
     parser.add_argument("--check", type=Path, help="a model written by torchmsk scale")
-    parser.add_argument("--case", choices=("subject01", "rajagopal"), default="subject01")
+    parser.add_argument("--case", choices=("subject01", *MANUAL_CASES), default="subject01")
     args = parser.parse_args()
     osim.Logger.setLevelString("error")
     OUT.mkdir(parents=True, exist_ok=True)
@@ -209,11 +235,12 @@ def main() -> None:
     else:
         ref = make_reference(args.data)
         print("wrote", OUT / "subject01_scale_tool.json", len(ref["placed"]["markers"]), "markers")
-        with tempfile.TemporaryDirectory() as tmp:
-            raj = rajagopal_manual(args.data, Path(tmp))
-        with open(OUT / "rajagopal_scale_tool.json", "w") as f:
-            json.dump(raj, f, indent=0, sort_keys=True)
-        print("wrote", OUT / "rajagopal_scale_tool.json", len(raj["placed"]["wrap_objects"]), "wrap objects")
+        for case in MANUAL_CASES:
+            with tempfile.TemporaryDirectory() as tmp:
+                ref = manual_case(args.data, Path(tmp), case)
+            with open(OUT / f"{case}_scale_tool.json", "w") as f:
+                json.dump(ref, f, indent=0, sort_keys=True)
+            print("wrote", OUT / f"{case}_scale_tool.json", len(ref["placed"]["wrap_objects"]), "wrap objects")
 
 
 if __name__ == "__main__":

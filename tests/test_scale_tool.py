@@ -395,15 +395,19 @@ def test_shipped_setups_that_cannot_run(data_root):
         scale_tool.scale(data_root / S01 / "subject01_Setup_Scale.xml")
 
 
-def test_rajagopal_manual_scale_matches_opensim(data_root, tmp_path):
-    """A manual ScaleSet (Rajagopal's applied factors, non-uniform on the pelvis and feet, given as
-    ``<ScaleSet file=...>``) on Rajagopal2016: every body's mass, inertia and mass centre, joint
-    frame, wrap object (40: cylinders and ellipsoids, turned in their bodies), marker and muscle
-    length as OpenSim 4.6's ScaleTool made them (scripts/make_scale_reference.py); the written file
-    read back has OpenSim's path lengths at the default pose."""
-    ref = json.load(open(REF / "rajagopal_scale_tool.json"))
-    setup = ref["setup"].replace("Rajagopal2016.osim", str(data_root / ref["generic_model"]))
-    setup = setup.replace("scaleSet_applied_walk.xml", str(data_root / ref["scale_set"]))
+@pytest.mark.parametrize("case, n_wraps", [("rajagopal", 40), ("hamner", 0)])
+def test_manual_scales_match_opensim(data_root, tmp_path, case, n_wraps):
+    """Manual ScaleSets against OpenSim 4.6's ScaleTool (scripts/make_scale_reference.py):
+    Rajagopal's applied factors (non-uniform on the pelvis and feet, which carry 40 wrap cylinders
+    and ellipsoids turned in their bodies; given as ``<ScaleSet file=...>``) on Rajagopal2016, and
+    made-up non-uniform factors on Hamner2010 (pelvis, femur, torso, arm; masses preserved at
+    80 kg): every body's mass, inertia and mass centre, joint frame, wrap object, marker and
+    muscle length; the written file read back has OpenSim's path lengths at the default pose."""
+    ref = json.load(open(REF / f"{case}_scale_tool.json"))
+    setup = ref["setup"]
+    for key in ("generic_model", "scale_set"):
+        if key in ref:
+            setup = setup.replace(Path(ref[key]).name, str(data_root / ref[key]))
     (tmp_path / "setup.xml").write_text(setup)
     result = torchmsk.scale(tmp_path / "setup.xml", out=tmp_path / "scaled.osim")
     want = ref["placed"]
@@ -422,7 +426,7 @@ def test_rajagopal_manual_scale_matches_opensim(data_root, tmp_path):
                 assert w.radius == pytest.approx(rw["radius"][0], abs=1e-11), w.name
             if w.kind == "cylinder":
                 assert w.length == pytest.approx(rw["length"][0], abs=1e-11), w.name
-    assert sum(len(b.wrap_objects) for b in spec.bodies) == len(want["wrap_objects"]) == 40
+    assert sum(len(b.wrap_objects) for b in spec.bodies) == len(want["wrap_objects"]) == n_wraps
     for j in spec.joints:
         np.testing.assert_allclose(j.parent.p, want["joints"][j.name]["parent"], atol=1e-11)
         np.testing.assert_allclose(j.child.p, want["joints"][j.name]["child"], atol=1e-11)
