@@ -85,7 +85,9 @@ def test_recovers_known_coordinates_with_missing_markers(s01):
     x[0, [0, 8, 13, 37]] = math.nan          # each body keeps enough markers to be determined
     x[3, [7, 24, 29]] = math.nan
     body, local = s01.marker_body, s01.marker_local
-    res = solve_ik(s01, x, body, local)
+    with pytest.warns(UserWarning, match=r"observes \['mtp_angle_r', 'mtp_angle_l'\]"):
+        res = solve_ik(s01, x, body, local)
+    assert res.unobserved == ["mtp_angle_r", "mtp_angle_l"] and (res.status == "solved").all()
     blind = [s01.coordinate_index["mtp_angle_r"], s01.coordinate_index["mtp_angle_l"]]
     seen = [i for i in range(s01.n_q) if i not in blind]
     assert torch.allclose(res.q[:, seen], q[:, seen], atol=1e-6)
@@ -211,7 +213,8 @@ def test_rajagopal_walk_full_trial(rajagopal, data_root):
 
 def test_hamner_run_from_the_shared_ik_reconstruction(data_root):
     """The shared subject02_running_ik.mot: markers reconstructed on the Hamner model at its
-    coordinates, with the Hamner setup's weights, give its leg coordinates back within 3 deg."""
+    coordinates (noiseless), with the Hamner setup's weights, give every free coordinate back
+    within 0.01 deg (1e-5 m for the pelvis translations)."""
     pipe = data_root / "opensim-models/Pipelines/Hamner"
     m = torchmsk.load_model(data_root / "opensim-models/Models/Hamner/FullBodyModel_Hamner2010_v2_0.osim")
     shipped = torchmsk.read_motion(pipe / "outputReference/ResultsIK/subject02_running_ik.mot")
@@ -222,17 +225,21 @@ def test_hamner_run_from_the_shared_ik_reconstruction(data_root):
     x = m.points_in_ground(*m.body_poses(q), body, local).detach()
     w = torch.tensor([setup.marker_weights[n] for n in names], dtype=m.dtype)
     res = solve_ik(m, x, body, local, w)
-    for side in "rl":
-        for name in LEGS:
-            i = m.coordinate_index[f"{name}_{side}"]
-            assert _rms_deg(res.q[:, i].numpy(), q[:, i].numpy()) < 3.0
+    assert (res.status == "solved").all()
+    for i in torch.nonzero(~(m.locked | m.dependent))[:, 0].tolist():
+        d = float((res.q[:, i] - q[:, i]).abs().max())
+        name = m.coordinate_names[i]
+        assert (d < 1e-5) if name in ("pelvis_tx", "pelvis_ty", "pelvis_tz") else \
+            (np.rad2deg(d) < 0.01), name
 
 
 # ---- BVH --------------------------------------------------------------------------------------------
 def test_bvh_round_trip(tmp_path, data_root):
     """Known q (the shipped subject01 walk): written as a BVH of gait2392's bodies (cm, YXZ
     rotation order), read back, units found from the segments, IK recovers every rotational
-    coordinate within 1 deg."""
+    coordinate within 1 deg. Not noiseless: BVH offsets are constant, so the knee's translations
+    (functions of its angle) put the tibia's BVH joint up to ~4 mm off; the noiseless BVH round
+    trip (arm26, 0.01 deg) is in test_ik_honesty.py."""
     m = torchmsk.load_model(data_root / "opensim-models/Models/Gait2392_Simbody/gait2392_thelen2003muscle.osim")
     q = torchmsk.read_motion(data_root / S01 / "subject01_walk1_ik.mot").to_model(m)[::15]
     bvh, bvh_map = model_to_bvh(m, q, 0.25, order="YXZ", unit=0.01)
@@ -308,8 +315,12 @@ def test_cli_markers_and_bvh(tmp_path, data_root, s01, s01_ik):
               markers=None, bvh=None, setup=str(data_root / S01 / "subject01_Setup_IK.xml"),
               map=None, out=str(out), time_range="0.5,0.7", units=None, up=None, bounds=None,
               smoothness=0.0, iterations=40, errors=str(tmp_path / "err.sto"), device=None,
-              scale_set=None, marker_set=None)
+              scale_set=None, marker_set=None, undetermined="skip", max_gap=10, status=None)
     assert cli.run(argparse.Namespace(**ns)) == 0
+    rows = (tmp_path / "walk.status.tsv").read_text().splitlines()
+    assert rows[0].split("\t") == ["time", "status", "markers_seen", "marker_error_RMS",
+                                    "marker_error_max"]
+    assert len(rows) == 13 and all(r.split("\t")[1:3] == ["solved", "31"] for r in rows[1:])
     q = torchmsk.read_motion(out).to_model(s01)
     setup = read_ik_setup(data_root / S01 / "subject01_Setup_IK.xml")
     lib = run_ik(s01, read_trc(setup.marker_file), setup.marker_weights, setup.coordinate_tasks,

@@ -7,6 +7,14 @@ Markers (``--markers FILE.trc|.c3d``): OpenSim's IK objective, solved for all fr
 every marker the model and the file share has weight 1. OpenSim's rules: markers missing in a
 frame are skipped in that frame; clamped coordinates keep to their ranges; locked ones stay put.
 
+Frames whose visible markers cannot determine the pose (all markers of a body missing, too few
+left on it) are not solved: ``--undetermined skip`` (default) leaves them out of the ``.mot``,
+``interpolate`` fills gaps of at most ``--max-gap`` frames between solved ones, ``error`` refuses.
+Every frame's status (``solved``, ``undetermined``, ``interpolated``, ``suspect`` — an error that
+stands out from the trial even after restarts —, ``not_converged``), the markers seen and its
+marker error go to a status table beside the output (``--status``); the summary's marker error
+is over the solved frames.
+
 BVH (``--bvh FILE.bvh --map MAP``): virtual markers at the BVH joint centres tied to model points
 by a map (a path, or a name under ``configs/bvh_maps/`` such as ``cmu_poser_to_gait2392``); the
 BVH units are checked against the model's segment lengths; every joint range is respected.
@@ -61,6 +69,14 @@ def add_parser(sub) -> None:
     p.add_argument("--smoothness", type=float, default=0.0,
                    help="weight of the temporal smoothness term 1/2 w |q_t - q_(t-1)|^2")
     p.add_argument("--iterations", type=int, default=40, help="Levenberg-Marquardt iterations")
+    p.add_argument("--undetermined", choices=("skip", "interpolate", "error"), default="skip",
+                   help="frames whose visible markers do not determine the pose: leave them out "
+                        "(default), interpolate short gaps, or refuse")
+    p.add_argument("--max-gap", type=int, default=10, metavar="FRAMES",
+                   help="the longest gap --undetermined interpolate fills (default 10 frames)")
+    p.add_argument("--status", default=None,
+                   help="per-frame status table (TSV: time, status, markers seen, marker error "
+                        "RMS and max in m); default OUT with .status.tsv for .mot")
     p.add_argument("--errors", default=None,
                    help="also write per-frame marker errors (RMS, max; m) to this .sto")
     p.add_argument("--device", default=None, help="torch device, e.g. cuda")
@@ -87,8 +103,6 @@ def _read_markers(path: str, args):
 
 
 def run(args) -> int:
-    from ..io.motion import write_motion
-    from ..io.storage import write_storage
     from ..model.model import load_model
     setup = None
     if args.setup:
@@ -104,7 +118,8 @@ def run(args) -> int:
         markers = read_marker_set(args.marker_set, model.body_names) if args.marker_set else None
         factors = read_scale_set(args.scale_set) if args.scale_set else {}
         model = scale_model(model, factors, markers=markers)
-    options = {"smoothness": args.smoothness, "max_iterations": args.iterations}
+    options = {"smoothness": args.smoothness, "max_iterations": args.iterations,
+               "undetermined": args.undetermined, "max_gap": args.max_gap}
     if args.bvh:
         if not args.map:
             raise ConfigError("torchmsk ik --bvh needs --map (a YAML file or a name in "
@@ -141,14 +156,58 @@ def run(args) -> int:
         result = run_ik(model, data, weights, tasks, coordinate_data=coords,
                         time_range=_time_range(args, setup), bounds=args.bounds or "clamped",
                         **options)
-    write_motion(args.out, model, result.time, result.q, in_degrees=True,
-                 name=os.path.splitext(os.path.basename(args.out))[0])
+    return _write(args, model, result)
+
+
+def _status_path(args) -> str:
+    if args.status:
+        return args.status
+    stem = args.out[:-4] if args.out.lower().endswith((".mot", ".sto")) else args.out
+    return stem + ".status.tsv"
+
+
+def write_status(path: str, result) -> None:
+    """The per-frame status table of an :class:`~torchmsk.optim.ik.IKResult` (TSV)."""
+    rms, mx = result.rms.cpu().numpy(), result.max.cpu().numpy()
+    seen = result.seen.cpu().numpy()
+    lines = ["time\tstatus\tmarkers_seen\tmarker_error_RMS\tmarker_error_max"]
+    lines += [f"{t:.6f}\t{s}\t{int(n)}\t{e:.6g}\t{m:.6g}"
+              for t, s, n, e, m in zip(result.time, result.status, seen, rms, mx)]
+    with open(path, "w") as f:
+        f.write("\n".join(lines) + "\n")
+
+
+def _write(args, model, result) -> int:
+    import torch
+
+    from ..errors import MotionError
+    from ..io.motion import write_motion
+    from ..io.storage import write_storage
+    from ..optim.ik.determinacy import describe_frames
+    keep = np.isfinite(result.q.cpu().numpy()).all(-1)
+    if not keep.any():
+        raise MotionError(f"torchmsk ik: no frame of {len(keep)} could be solved (too few visible "
+                          f"markers in every frame); see the warnings above")
+    time = np.asarray(result.time, float)
+    write_motion(args.out, model, time[keep], result.q[torch.as_tensor(keep, device=result.q.device)],
+                 in_degrees=True, name=os.path.splitext(os.path.basename(args.out))[0])
     if args.errors:
-        write_storage(args.errors, result.time, ["marker_error_RMS", "marker_error_max"],
-                      np.stack([result.rms.cpu().numpy(), result.max.cpu().numpy()], 1),
+        write_storage(args.errors, time[keep], ["marker_error_RMS", "marker_error_max"],
+                      np.stack([result.rms.cpu().numpy(), result.max.cpu().numpy()], 1)[keep],
                       name="Model Marker Errors from IK")
-    rms = 1000 * float(result.rms.mean())
-    print(f"wrote {len(result.time)} frames to {args.out} (marker error RMS {rms:.1f} mm mean, "
-          f"max {1000 * float(result.max.max()):.1f} mm; "
-          f"{int(result.converged.sum())}/{len(result.time)} frames converged)")
+    status_file = _status_path(args)
+    write_status(status_file, result)
+    s = result.summary()
+    counts = ", ".join(f"{s[k]} {k}" for k in ("solved", "interpolated", "undetermined", "suspect",
+                                               "not_converged") if s[k])
+    print(f"wrote {int(keep.sum())} of {len(keep)} frames to {args.out}; {counts}; marker error "
+          f"over the {s['solved']} solved frames: RMS {1000 * s['rms_mean']:.1f} mm mean, max "
+          f"{1000 * s['max']:.1f} mm; statuses in {status_file}")
+    left = np.nonzero(~keep)[0]
+    if len(left):
+        print(f"  left out (undetermined): {describe_frames(left, time)}")
+    flagged = np.nonzero(np.isin(result.status, ("suspect", "not_converged", "interpolated")))[0]
+    if len(flagged):
+        print(f"  written but flagged (interpolated / suspect / not converged): "
+              f"{describe_frames(flagged, time)}")
     return 0

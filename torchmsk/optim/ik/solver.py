@@ -22,7 +22,7 @@ def solve_ik(model, targets: torch.Tensor, body: torch.Tensor, local: torch.Tens
              q0: torch.Tensor | None = None, fixed: list[str] | tuple[str, ...] = (),
              bounds: str = "clamped", smoothness: float = 0.0, max_iterations: int = 40,
              tolerance: float = 1e-5, warm_start: bool = True, repair_sweeps: int = 6,
-             undetermined: str = "skip", max_gap: int = 10, global_starts: int = 16,
+             undetermined: str = "skip", max_gap: int = 10, global_starts: int = 8,
              marker_names: list[str] | None = None, time: np.ndarray | None = None) -> IKResult:
     """Fit model coordinates to point targets in every frame (see the module docstring).
 
