@@ -34,7 +34,7 @@ class StaticOptimizationResult:
     force: torch.Tensor            # (T, n_muscles) tendon forces, N
     controls: torch.Tensor         # (T, n_actuators) residual / reserve controls
     actuator_force: torch.Tensor   # (T, n_actuators) controls × optimal force
-    residual: torch.Tensor         # (T, n_q) generalized force not produced (should be ~0)
+    residual: torch.Tensor         # (T, n_q) generalized force not produced (~0; 0 on coupled and locked coordinates)
     converged: torch.Tensor        # (T,) bool
     actuator_names: list[str]
     muscle_names: list[str]
@@ -75,7 +75,10 @@ def static_optimization(model, prepared, tau: torch.Tensor, *, muscles=None, act
     v_mt = -(r @ qd[..., None])[..., 0]
     tau = fold_generalized(model, q, tau)
     cols = generalized_columns(model, actuators, kin)                         # (T, n_q, n_a), folded
-    keep = ~model.dependent                                                   # coupled rows are folded
+    # OpenSim's SO matches the accelerations of unconstrained coordinates only: coupled ones are
+    # folded into their independent ones, locked ones held by their constraint's force
+    locked = torch.tensor([c.locked for c in model.spec.coordinates], device=q.device)
+    keep = ~model.dependent & ~locked
     lo_a = torch.tensor([a.min_control for a in actuators], dtype=q.dtype, device=q.device)
     hi_a = torch.tensor([a.max_control for a in actuators], dtype=q.dtype, device=q.device)
     T, M = l_mt.shape
