@@ -320,7 +320,7 @@ def test_cli_markers_and_bvh(tmp_path, data_root, s01, s01_ik):
     rows = (tmp_path / "walk.status.tsv").read_text().splitlines()
     assert rows[0].split("\t") == ["time", "status", "markers_seen", "marker_error_RMS",
                                     "marker_error_max"]
-    assert len(rows) == 13 and all(r.split("\t")[1:3] == ["solved", "31"] for r in rows[1:])
+    assert len(rows) == 1 + 13 and all(r.split("\t")[1:3] == ["solved", "31"] for r in rows[1:])
     q = torchmsk.read_motion(out).to_model(s01)
     setup = read_ik_setup(data_root / S01 / "subject01_Setup_IK.xml")
     lib = run_ik(s01, read_trc(setup.marker_file), setup.marker_weights, setup.coordinate_tasks,
