@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import math
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -298,9 +299,35 @@ def test_tool_on_a_known_subject(case, monkeypatch):
     assert back.marker_names == model.marker_names
     torch.testing.assert_close(back.markers(back.default_pose()), model.markers(model.default_pose()),
                                rtol=0, atol=1e-12)
-    # --mass overrides the setup's
-    assert main(["scale", "--setup", str(case.dir / "setup.xml"), "--mass", "42", "--out", str(out)]) == 0
+    # --mass overrides the setup's; the applied ScaleSet and the static pose on request
+    scales, pose = case.dir / "scales.xml", case.dir / "static.mot"
+    assert main(["scale", "--setup", str(case.dir / "setup.xml"), "--mass", "42", "--out", str(out),
+                 "--scale-set", str(scales), "--static-pose", str(pose)]) == 0
     assert torchmsk.load_model(out).total_mass == pytest.approx(42.0, rel=1e-12)
+    from torchmsk.io.ik_setup import read_scale_set
+    assert read_scale_set(scales) == result.factors
+    motion = torchmsk.read_motion(pose)
+    assert motion.in_degrees and motion.time.tolist() == [0.0]
+    for name, value in Q_STATIC.items():
+        assert motion.values[0, motion.labels.index(name)] == pytest.approx(math.degrees(value), abs=1e-5)
+
+
+def test_max_marker_movement_warns(case):
+    """OpenSim's MarkerData::averageFrames warns when a marker moves more than the placer's
+    max_marker_movement (file units, mm here) over the averaged frames."""
+    from torchmsk.io.scale_setup import read_scale_setup
+    from torchmsk.io.trc import read_trc
+    setup = read_scale_setup(case())
+    data = read_trc(case.dir / "static.trc")
+    data.xyz[3, data.names.index("S3"), 1] += 0.002                    # 2 mm in one frame
+    write_trc(case.dir / "static.trc", data)
+    setup.placer.max_marker_movement = 1.5
+    with pytest.warns(UserWarning, match=r"markers \['S3'\] move more than <max_marker_movement> 1\.5 mm"):
+        torchmsk.scale(setup)
+    setup.placer.max_marker_movement = 2.5
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        torchmsk.scale(setup)
 
 
 def _no_work(monkeypatch):
@@ -356,7 +383,9 @@ def test_subject01_reproduces_opensim(data_root, tmp_path):
     file read back gives OpenSim 4.6's path lengths at the default pose."""
     pipe = data_root / S01
     out = tmp_path / "subject01.osim"
-    result = torchmsk.scale(pipe / "subject01_Setup_Scale.xml", model=data_root / GENERIC, out=out)
+    with pytest.warns(UserWarning, match=r"Measurement 'thigh' scales \['patella_l', 'patella_r'\], "
+                                         r"which are not bodies"):     # as OpenSim, skipped
+        result = torchmsk.scale(pipe / "subject01_Setup_Scale.xml", model=data_root / GENERIC, out=out)
     ref = torchmsk.load_model(pipe / "OutputReference/subject01_simbody.osim")
     generic = torchmsk.load_model(data_root / GENERIC)
     model = result.model

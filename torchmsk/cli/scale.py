@@ -18,6 +18,8 @@ from __future__ import annotations
 
 import math
 
+from ..errors import ConfigError
+
 __all__ = ["add_parser", "run"]
 
 
@@ -33,6 +35,12 @@ def add_parser(sub) -> None:
     p.add_argument("--mass", type=float, default=None,
                    help="subject mass in kg; default: the setup's <mass> (<= 0 keeps the model's)")
     p.add_argument("--out", required=True, help="the scaled model (.osim) to write")
+    p.add_argument("--scale-set", default=None, metavar="FILE.xml",
+                   help="also write the applied scale factors as an OpenSim ScaleSet (the "
+                        "setup's output_scale_file)")
+    p.add_argument("--static-pose", default=None, metavar="FILE.mot",
+                   help="also write the MarkerPlacer's static pose (degrees; the setup's "
+                        "output_motion_file)")
     p.add_argument("--device", default=None, help="torch device, e.g. cuda")
     p.set_defaults(run=run)
 
@@ -56,4 +64,16 @@ def run(args) -> int:
               + (f"; deleted (not in the trial): {result.deleted_markers}"
                  if result.deleted_markers else ""))
     print(f"wrote {result.out}")
+    if args.scale_set:
+        from ..io.osim_writer import write_scale_set
+        write_scale_set(args.scale_set, result.factors, name=result.setup.name)
+        print(f"wrote {args.scale_set}")
+    if args.static_pose:
+        if result.static_pose is None:
+            raise ConfigError("--static-pose: the setup has no applied <MarkerPlacer>, so there is "
+                              "no static pose")
+        from ..io.motion import write_motion
+        write_motion(args.static_pose, result.model, [result.static_time], result.static_pose[None],
+                     name="static pose")
+        print(f"wrote {args.static_pose}")
     return 0

@@ -22,7 +22,7 @@ import numpy as np
 from ..errors import ConfigError, ModelError
 from .storage import atomic_write_text
 
-__all__ = ["write_scaled_osim"]
+__all__ = ["write_scaled_osim", "write_scale_set"]
 
 _AXES = ("rotation1", "rotation2", "rotation3", "translation1", "translation2", "translation3")
 _MUSCLE_LENGTHS = ("optimal_fiber_length", "tendon_slack_length")
@@ -291,3 +291,21 @@ def write_scaled_osim(spec, path: str | os.PathLike, *, scales: dict, source: st
     _write_markers(model, spec, frames)
     text = ET.tostring(tree.getroot(), encoding="unicode")
     atomic_write_text(path, '<?xml version="1.0" encoding="UTF-8" ?>\n' + text + "\n")
+
+
+def write_scale_set(path: str | os.PathLike, factors: dict, *, name: str = "scale_set") -> None:
+    """Write scale factors ``{body: (sx, sy, sz)}`` as an OpenSim ``ScaleSet`` file (what
+    ScaleTool's ``output_scale_file`` holds; :func:`torchmsk.io.ik_setup.read_scale_set` and
+    ``torchmsk ik --scale-set`` read it)."""
+    root = ET.Element("OpenSimDocument", {"Version": "40000"})
+    scale_set = ET.SubElement(root, "ScaleSet", {"name": name})
+    objects = ET.SubElement(scale_set, "objects")
+    for body, f in factors.items():
+        scale = ET.SubElement(objects, "Scale", {"name": ""})
+        ET.SubElement(scale, "scales").text = _vec(f)
+        ET.SubElement(scale, "segment").text = body
+        ET.SubElement(scale, "apply").text = "true"
+    ET.SubElement(scale_set, "groups")
+    ET.indent(root, "\t")
+    atomic_write_text(path, '<?xml version="1.0" encoding="UTF-8" ?>\n'
+                      + ET.tostring(root, encoding="unicode") + "\n")

@@ -20,12 +20,14 @@ Stricter than OpenSim, before any work starts: a file the setup names that does 
 marker that a measurement or an IK task names and the trial or the model lacks, and a missing
 (NaN) sample of a used marker inside the time range are errors naming the setup, the element and
 the file (OpenSim drops such a measurement, leaving its bodies unscaled, or such a marker, with a
-log line). The placer's ``max_marker_movement`` check (a warning in OpenSim) is not made.
+log line). As OpenSim, a placer ``max_marker_movement`` > 0 (in the trial's units) warns about
+markers that move more than that over the averaged frames.
 """
 from __future__ import annotations
 
 import math
 import os
+import warnings
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -43,12 +45,14 @@ __all__ = ["scale", "ScaleResult"]
 @dataclass
 class ScaleResult:
     """What :func:`scale` made: the scaled ``model`` with its placed markers, the applied
-    ``factors`` per body, the placer's ``static_pose`` ``(n_q,)`` and its per-marker IK errors (m;
-    None without a MarkerPlacer), the markers moved, and the files used."""
+    ``factors`` per body, the placer's ``static_pose`` ``(n_q,)`` at ``static_time`` s and its
+    per-marker IK errors (m; None / empty without a MarkerPlacer), the markers moved and deleted,
+    and the files used."""
     model: object
     factors: dict[str, tuple[float, float, float]]
     mass: float
     static_pose: torch.Tensor | None = None
+    static_time: float = math.nan
     marker_errors: dict[str, float] = field(default_factory=dict)
     moved_markers: list[str] = field(default_factory=list)
     deleted_markers: list[str] = field(default_factory=list)
@@ -117,6 +121,15 @@ def _placer_rows(data: MarkerData, placer: MarkerPlacerSetup) -> tuple[np.ndarra
     i0, i1 = frame_range(t, t0, t1)
     place_rows = np.zeros(len(t), bool)
     place_rows[i0:i1 + 1] = True
+    if placer.max_marker_movement > 0:      # MarkerData::averageFrames' warning, in file units
+        from ..io.trc import unit_scale
+        span = np.nanmax(data.xyz[place_rows], axis=0) - np.nanmin(data.xyz[place_rows], axis=0)
+        moving = [n for n, d in zip(data.names, span.max(axis=-1))
+                  if d / unit_scale(data.units, data.file) > placer.max_marker_movement]
+        if moving:
+            warnings.warn(f"{placer.where}: markers {moving} move more than <max_marker_movement> "
+                          f"{placer.max_marker_movement} {data.units} in {data.file} over the "
+                          f"averaged frames", stacklevel=3)
     return ik_rows, place_rows, t0
 
 
@@ -262,7 +275,7 @@ def scale(setup, *, model: str | os.PathLike | None = None, static: str | os.Pat
         q = ik.q[0]
         placed, result.moved_markers = _place_markers(scaled, q, data, place_rows)
         scaled = Model(replace_markers(scaled.spec, placed)).to(dtype=dtype, device=device)
-        result.model, result.static_pose = scaled, q
+        result.model, result.static_pose, result.static_time = scaled, q, t0
         errors = ik.errors[0].detach().cpu().numpy()
         result.marker_errors = {n: float(e) for n, e in zip(ik.marker_names, errors)}
     result.model.spec.name = setup.name
