@@ -14,7 +14,11 @@ finished stages and repetitions are kept). Then ``OUT/results.json`` and ``OUT/r
 README's table) collect from each run's ``report.json``: J and the feasibility numbers (τ_ext RMS,
 balance RMS, ZMP inside) of the retargeted and the converted motion, whether the converted one is
 feasible by the converter's acceptance thresholds (τ_ext RMS <= 1 N·m, balance RMS <= 1 N·m, ZMP
-inside on >= 99 % of frames; fatigue: the worst repetition), and the effect's own metrics.
+inside on >= 99 % of frames; fatigue: the worst repetition), the effect's own metrics, and the
+naturalness (:mod:`torchmsk.metrics.naturalness`) of the captured, base and converted motions read
+back from the run directory's ``.mot`` files, with the issue #16 bands of the experiment
+(``check_bands``) in the ``natural`` column. The exit status is 0 when every run is feasible and
+meets its bands.
 
 Run:  TORCHMSK_DATA=../shared/data .venv/bin/python scripts/paper_experiments.py
       [--out renders/paper_experiments] [--only limp,slope30] [--jobs 2] [-- extra overrides]
