@@ -7,6 +7,7 @@ captured subject01 walk for the gait identity speed = step length × cadence; ch
 hand-made metrics."""
 from __future__ import annotations
 
+import copy
 import math
 
 import numpy as np
@@ -60,6 +61,10 @@ def test_constant_torso_tilt_gives_the_lean(model):
     m = naturalness(model, t, _motion(model, 11), gravity=g)
     assert _value(m, "torso_forward_lean_mean_deg") == pytest.approx(30.0, abs=1e-9)
     assert _value(m, "torso_tilt_max_deg") == pytest.approx(30.0, abs=1e-9)
+    # float32 model and motion: the same numbers to float32 round-off
+    m32 = copy.deepcopy(model).float()
+    m = naturalness(m32, t, _motion(model, 11, pelvis_tilt=a, lumbar_extension=b).float())
+    assert _value(m, "torso_forward_lean_mean_deg") == pytest.approx(20.0, abs=1e-4)
 
 
 def test_trunk_sway_of_a_rocking_torso(model):
