@@ -34,6 +34,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from torchmsk.data import config_dir
+from torchmsk.errors import TorchmskError
 from torchmsk.io.storage import atomic_write_text
 
 PAPER_ORDER = ("limp", "slope30", "spring_kick", "fatigue_kick")   # the table's row order
@@ -177,9 +178,13 @@ def collect(out: Path, names: list[str]) -> dict:
             ok = feasible(worst)
         else:
             ok = feasible(final)
-        nat = natural(out / name, name)
+        try:
+            nat = natural(out / name, name)
+        except (TorchmskError, OSError, SystemExit) as e:   # shown in the table, the run's numbers still
+            nat = {"error": f"{type(e).__name__}: {e}", "bands": []}
         results[name] = {"retarget": report["retarget"], "converted": final, "feasible": ok,
-                         "natural": all(b["ok"] for b in nat["bands"]) if nat["bands"] else None,
+                         "natural": (False if "error" in nat else all(b["ok"] for b in nat["bands"]) if nat["bands"]
+                                     else None),
                          "effect_metrics": report.get("effect_metrics"), "summary": effect_summary(report),
                          "fatigue": report.get("fatigue"), "naturalness": nat}
     return results
@@ -194,6 +199,8 @@ def _band(lo, hi) -> str:
 
 
 def _natural_cell(r: dict) -> str:
+    if "error" in r["naturalness"]:
+        return f"not measured: {r['naturalness']['error']}"
     bands = r["naturalness"]["bands"]
     if not bands:
         return "(no bands)"
