@@ -149,6 +149,14 @@ def _check_placer(setup: ScaleSetup, model, data: MarkerData, rows: np.ndarray) 
                 else f"nor does its marker set {setup.marker_set_file}")
         raise ModelError(f"{setup.file}: <MarkerPlacer> IKMarkerTasks {not_in_model} name markers "
                          f"that model {model.spec.name!r} ({model.spec.file}) does not have; {hint}")
+    coords = [t.name for t in placer.tasks.coordinate_tasks if t.name not in model.coordinate_index]
+    if coords:
+        raise ModelError(f"{setup.file}: <MarkerPlacer> IKCoordinateTasks {coords} name coordinates "
+                         f"that model {model.spec.name!r} does not have")
+    if placer.coordinate_file is None and any(t.value_type == "from_file" and t.weight > 0
+                                              for t in placer.tasks.coordinate_tasks):
+        raise ConfigError(f"{setup.file}: <MarkerPlacer> IKCoordinateTasks take values from_file, "
+                          f"but the placer names no <coordinate_file>")
     used = tracked + [m.name for m in model.spec.markers
                       if not m.fixed and m.name in data.names and m.name not in tracked]
     xyz = data.select(used).xyz[rows]
@@ -217,7 +225,6 @@ def scale(setup, *, model: str | os.PathLike | None = None, static: str | os.Pat
     from ..io.ik_setup import read_marker_set
     from ..io.trc import read_trc
     from ..model import Model, load_model
-    from .ik import run_ik
 
     setup = setup if isinstance(setup, ScaleSetup) else read_scale_setup(setup)
     static = os.fspath(static) if static is not None else None
@@ -229,55 +236,31 @@ def scale(setup, *, model: str | os.PathLike | None = None, static: str | os.Pat
     if "marker_set" in files:
         markers = read_marker_set(files["marker_set"], generic.body_names)
         generic = Model(replace_markers(generic.spec, markers)).to(dtype=dtype, device=device)
-    trials = {key: read_trc(files[key]) for key in ("scaler_trial", "placer_trial") if key in files}
-    if "scaler_trial" in files and "placer_trial" in files and files["scaler_trial"] == files["placer_trial"]:
-        trials["placer_trial"] = trials["scaler_trial"]
+    trials = {}
+    for key in ("scaler_trial", "placer_trial"):
+        if key in files:
+            same = [t for t in trials.values() if t.file == files[key]]
+            trials[key] = same[0] if same else read_trc(files[key])
 
-    # every check before the work
+    # every check before the work: the placer's inputs, then the factors (cheap)
     placer = setup.placer
     if placer is not None:
-        data = trials["placer_trial"]
-        ik_rows, place_rows, t0 = _placer_rows(data, placer)
-        tracked = _check_placer(setup, generic, data, ik_rows | place_rows)
-    factors: dict[str, tuple[float, float, float]] = {}
-    scaler = setup.scaler
-    manual = _manual_scales(setup, generic) if scaler is not None else {}
-    if scaler is not None:
-        for step in scaler.scaling_order:
-            if step == "measurements" and scaler.measurements:
-                factors = measurement_scale_factors(generic, trials["scaler_trial"], scaler.measurements,
-                                                    time_range=scaler.time_range, where=setup.file,
-                                                    initial=factors)
-            elif step == "manualScale":
-                factors.update(manual)
+        ik_rows, place_rows, t0 = _placer_rows(trials["placer_trial"], placer)
+        tracked = _check_placer(setup, generic, trials["placer_trial"], ik_rows | place_rows)
+    factors = _scale_factors(setup, generic, trials.get("scaler_trial"))
+    if setup.scaler is not None:
         scaled = scale_model(generic, factors,
-                             preserve_mass_distribution=scaler.preserve_mass_distribution,
+                             preserve_mass_distribution=setup.scaler.preserve_mass_distribution,
                              mass=mass if mass > 0 else None)
     else:
         scaled = generic
     result = ScaleResult(scaled, factors, scaled.total_mass, setup=setup, model_file=files["model"],
                          static_files=sorted({t.file for t in trials.values()}))
-
     if placer is not None:
-        keep = [m for m in scaled.spec.markers if m.name in data.names]
-        result.deleted_markers = [m.name for m in scaled.spec.markers if m.name not in data.names]
-        spec = replace_markers(scaled.spec, keep, keep_others=False)
-        scaled = Model(spec).to(dtype=dtype, device=device)
-        average = MarkerData(np.array([t0]), list(data.names), data.xyz[ik_rows].mean(axis=0)[None],
-                             data.rate, data.units, data.up, data.file)
-        coordinate_data = None
-        if "coordinates" in files:
-            from ..io import read_motion
-            coordinate_data = read_motion(files["coordinates"])
-        weights = {n: placer.tasks.marker_weights[n] for n in tracked}
-        ik = run_ik(scaled, average, weights, placer.tasks.coordinate_tasks,
-                    coordinate_data=coordinate_data, **ik_options)
-        q = ik.q[0]
-        placed, result.moved_markers = _place_markers(scaled, q, data, place_rows)
-        scaled = Model(replace_markers(scaled.spec, placed)).to(dtype=dtype, device=device)
-        result.model, result.static_pose, result.static_time = scaled, q, t0
-        errors = ik.errors[0].detach().cpu().numpy()
-        result.marker_errors = {n: float(e) for n, e in zip(ik.marker_names, errors)}
+        from ..io import read_motion
+        coordinates = read_motion(files["coordinates"]) if "coordinates" in files else None
+        _run_placer(result, trials["placer_trial"], tracked, ik_rows, place_rows, t0, coordinates,
+                    ik_options)
     result.model.spec.name = setup.name
     if out is not None:
         from ..io.osim_writer import write_scaled_osim
@@ -285,3 +268,44 @@ def scale(setup, *, model: str | os.PathLike | None = None, static: str | os.Pat
                           name=setup.name)
         result.out = os.fspath(Path(out).resolve())
     return result
+
+
+def _scale_factors(setup: ScaleSetup, model, trial: MarkerData | None
+                   ) -> dict[str, tuple[float, float, float]]:
+    """The ModelScaler's factors, step after step of its ``scaling_order``."""
+    scaler = setup.scaler
+    if scaler is None:
+        return {}
+    manual = _manual_scales(setup, model)
+    factors: dict[str, tuple[float, float, float]] = {}
+    for step in scaler.scaling_order:
+        if step == "measurements" and scaler.measurements:
+            factors = measurement_scale_factors(model, trial, scaler.measurements,
+                                                time_range=scaler.time_range, where=setup.file,
+                                                initial=factors)
+        elif step == "manualScale":
+            factors.update(manual)
+    return factors
+
+
+def _run_placer(result: ScaleResult, data: MarkerData, tracked: list[str], ik_rows: np.ndarray,
+                place_rows: np.ndarray, t0: float, coordinates, ik_options: dict) -> None:
+    """The MarkerPlacer on ``result.model``: delete the markers the trial lacks, IK of the
+    averaged frame, move the markers; updates ``result``."""
+    from ..model import Model
+    from .ik import run_ik
+    model, tasks = result.model, result.setup.placer.tasks
+    result.deleted_markers = [m.name for m in model.spec.markers if m.name not in data.names]
+    keep = [m for m in model.spec.markers if m.name in data.names]
+    model = Model(replace_markers(model.spec, keep, keep_others=False)).to(dtype=model.dtype,
+                                                                          device=model.device)
+    average = MarkerData(np.array([t0]), list(data.names), data.xyz[ik_rows].mean(axis=0)[None],
+                         data.rate, data.units, data.up, data.file)
+    ik = run_ik(model, average, {n: tasks.marker_weights[n] for n in tracked},
+                tasks.coordinate_tasks, coordinate_data=coordinates, **ik_options)
+    q = ik.q[0]
+    placed, result.moved_markers = _place_markers(model, q, data, place_rows)
+    result.model = Model(replace_markers(model.spec, placed)).to(dtype=model.dtype, device=model.device)
+    result.static_pose, result.static_time = q, t0
+    errors = ik.errors[0].detach().cpu().numpy()
+    result.marker_errors = {n: float(e) for n, e in zip(ik.marker_names, errors)}
