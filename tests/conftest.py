@@ -44,3 +44,12 @@ def shared_reference(data_root) -> Path:
     if not path.is_dir():
         pytest.fail(f"OpenSim reference folder {path} missing beside TORCHMSK_DATA")
     return path
+
+
+@pytest.hookimpl(tryfirst=True)          # before `-m` deselects
+def pytest_collection_modifyitems(config, items):
+    # A test that reaches the shared data through any fixture is a `data` test, marked or not, so
+    # `-m "not data"` runs exactly the tests that need no TORCHMSK_DATA.
+    for item in items:
+        if {"data_root", "shared_reference"} & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.data)

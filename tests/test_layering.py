@@ -158,3 +158,11 @@ def test_readers_read_without_torch(tmp_path):
             f"l = read_external_loads({str(xml)!r}); assert l.sample(l.forces[0].force_columns, [1.5]).tolist() == [[1, 2, 3]]\n")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
+
+
+def test_data_tests_are_marked(request):
+    """Every collected test that uses the shared data (directly or through a fixture) carries the
+    ``data`` mark, so ``pytest -m "not data"`` is meaningful; with ``-m "not data"`` none is left."""
+    uses = [i for i in request.session.items if {"data_root", "shared_reference"} & set(getattr(i, "fixturenames", ()))]
+    unmarked = [i.nodeid for i in uses if i.get_closest_marker("data") is None]
+    assert not unmarked, unmarked
