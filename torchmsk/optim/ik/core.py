@@ -151,13 +151,14 @@ def _evaluate(model, q, prob: _Problem, rows: torch.Tensor | None = None):
 
 
 def _lm(model, q: torch.Tensor, prob: _Problem, free: torch.Tensor, iterations: int,
-        tolerance: float, rows: torch.Tensor | None = None):
+        tolerance: float, rows: torch.Tensor | None = None, gauss_newton: bool = False):
     """Projected LM from ``q (B, n_q)`` with the coordinates ``free (n_q,)`` (or per guess,
     ``(B, n_q)``) optimised; ``rows``
     are the frames of ``prob`` that the ``B`` guesses belong to (default: all frames).
 
     Frames that have converged drop out of the batch, so late iterations cost little.
-    Returns (q, cost, converged, iterations run)."""
+    Returns (q, cost, converged, iterations run), and with ``gauss_newton`` the Gauss–Newton
+    matrices ``(B, n_q, n_q)`` at the returned ``q``."""
     B, n = q.shape
     frames = torch.arange(B, device=q.device) if rows is None else rows
     q, cost, g, H = _evaluate(model, q, prob, frames)
@@ -208,7 +209,7 @@ def _lm(model, q: torch.Tensor, prob: _Problem, free: torch.Tensor, iterations: 
         converged = converged.index_copy(0, idx, converged[idx] | done)
         if bool(converged.all()):
             break
-    return q, cost, converged, it
+    return (q, cost, converged, it, H) if gauss_newton else (q, cost, converged, it)
 
 
 # ---- temporal smoothness: all frames coupled ------------------------------------------------------------

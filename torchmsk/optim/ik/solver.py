@@ -206,7 +206,9 @@ def _solve_frames(model, q, prob: _Problem, free, needed, warm_start, max_iterat
     if warm_start:
         q, iterations = _warm_start(model, q, alone, free, iterations=max_iterations,
                                     tolerance=tolerance)
-    q, cost, converged, it = _lm(model, q, alone, free, max_iterations, tolerance)
+    q, cost, converged, it, H = _lm(model, q, alone, free, max_iterations, tolerance,
+                                    gauss_newton=True)
+    q_main = q
     iterations += it
     for _ in range(repair_sweeps if warm_start else 0):
         q, cost, converged, changed, it = _repair(model, q, cost, converged, alone, free,
@@ -229,8 +231,11 @@ def _solve_frames(model, q, prob: _Problem, free, needed, warm_start, max_iterat
     if prob.smoothness > 0 and T > 1:
         q, cost, converged, it = _lm_smooth(model, q, prob, free, max_iterations, tolerance)
         iterations += it
-    with torch.no_grad():
-        _, _, _, H = _evaluate(model, q, alone)
+    moved = torch.nonzero((q != q_main).any(-1))[:, 0] if prob.smoothness == 0 or T == 1 \
+        else torch.arange(T, device=q.device)
+    if len(moved):                   # the Gauss–Newton matrices of the frames solved again
+        with torch.no_grad():
+            H = H.index_copy(0, moved, _evaluate(model, q[moved], alone, moved)[3])
     singular = determinacy.rank_deficient(H, needed)
     return q, cost, converged, stands_out & ~singular, singular, iterations
 
