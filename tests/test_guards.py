@@ -85,11 +85,14 @@ def test_id_cli_refuses_degrees_declared_radians(model, degrees_as_radians, data
     assert not (tmp_path / "id.sto").exists()
 
 
-def test_muscles_cli_refuses_degrees_declared_radians(degrees_as_radians, data_root, tmp_path, capsys):
+@pytest.mark.parametrize("tool,out", [("muscles", ["--out", "m.csv"]), ("so", ["--out-dir", "so"])])
+def test_muscles_and_so_cli_refuse_degrees_declared_radians(degrees_as_radians, data_root, tmp_path, capsys,
+                                                            tool, out):
     path, _, _ = degrees_as_radians
-    rc = main(["muscles", "--model", str(data_root / SUBJECT), "--motion", str(path),
-               "--out", str(tmp_path / "m.csv")])
-    assert rc == 1 and "inDegrees=yes" in capsys.readouterr().err
+    rc = main([tool, "--model", str(data_root / SUBJECT), "--motion", str(path), out[0], str(tmp_path / out[1])])
+    err = capsys.readouterr().err
+    assert rc == 1 and err.startswith(f"torchmsk {tool}: error:") and "inDegrees=yes" in err
+    assert not (tmp_path / out[1]).exists()
 
 
 def test_out_of_range_warns_with_counts(model, data_root, tmp_path):
