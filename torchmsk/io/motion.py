@@ -1,5 +1,8 @@
 """Motions: coordinate trajectories from OpenSim ``.mot``/``.sto`` files, mapped onto a model.
 
+This module reads and writes plain numpy records and imports no torch (tests/test_layering.py);
+the tensor conversion is :func:`torchmsk.model.coordinates.motion_coordinates`.
+
 >>> motion = torchmsk.read_motion("subject01_walk1_ik.mot")
 >>> q = motion.to_model(model)            # (T, n_q) tensor, model order, radians / metres
 
@@ -17,6 +20,7 @@ from ..errors import MotionError
 from .storage import Storage, read_storage, write_storage
 
 __all__ = ["Motion", "read_motion", "write_motion", "windows"]
+
 
 @dataclass
 class Motion:
