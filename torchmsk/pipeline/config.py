@@ -92,7 +92,7 @@ class OptimConfig:
     """The ``optim`` group: the converter's settings for the retarget (``settings``), for the
     conversion after an effect (``effect``: ``optim.effect.*`` over ``settings``) and for each
     fatigue repetition (``repetition``), and the pipeline's own keys."""
-    settings: ConvertSettings
+    settings: ConvertSettings = field(metadata={"flat": True})    # its keys are optim.<key>
     effect: ConvertSettings
     repetition: ConvertSettings
     knot_spacing: float = field(metadata={"gt": 0.0})        # s
@@ -240,8 +240,7 @@ def _load_yaml(path) -> dict:
 
 
 @functools.cache
-def _shipped() -> dict:
-    folder = config_dir()
+def _shipped(folder) -> dict:
     top = _load_yaml(folder / "convert.yaml")
     out = {k: v for k, v in top.items() if k not in ("defaults", "hydra")}
     for entry in top.get("defaults", []):
@@ -257,13 +256,16 @@ def _shipped() -> dict:
 
 def shipped_defaults() -> dict:
     """The config ``torchmsk convert`` composes with no overrides (plain containers)."""
-    return copy.deepcopy(_shipped())
+    return copy.deepcopy(_shipped(config_dir()))
+
+
+def _effect_defaults(cls) -> dict:
+    return copy.deepcopy(_effect_file(cls.config_file()))
 
 
 @functools.cache
-def _effect_defaults(cls) -> dict:
-    d = _load_yaml(cls.config_file())
-    return {k: v for k, v in d.items() if k not in ("name", "with")}
+def _effect_file(path) -> dict:
+    return {k: v for k, v in _load_yaml(path).items() if k not in ("name", "with")}
 
 
 def _merge(base: dict, over: Mapping) -> dict:
@@ -401,7 +403,8 @@ def _leaves(record, prefix: str = "") -> dict:
         out = {}
         for f in dataclasses.fields(record):
             if f.metadata.get("hash", True):
-                out.update(_leaves(getattr(record, f.name), f"{prefix}.{f.name}" if prefix else f.name))
+                key = prefix if f.metadata.get("flat") else f"{prefix}.{f.name}" if prefix else f.name
+                out.update(_leaves(getattr(record, f.name), key))
         return out
     if isinstance(record, dict):
         out = {}
