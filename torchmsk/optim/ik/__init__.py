@@ -30,13 +30,31 @@ Gauss–Newton step, then all coordinates), and all frames from those solutions 
 (cubic Hermite); finally frames whose error stands out (against the running median, or against both
 neighbours) are re-solved from the nearest trusted frame's solution on either side, sweep after
 sweep (local minima left by the batched start).
+
+What it will not claim (``IKResult.status`` per frame, :data:`~torchmsk.optim.ik.core.STATUSES`):
+
+- frames whose visible markers cannot determine the pose (:mod:`.determinacy`: a free
+  coordinate that moves none of them, or a singular Gauss–Newton matrix at the solution) are
+  ``undetermined`` and left out (``q`` NaN), or, as asked, interpolated when the gap is short
+  (``interpolated``) or refused (``MotionError``);
+- frames that still stand out after the neighbour repairs, or did not converge, get a coarse
+  global solve, body by body down the tree (each marker-bearing body's joint coordinates from
+  random starts in the model's ranges, fitted to that body's markers with its ancestors held,
+  the best kept; then all coordinates together); frames that stand out even then are
+  ``suspect``, not ``solved``. On noiseless markers at random in-range poses this recovers the
+  pose on ≥ 99 % of frames (``tests/test_ik_honesty.py``);
+- weighted markers never seen, and coordinates nothing observes (held at ``q0``), are warnings;
+  the marker error is over the markers seen in each frame, and ``IKResult.summary()`` averages
+  it over the solved frames only;
+- rotation angles come back as the equivalent nearest the model's ranges (whole turns; for
+  three orthogonal rotation axes the Euler dual), the same pose.
 """
 from .bvh import (bvh_coordinate_targets, bvh_scale_factors, bvh_targets, model_to_bvh, run_bvh_ik,
                   scale_to_bvh)
-from .core import CoordinateTargets, IKResult, marker_errors, model_marker_points
+from .core import STATUSES, CoordinateTargets, IKResult, marker_errors, model_marker_points
 from .solver import solve_ik
 from .tasks import coordinate_targets, run_ik
 
-__all__ = ["IKResult", "CoordinateTargets", "model_marker_points", "solve_ik", "run_ik",
+__all__ = ["IKResult", "STATUSES", "CoordinateTargets", "model_marker_points", "solve_ik", "run_ik",
            "bvh_targets", "bvh_scale_factors", "scale_to_bvh", "bvh_coordinate_targets", "run_bvh_ik",
            "coordinate_targets", "model_to_bvh", "marker_errors"]
