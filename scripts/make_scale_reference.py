@@ -119,6 +119,38 @@ def manual_case(root: Path, work: Path, case: str) -> dict:
             "setup": setup, **files, "placed": describe(work / "scaled.osim")}
 
 
+def rajagopal_placer(root: Path, work: Path) -> dict:
+    """The Rajagopal pipeline's own marker placement (``Scale/scale_setup_walk.xml``, shipped
+    unrunnable) made runnable as ``torchmsk scale --model --static`` does: its input model is
+    Rajagopal2016 scaled by the applied ScaleSet with ``markerset_walk_preScale.xml`` (a first
+    ScaleTool run, ``RAJAGOPAL_SETUP`` plus that marker set), its static trial the shipped
+    ``static_walk_1.trc`` (it names ``static_walk_2.trc``, which is not shipped)."""
+    d = root / "opensim-models/Pipelines/Rajagopal"
+    for name in ("Rajagopal2016.osim",):
+        shutil.copy(root / "opensim-models/Models/Rajagopal" / name, work / name)
+    for name in ("scaleSet_applied_walk.xml", "markerset_walk_preScale.xml", "scale_setup_walk.xml"):
+        shutil.copy(d / "Scale" / name, work / name)
+    first = RAJAGOPAL_SETUP.replace("<model_file>Rajagopal2016.osim</model_file>",
+                                    "<model_file>Rajagopal2016.osim</model_file>"
+                                    "<marker_set_file>markerset_walk_preScale.xml</marker_set_file>")
+    (work / "first.xml").write_text(first)
+    if not osim.ScaleTool(str(work / "first.xml")).run():
+        raise SystemExit("OpenSim's ScaleTool failed on the first Rajagopal step")
+    tool = osim.ScaleTool(str(work / "scale_setup_walk.xml"))
+    tool.getGenericModelMaker().setModelFileName(str(work / "scaled.osim"))
+    # the placer reads and writes "path to subject" + name: relative names
+    tool.getMarkerPlacer().setStaticPoseFileName(os.path.relpath(d / "ExpData/static_walk_1.trc", work))
+    tool.getMarkerPlacer().setOutputMotionFileName("static_pose.mot")
+    if not tool.run():
+        raise SystemExit("OpenSim's ScaleTool failed on the Rajagopal marker placement")
+    return {"generator": "scripts/make_scale_reference.py", "opensim_version": osim.GetVersionAndDate(),
+            "first_setup": first, "setup": "opensim-models/Pipelines/Rajagopal/Scale/scale_setup_walk.xml",
+            "static": "opensim-models/Pipelines/Rajagopal/ExpData/static_walk_1.trc",
+            "marker_set": "opensim-models/Pipelines/Rajagopal/Scale/markerset_walk_preScale.xml",
+            "placed": describe(work / "subject_scaled_walk.osim"),
+            "static_pose": _static_pose(work / "static_pose.mot")}
+
+
 def describe(path: Path) -> dict:
     """What the tests compare, of a scaled model file (OpenSim's reading of it)."""
     model = osim.Model(str(path))
@@ -235,6 +267,11 @@ def main() -> None:
     else:
         ref = make_reference(args.data)
         print("wrote", OUT / "subject01_scale_tool.json", len(ref["placed"]["markers"]), "markers")
+        with tempfile.TemporaryDirectory() as tmp:
+            ref = rajagopal_placer(args.data, Path(tmp))
+        with open(OUT / "rajagopal_placer_scale_tool.json", "w") as f:
+            json.dump(ref, f, indent=0, sort_keys=True)
+        print("wrote", OUT / "rajagopal_placer_scale_tool.json", len(ref["placed"]["markers"]), "markers")
         for case in MANUAL_CASES:
             with tempfile.TemporaryDirectory() as tmp:
                 ref = manual_case(args.data, Path(tmp), case)

@@ -18,7 +18,7 @@ import torch
 import torchmsk
 from torchmsk.errors import ConfigError, ModelError, MotionError
 from torchmsk.io.osim_writer import write_scaled_osim
-from torchmsk.io.trc import MarkerData, write_trc
+from torchmsk.io.trc import MarkerData, read_trc, write_trc
 from torchmsk.optim import scale_tool
 from torchmsk.optim.scale import scale_model
 
@@ -316,7 +316,6 @@ def test_max_marker_movement_warns(case):
     """OpenSim's MarkerData::averageFrames warns when a marker moves more than the placer's
     max_marker_movement (file units, mm here) over the averaged frames."""
     from torchmsk.io.scale_setup import read_scale_setup
-    from torchmsk.io.trc import read_trc
     setup = read_scale_setup(case())
     data = read_trc(case.dir / "static.trc")
     data.xyz[3, data.names.index("S3"), 1] += 0.002                    # 2 mm in one frame
@@ -347,7 +346,6 @@ def test_bad_input_is_named_before_the_work(case, monkeypatch):
         scale_tool.scale(case(measurement_pairs=(("T1", "T2"), ("T1", "NOPE"))))
     # NaN frames of a used marker inside the time range
     data_path = case.dir / "static.trc"
-    from torchmsk.io.trc import read_trc
     data = read_trc(data_path)
     data.xyz[2, data.names.index("S2")] = np.nan
     write_trc(data_path, data)
@@ -470,3 +468,50 @@ def test_manual_scales_match_opensim(data_root, tmp_path, case, n_wraps):
                                atol=1e-10)
     q = back.default_pose() + 0.1
     torch.testing.assert_close(back.markers(q), result.model.markers(q), rtol=0, atol=1e-13)
+
+
+def test_rajagopal_marker_placement_against_opensim(data_root, tmp_path):
+    """Rajagopal's own placer setup (Scale/scale_setup_walk.xml) made runnable as the flags do:
+    --model Rajagopal2016 scaled with markerset_walk_preScale.xml, --static static_walk_1.trc;
+    against OpenSim 4.6 doing the same (scripts/make_scale_reference.py). The same markers deleted
+    (not in the trial) and kept; fixed ones where OpenSim left them; at OpenSim's static pose the
+    markers are placed where OpenSim placed them; and our static pose fits the markers better
+    than OpenSim's (OpenSim's Assembler stops early: up to 46 deg apart in pronation, so placed
+    markers differ by up to 2 cm)."""
+    ref = json.load(open(REF / "rajagopal_placer_scale_tool.json"))
+    for key in ("opensim-models/Models/Rajagopal/Rajagopal2016.osim",
+                "opensim-models/Pipelines/Rajagopal/Scale/scaleSet_applied_walk.xml", ref["marker_set"]):
+        (tmp_path / Path(key).name).write_bytes((data_root / key).read_bytes())
+    (tmp_path / "first.xml").write_text(ref["first_setup"])
+    torchmsk.scale(tmp_path / "first.xml", out=tmp_path / "first.osim")
+    result = torchmsk.scale(data_root / ref["setup"], model=tmp_path / "first.osim",
+                            static=data_root / ref["static"])
+    want = ref["placed"]["markers"]
+    model = result.model
+    assert sorted(model.marker_names) == sorted(want)
+    for m in model.spec.markers:
+        assert m.frame.body == want[m.name]["body"] and m.fixed == want[m.name]["fixed"]
+        if m.fixed:
+            np.testing.assert_allclose(m.location, want[m.name]["location"], atol=1e-11)
+    q_osim = result.static_pose.clone()
+    for name, value in ref["static_pose"].items():
+        q_osim[model.coordinate_index[name]] = value
+    data = read_trc(data_root / ref["static"])
+    ik_rows, place_rows, _ = scale_tool._placer_rows(data, result.setup.placer)
+    placed, moved = scale_tool._place_markers(model, q_osim, data, place_rows)
+    assert len(moved) == sum(not m["fixed"] for m in want.values())
+    for m in placed:
+        np.testing.assert_allclose(m.location, want[m.name]["location"], atol=2e-6, err_msg=m.name)
+
+    # OpenSim's IK objective (Markers goal, weights of the applied tasks; no coordinate tasks)
+    tasks = {n: w for n, w in result.setup.placer.tasks.marker_weights.items() if w > 0}
+    target = data.select(list(tasks)).xyz[ik_rows].mean(axis=0)
+    w = np.array(list(tasks.values()))
+    generic = torchmsk.load_model(tmp_path / "first.osim")      # markers before the placement
+    index = [generic.marker_names.index(n) for n in tasks]
+
+    def objective(q):
+        e = ((generic.markers(q)[index].numpy() - target) ** 2).sum(-1)
+        return 0.5 * (w * e).sum() / w.sum()
+    ours, theirs = objective(result.static_pose), objective(q_osim)
+    assert ours <= theirs and theirs / ours > 1.1          # 1.30e-4 vs 1.47e-4 (recorded)
