@@ -26,6 +26,7 @@ from pathlib import Path
 
 import torch
 
+from ..atomic import atomic_path
 from ..effects import Body, World
 from ..errors import ConfigError
 from ..optim.converter import Conversion, ConvertSettings, MotionConverter, cpu_state
@@ -166,9 +167,8 @@ class Checkpoint:
         return offer
 
     def _write(self) -> None:
-        tmp = self.path.with_name(self.path.name + ".tmp")
-        torch.save(self.state, tmp)
-        os.replace(tmp, self.path)
+        with atomic_path(self.path) as tmp:
+            torch.save(self.state, tmp)
 
     # ---- signals ---------------------------------------------------------------------------------
     def stop_if_asked(self) -> None:
