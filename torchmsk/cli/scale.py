@@ -11,8 +11,9 @@ the setup's folder; the flags override them. Writes an ``.osim`` that OpenSim an
 Example (opensim-models' gait2392 pipeline; its setup names ``gait2392_simbody.osim``, which is not
 shipped beside it)::
 
-    torchmsk scale --setup Pipelines/Gait2392_Simbody/subject01_Setup_Scale.xml \\
-        --model Models/Gait2392_Simbody/gait2392_thelen2003muscle.osim --out subject01.osim
+    torchmsk scale --setup opensim-models/Pipelines/Gait2392_Simbody/subject01_Setup_Scale.xml \\
+        --model opensim-models/Models/Gait2392_Simbody/gait2392_thelen2003muscle.osim \\
+        --out subject01.osim --scale-set subject01_scales.xml --static-pose subject01_static.mot
 """
 from __future__ import annotations
 
