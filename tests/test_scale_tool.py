@@ -341,6 +341,10 @@ def test_bad_input_is_named_before_the_work(case, monkeypatch):
     # an IK task naming a marker the static trial lacks
     with pytest.raises(MotionError, match=r"setup\.xml.*IKMarkerTasks \['GHOST'\].*static\.trc"):
         scale_tool.scale(case(tasks={**TASKS, "GHOST": 1.0}))
+    # ... and a measurement pair naming one (the model has it)
+    with pytest.raises(MotionError, match=r"setup\.xml: Measurement 'thigh_length': the static trial "
+                                          r".*static\.trc has no markers \['UNSEEN'\]"):
+        scale_tool.scale(case(measurement_pairs=(("T1", "UNSEEN"),)))
     # a measurement pair naming a marker the model lacks
     with pytest.raises(ModelError, match=r"setup\.xml: Measurement 'thigh_length'.*\['NOPE'\]"):
         scale_tool.scale(case(measurement_pairs=(("T1", "T2"), ("T1", "NOPE"))))

@@ -23,7 +23,7 @@ muscle's optimal fibre length and tendon slack length by the ratio of its path l
 default pose after / before (every muscle class but ``RigidTendonMuscle``, as OpenSim). The
 lengths are torchmsk's consistent path lengths; OpenSim takes ``GeometryPath::getLength``, which
 differs for paths over two or more active wrap objects (issue 17); at the default poses of
-gait2392, Rajagopal2016 and Hamner2010 the ratios agree with OpenSim 4.6's to 1e-11.
+gait2392, Rajagopal2016 and Hamner2010 the lengths agree with OpenSim 4.6's within 1e-10.
 
 :func:`measurement_scale_factors` computes factors from a static trial: for each ScaleTool
 ``Measurement`` the mean over its marker pairs of (experimental distance, averaged over the
