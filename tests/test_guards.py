@@ -138,7 +138,6 @@ def test_tensor_guard_is_silent_under_torch_compile(model):
         return q * 2
     q = model.default_pose().expand(4, model.n_q).clone()
     q[2, model.coordinate_index["knee_angle_r"]] = -70.0
-    torch._dynamo.reset()
     out = torch.compile(f, backend="eager", fullgraph=True)(q)
     assert torch.equal(out, 2 * q)
     with pytest.raises(MotionError, match="knee_angle_r"):
