@@ -333,7 +333,7 @@ def _no_work(monkeypatch):
     def boom(*args, **kwargs):
         raise AssertionError("the work started before the input was checked")
     monkeypatch.setattr(scale_tool, "scale_model", boom)
-    monkeypatch.setattr(torchmsk.optim.ik, "run_ik", boom)
+    monkeypatch.setattr("torchmsk.optim.ik.run_ik", boom)
 
 
 def test_bad_input_is_named_before_the_work(case, monkeypatch):
