@@ -98,6 +98,20 @@ def test_without_the_global_solve_local_minima_are_flagged_not_solved(models):
     assert (res.status[off] != "solved").all()
 
 
+def test_single_frames_get_the_global_solve(models):
+    """A frame alone has no typical error to stand out from, so a trial shorter than 8 frames
+    gets the coarse global solve on every frame: 6 random Rajagopal poses solved one at a time
+    come back to 0.01°."""
+    model = models["rajagopal"]
+    q = _random_poses(model, 6, seed=21)
+    seen = _moved_by_markers(model)
+    for i in range(len(q)):
+        res = solve_ik(model, model.markers(q[i:i + 1]).detach(), model.marker_body,
+                       model.marker_local)
+        assert list(res.status) == ["solved"]
+        assert np.rad2deg(float((res.q - q[i:i + 1])[:, seen].abs().max())) < 0.01, i
+
+
 def test_one_marker_behind_a_ball_joint_is_undetermined(models):
     """Closed form: with only the sternum seen on subject01's torso (three lumbar rotations), the
     torso's spin about the lumbar-sternum line is free — the frame is undetermined (q NaN, not

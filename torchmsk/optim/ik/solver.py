@@ -15,6 +15,8 @@ from .starts import (_free_mask, _global_restart, _interpolate_frames, _observes
                      _root_coordinates, _suspects, _warm_start)
 
 UNDETERMINED = ("skip", "interpolate", "error")
+# fewer frames than this: no running median to tell a local minimum by
+SHORT_TRIAL = 8
 
 
 def solve_ik(model, targets: torch.Tensor, body: torch.Tensor, local: torch.Tensor,
@@ -42,7 +44,8 @@ def solve_ik(model, targets: torch.Tensor, body: torch.Tensor, local: torch.Tens
             ``"all"`` (every coordinate's range but the root joint's, unless clamped) or
             ``"none"``.
         smoothness: weight ``lambda`` of ``1/2 lambda |q_t - q_{t-1}|^2`` (objective units per
-            rad^2; 0 = independent frames, as OpenSim).
+            rad^2; 0 = independent frames, as OpenSim). Frames left out as undetermined do not
+            take part: the frames on either side of a gap are tied as neighbours.
         max_iterations: LM iterations of the main batched solve.
         tolerance: relative decrease of the objective under which a frame has converged (the
             last step's, or the one the Gauss–Newton model predicts for the next; also steps
@@ -59,7 +62,8 @@ def solve_ik(model, targets: torch.Tensor, body: torch.Tensor, local: torch.Tens
             skipped) or ``"error"`` (refuse: a :class:`~torchmsk.errors.MotionError` naming them).
         max_gap: the longest gap (frames) ``"interpolate"`` fills.
         global_starts: random starts per body of the coarse global solve that frames standing out
-            from the trial (or not converged) get after the neighbour repairs (0: none).
+            from the trial (or not converged) get after the neighbour repairs — every frame of a
+            trial shorter than 8 frames, which has no typical error to stand out from (0: none).
         marker_names: ``(M,)`` names for the messages (default ``marker <index>``).
         time: ``(T,)`` frame times for the messages, and ``IKResult.time``.
     Returns:
@@ -132,7 +136,11 @@ def solve_ik(model, targets: torch.Tensor, body: torch.Tensor, local: torch.Tens
                       f"any frame; they keep their initial value", stacklevel=2)
     needed = free & ~unobserved
     blind = (needed & ~obs).any(-1)                                          # (T,)
-    _refuse(undetermined, blind, time, "some free coordinate moves none of their visible markers")
+    if bool(blind.any()):
+        first = int(torch.nonzero(blind)[0, 0])
+        lacking = [model.coordinate_names[i] for i in torch.nonzero(needed & ~obs[first])[:, 0]]
+        _refuse(undetermined, blind, time, f"some free coordinate moves none of their visible "
+                                           f"markers (frame {first}: {lacking})")
     active = torch.nonzero(~blind)[:, 0]
     cost = torch.full((T,), math.nan, dtype=dtype, device=device)
     converged = torch.zeros(T, dtype=torch.bool, device=device)
@@ -146,16 +154,16 @@ def solve_ik(model, targets: torch.Tensor, body: torch.Tensor, local: torch.Tens
         q[active], cost[active], converged[active] = qa, ca, conv
         suspect[active], singular[active] = sus, sing
     _refuse(undetermined, singular, time, "their Gauss–Newton matrix is singular at the solution "
-                                          "(too few visible markers for the free coordinates)")
+                                          "(too few visible markers for the free coordinates, or "
+                                          "a singular pose)")
     undet = (blind | singular).cpu().numpy()
     status = np.where(undet, "undetermined", np.where(
         suspect.cpu().numpy(), "suspect",
         np.where(converged.cpu().numpy(), "solved", "not_converged"))).astype(object)
-    if prob.smoothness == 0 and prob.coords is None:
-        q = determinacy.nearest_equivalent(model, q, determinacy.periodic(model) & free)
-    elif prob.smoothness == 0:         # a coordinate task's cost depends on the value itself
+    if prob.smoothness == 0:   # (the smoothness and coordinate-task costs depend on the values)
         held = torch.zeros_like(free)
-        held[prob.coords.index] = True
+        if prob.coords is not None:
+            held[prob.coords.index] = True
         q = determinacy.nearest_equivalent(model, q, determinacy.periodic(model) & free & ~held)
     q = torch.where(torch.as_tensor(undet, device=device)[:, None], math.nan, q)
     if undetermined == "interpolate":
@@ -216,7 +224,8 @@ def _solve_frames(model, q, prob: _Problem, free, needed, warm_start, max_iterat
         iterations += it
         if not changed:
             break
-    stands_out = _suspects(cost) if T > 1 else torch.zeros_like(converged)
+    # too few frames for a typical error to compare with: every frame gets the global solve
+    stands_out = _suspects(cost) if T >= SHORT_TRIAL else torch.ones_like(converged)
     tried = torch.zeros_like(converged)
     while global_starts:      # frames that stand out only once their neighbours are fixed: again
         retry = (stands_out | ~converged) & ~tried
@@ -227,7 +236,9 @@ def _solve_frames(model, q, prob: _Problem, free, needed, warm_start, max_iterat
                                                  max_iterations, min(tolerance, 1e-8))
         iterations += it
         tried |= retry
-        stands_out = _suspects(cost) if T > 1 else stands_out
+        stands_out = _suspects(cost) if T >= SHORT_TRIAL else torch.zeros_like(converged)
+    if T < SHORT_TRIAL:
+        stands_out = torch.zeros_like(converged)
     if prob.smoothness > 0 and T > 1:
         q, cost, converged, it = _lm_smooth(model, q, prob, free, max_iterations, tolerance)
         iterations += it

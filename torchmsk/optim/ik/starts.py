@@ -343,7 +343,8 @@ def _global_restart(model, q: torch.Tensor, cost: torch.Tensor, converged: torch
         qs, cs, _, it = _lm(model, starts, sub, stage_free, iterations, tolerance)
         its += it
         best = cs.view(U, K, R).argmin(1)                                           # (U, R)
-        pick = qs.view(U, K, R, n)[torch.arange(U)[:, None], best, torch.arange(R)]   # (U, R, n)
+        units_r = torch.arange(U, device=q.device)[:, None]
+        pick = qs.view(U, K, R, n)[units_r, best, torch.arange(R, device=q.device)]    # (U, R, n)
         for i in range(U):
             qr[:, mask[i]] = pick[i][:, mask[i]]
     qr = model.enforce_couplers(qr)
