@@ -66,39 +66,72 @@ def _assert_close(a, b, path="report"):
         assert a == b, (path, a, b)
 
 
-def test_killed_mid_stage_resumes_to_the_uninterrupted_result(data_root, tmp_path):
+@pytest.fixture(scope="module")
+def uninterrupted(data_root, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("resume") / "full"
+    subprocess.run(_command(out), env=_env(data_root), check=True, capture_output=True, timeout=900)
+    return out
+
+
+def _assert_same_run(full: Path, other: Path) -> None:
+    """report.json (timings aside), history.csv and motion_converted.mot as the uninterrupted run's."""
+    a = json.loads((full / "report.json").read_text())
+    b = json.loads((other / "report.json").read_text())
+    assert a["iterations"] == b["iterations"] == 7
+    _assert_close(_numbers(a), _numbers(b))
+    assert (full / "history.csv").read_text() == (other / "history.csv").read_text()
+    qa, qb = read_motion(full / "motion_converted.mot"), read_motion(other / "motion_converted.mot")
+    assert np.abs(qa.values - qb.values).max() < 1e-9
+
+
+def _wait_for(proc, condition, what: str) -> None:
+    deadline = time.time() + 900
+    while not condition():
+        assert proc.poll() is None, f"the run ended before {what}"
+        assert time.time() < deadline, f"no {what} after 900 s"
+        time.sleep(0.2)
+
+
+def test_killed_mid_stage_resumes_to_the_uninterrupted_result(data_root, uninterrupted, tmp_path):
     """SIGKILL once a checkpoint inside the retarget's LM stage exists (at least 2 of its 7
-    iterations saved, the stage unfinished); the rerun resumes there (it says so) and its
-    report.json (timings aside), history.csv and motion_converted.mot equal an uninterrupted
-    run's."""
+    iterations saved, the stage unfinished); the rerun resumes there (it says so) and ends with
+    the uninterrupted run's report, history and motion."""
     env = _env(data_root)
-    full = tmp_path / "full"
-    subprocess.run(_command(full), env=env, check=True, capture_output=True, timeout=900)
     killed = tmp_path / "killed"
     proc = subprocess.Popen(_command(killed), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline = time.time() + 900
     try:
-        while True:
-            p = _partial(killed / "checkpoint.pt")
-            if p is not None and p["key"] == "retarget":
-                break
-            assert proc.poll() is None, "the run ended before a mid-stage checkpoint was written"
-            assert time.time() < deadline
-            time.sleep(0.2)
+        _wait_for(proc, lambda: (_partial(killed / "checkpoint.pt") or {}).get("key") == "retarget",
+                  "a mid-stage checkpoint")
     finally:
         proc.send_signal(signal.SIGKILL)
         proc.wait()
-    saved = len(p["state"]["history"])
+    saved = len(_partial(killed / "checkpoint.pt")["state"]["history"])
     assert 2 <= saved < 7 and not (killed / "report.json").exists()
     rerun = subprocess.run(_command(killed), env=env, check=True, capture_output=True, text=True, timeout=900)
     assert f"retarget at iteration {saved}" in rerun.stdout + rerun.stderr
-    a = json.loads((full / "report.json").read_text())
-    b = json.loads((killed / "report.json").read_text())
-    assert a["iterations"] == b["iterations"] == 7
-    _assert_close(_numbers(a), _numbers(b))
-    assert (full / "history.csv").read_text() == (killed / "history.csv").read_text()
-    qa, qb = read_motion(full / "motion_converted.mot"), read_motion(killed / "motion_converted.mot")
-    assert np.abs(qa.values - qb.values).max() < 1e-9
+    _assert_same_run(uninterrupted, killed)
+
+
+def test_sigterm_saves_the_iteration_in_progress_and_stops(data_root, uninterrupted, tmp_path):
+    """With periodic checkpoints off (optim.checkpoint_every=0), SIGTERM during the retarget makes
+    the run save its state at the end of the iteration in progress and exit with 130; the rerun
+    continues from there to the uninterrupted result."""
+    env = _env(data_root)
+    out = tmp_path / "term"
+    command = _command(out) + ["optim.checkpoint_every=0"]
+    proc = subprocess.Popen(command, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    _wait_for(proc, lambda: (out / "motion_captured.mot").exists(), "the retarget's start")
+    time.sleep(1.0)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=900)
+    assert proc.returncode == 130, err
+    partial = _partial(out / "checkpoint.pt")
+    assert partial is not None and partial["key"] == "retarget", "no state saved on SIGTERM"
+    saved = len(partial["state"]["history"])
+    assert 1 <= saved < 7 and not (out / "report.json").exists()
+    rerun = subprocess.run(command, env=env, check=True, capture_output=True, text=True, timeout=900)
+    assert f"retarget at iteration {saved}" in rerun.stdout + rerun.stderr
+    _assert_same_run(uninterrupted, out)
 
 
 @pytest.fixture(scope="module")
