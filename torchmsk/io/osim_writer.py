@@ -118,11 +118,11 @@ def _scale_meshes(frame: ET.Element, s) -> None:
         _set(g, "scale_factors", _vec(a * b for a, b in zip(old, s)))
 
 
-def _write_function(holder: ET.Element, function) -> None:
+def _write_function(holder: ET.Element, function) -> ET.Element | None:
     """Write a spec ``Multiplier`` into the one function element inside ``holder``: update the
-    scale of a ``MultiplierFunction``, or wrap the original function in a new one."""
+    scale of a ``MultiplierFunction``, or wrap the original function in a new one (returned)."""
     if type(function).__name__ != "Multiplier":
-        return
+        return None
     current = [c for c in holder if isinstance(c.tag, str) and c.tag not in ("coordinates", "axis")]
     if len(current) != 1:
         raise ModelError(f"<{holder.tag} name={holder.get('name')!r}>: expected one function "
@@ -130,7 +130,7 @@ def _write_function(holder: ET.Element, function) -> None:
     element = current[0]
     if element.tag == "MultiplierFunction":
         _set(element, "scale", _num(function.scale))
-        return
+        return None
     index = list(holder).index(element)
     wrapper = ET.Element("MultiplierFunction", {"name": element.get("name", "")} if element.get("name") else {})
     wrapper.text, wrapper.tail = element.text, element.tail
@@ -141,6 +141,7 @@ def _write_function(holder: ET.Element, function) -> None:
     scale.text = _num(function.scale)
     holder.remove(element)
     holder.insert(index, wrapper)
+    return wrapper
 
 
 def _marker_element(name: str, frame_path: str, location, fixed: bool) -> ET.Element:
@@ -151,7 +152,8 @@ def _marker_element(name: str, frame_path: str, location, fixed: bool) -> ET.Ele
     return m
 
 
-def _write_markers(model: ET.Element, spec, frames: _Frames) -> None:
+def _write_markers(model: ET.Element, spec, frames: _Frames) -> ET.Element:
+    """Rebuild the MarkerSet from ``spec.markers``; returns its ``<objects>``."""
     marker_set = model.find("MarkerSet")
     if marker_set is None:
         marker_set = ET.SubElement(model, "MarkerSet", {"name": "markerset"})
@@ -175,6 +177,18 @@ def _write_markers(model: ET.Element, spec, frames: _Frames) -> None:
             body = "/ground" if marker.frame.body == "ground" else f"/bodyset/{marker.frame.body}"
             node = _marker_element(marker.name, body, location, marker.fixed)
         objects.append(node)
+    return objects
+
+
+def _indent(root: ET.Element, fresh: list[ET.Element]) -> None:
+    """Indent the elements made here (tabs, as OpenSim writes) at their depth in the tree."""
+    depth, stack = {}, [(root, 0)]
+    while stack:
+        node, d = stack.pop()
+        depth[node] = d
+        stack.extend((c, d + 1) for c in node)
+    for e in fresh:
+        ET.indent(e, "\t", level=depth[e])
 
 
 def _is_identity_or_same(frames: _Frames, path: str, marker) -> bool:
@@ -219,6 +233,7 @@ def write_scaled_osim(spec, path: str | os.PathLike, *, scales: dict, source: st
         return tuple(scales.get(body, unit))
 
     frames = _Frames(model)
+    fresh: list[ET.Element | None] = []        # new elements, indented at the end
     for fpath, node in frames.nodes.items():
         s = factors(frames.base_body(frames.parent[fpath]))
         t = [float(v) for v in (node.findtext("translation") or "0 0 0").split()]
@@ -260,7 +275,7 @@ def write_scaled_osim(spec, path: str | os.PathLike, *, scales: dict, source: st
         axes = {a.get("name"): a for a in transform.findall("TransformAxis")}
         for k in range(3, 6):
             if _AXES[k] in axes:
-                _write_function(axes[_AXES[k]], joint.axes[k].function)
+                fresh.append(_write_function(axes[_AXES[k]], joint.axes[k].function))
 
     constraints = {c.get("name"): c for c in _objects(model, "ConstraintSet")}
     for c in spec.couplers:
@@ -286,9 +301,10 @@ def write_scaled_osim(spec, path: str | os.PathLike, *, scales: dict, source: st
                 for i, axis in enumerate("xyz"):
                     holder = xml_point.find(f"{axis}_location")
                     if holder is not None:
-                        _write_function(holder, point.functions[i])
+                        fresh.append(_write_function(holder, point.functions[i]))
 
-    _write_markers(model, spec, frames)
+    fresh.append(_write_markers(model, spec, frames))
+    _indent(tree.getroot(), [e for e in fresh if e is not None])
     text = ET.tostring(tree.getroot(), encoding="unicode")
     atomic_write_text(path, '<?xml version="1.0" encoding="UTF-8" ?>\n' + text + "\n")
 
