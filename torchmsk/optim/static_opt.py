@@ -26,6 +26,33 @@ from .minnorm import solve_min_norm
 
 __all__ = ["StaticOptimizationResult", "static_optimization"]
 
+# muscle classes whose OpenSim 4.6 calcInextensibleTendonActiveFiberForce (SO's force per unit
+# activation) is the fibre's active force F0 f_L f_V, not its component along the tendon
+FIBRE_FORCE_CLASSES = ("Millard2012EquilibriumMuscle",)
+
+
+def opensim_force_per_activation(muscles, classes: list[str], l_mt: torch.Tensor, v_mt: torch.Tensor
+                                 ) -> torch.Tensor:
+    """What each muscle's activation multiplies in OpenSim's StaticOptimization, ``(..., M)``:
+    :meth:`HillMuscles.active_force_per_activation` (F0 f̃_L f̃_V cos α of the rigid tendon, as
+    Thelen2003Muscle does it), divided by cos α for :data:`FIBRE_FORCE_CLASSES`. Measured with
+    OpenSim 4.6 on the scaled Rajagopal2016 (80 Millard2012EquilibriumMuscle) at a walk pose: the
+    force per unit activation is F0 f̃_L within 0.25 % for every muscle while cos α goes down to
+    0.88 — OpenSim's SO takes Millard muscles to be up to 1/cos α stronger along the tendon than
+    they are; torchmsk reproduces that so that its SO is OpenSim's.
+
+    Args:
+        muscles: :class:`~torchmsk.muscle.hill.HillMuscles` (rigid tendon); classes: OpenSim class
+            of each of its muscles; l_mt, v_mt: ``(..., M)`` lengths and lengthening speeds.
+    """
+    unit = muscles.active_force_per_activation(l_mt, v_mt)
+    fibre = torch.tensor([c in FIBRE_FORCE_CLASSES for c in classes], device=unit.device)
+    if not bool(fibre.any()):
+        return unit
+    l_m = muscles.rigid_fiber_length(l_mt)
+    cos = torch.sqrt(1.0 - (muscles.fiber_height / l_m) ** 2)
+    return torch.where(fibre, unit / cos, unit)
+
 
 @dataclass
 class StaticOptimizationResult:
@@ -83,7 +110,8 @@ def static_optimization(model, prepared, tau: torch.Tensor, *, muscles=None, act
     hi_a = torch.tensor([a.max_control for a in actuators], dtype=q.dtype, device=q.device)
     T, M = l_mt.shape
     if criterion == "activation-squared":
-        unit = muscles.active_force_per_activation(l_mt, v_mt)                # (T, M)
+        classes = {m.name: m.type for m in model.spec.muscles}
+        unit = opensim_force_per_activation(muscles, [classes[n] for n in muscles.names], l_mt, v_mt)
         Bm = r.transpose(-1, -2) * unit[..., None, :]
         lo_m = muscles.min_activation.expand(T, M)
         hi_m = torch.ones_like(lo_m)
