@@ -15,6 +15,12 @@ poor start), Levenberg–Marquardt on the Gauss–Newton model (fast near a solu
 large posture changes an effect asks for: the Jacobian comes from one backward pass per
 residual column, since frames are independent given their q, q̇, q̈), and L-BFGS through autograd.
 Each stage stops once the motion is feasible (the ``target_*`` settings).
+
+The three optimisers are stage functions of one signature (``_adam``, ``_lm``, ``_lbfgs`` on a
+``_Run``: the inputs, best parameters, history and stopping test they share). After every
+iteration the caller's ``checkpoint`` may take the run's state (trajectory, optimiser state,
+damping, best value, history, the feasibility module's warm starts); ``convert(resume=state)``
+continues from it exactly, to the result the uninterrupted conversion has.
 """
 from __future__ import annotations
 
