@@ -85,7 +85,7 @@ def check_coordinates(model, q: torch.Tensor, *, where: str, time=None, in_degre
         parts = [f"{names[i]} {int(beyond_n[i])} frames (up to {worst[i]:.3g} "
                  f"{'rad' if model.spec.coordinates[i].motion_type == 'rotational' else 'm'})"
                  for i in range(n) if beyond_n[i]]
-        warnings.warn(f"{where}: coordinates outside model {model.spec.name!r}'s ranges by more than "
+        warnings.warn(f"{where}: coordinates outside the ranges of model {model.spec.name!r} by more than "
                       f"{math.degrees(angle_tolerance):g}°/{length_tolerance:g} m in "
                       f"{len(q)} frames: {'; '.join(parts)}", stacklevel=3)
 
