@@ -519,3 +519,27 @@ def test_rajagopal_marker_placement_against_opensim(data_root, tmp_path):
         return 0.5 * (w * e).sum() / w.sum()
     ours, theirs = objective(result.static_pose), objective(q_osim)
     assert ours <= theirs and theirs / ours > 1.1          # 1.30e-4 vs 1.47e-4 (recorded)
+
+
+def test_sets_in_their_own_files(case):
+    """``<MeasurementSet file=...>``, ``<ScaleSet file=...>`` and ``<IKTaskSet file=...>`` (as the
+    OpenSim GUI writes setups) read the same as inline sets."""
+    import re
+    from torchmsk.io.scale_setup import read_scale_setup
+    inline = case()
+    text = inline.read_text()
+    for tag in ("MeasurementSet", "ScaleSet", "IKTaskSet"):
+        body = re.search(rf"<{tag}>.*?</{tag}>", text, re.S).group(0)
+        (case.dir / f"{tag}.xml").write_text(f'<?xml version="1.0" encoding="UTF-8" ?>\n'
+                                             f'<OpenSimDocument Version="40000">{body}</OpenSimDocument>')
+        text = text.replace(body, f'<{tag} file="{tag}.xml"/>')
+    split = case.dir / "split.xml"
+    split.write_text(text)
+    a, b = read_scale_setup(inline), read_scale_setup(split)
+    assert a.scaler.measurements == b.scaler.measurements and len(b.scaler.measurements) == 1
+    assert a.scaler.scales == b.scaler.scales == {"shank": (1.1, 1.1, 1.1)}
+    assert a.placer.tasks.marker_weights == b.placer.tasks.marker_weights == TASKS
+    (case.dir / "IKTaskSet.xml").unlink()
+    with pytest.raises(ModelError, match=r"split\.xml:\d+ .*<IKTaskSet file=\.\.\.> names .*IKTaskSet\.xml, "
+                                         r"which does not exist"):
+        read_scale_setup(split)

@@ -122,7 +122,7 @@ def _scaler(node: Node, base: Path, setup_file: Path) -> ModelScalerSetup:
 
 def _placer(node: Node, base: Path) -> MarkerPlacerSetup:
     tasks = IKSetup(file=node.file)
-    task_node = node.find("IKTaskSet")
+    task_node, _ = _set_file(node, "IKTaskSet", base)       # a missing file: named here
     if task_node is not None:
         _tasks(task_node, base, tasks)
     return MarkerPlacerSetup(
