@@ -31,7 +31,7 @@ pytestmark = pytest.mark.data
 
 PIPE = "opensim-models/Pipelines/Gait2392_Simbody/"
 # TORCHMSK_FUZZ_EXAMPLES=2000 TORCHMSK_FUZZ_RANDOM=1 explores further (not in CI)
-EXAMPLES = int(os.environ.get("TORCHMSK_FUZZ_EXAMPLES", "60"))
+EXAMPLES = int(os.environ.get("TORCHMSK_FUZZ_EXAMPLES", "200"))
 FUZZ = settings(max_examples=EXAMPLES, deadline=None, derandomize=not os.environ.get("TORCHMSK_FUZZ_RANDOM"),
                 database=None,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture,
