@@ -543,3 +543,27 @@ def test_sets_in_their_own_files(case):
     with pytest.raises(ModelError, match=r"split\.xml:\d+ .*<IKTaskSet file=\.\.\.> names .*IKTaskSet\.xml, "
                                          r"which does not exist"):
         read_scale_setup(split)
+
+
+def test_skipped_elements(tmp_path):
+    """Elements read with skip= are written back as they were when scaling would not change them
+    (a contact force, as OpenSim leaves it), and refused when it would (a ligament's path)."""
+    contact = '<HuntCrossleyForce name="contact"><stiffness>1e6</stiffness></HuntCrossleyForce>'
+    extra = (contact + '<Ligament name="lig"><GeometryPath name="geometrypath"><PathPointSet><objects>'
+             '<PathPoint name="a"><socket_parent_frame>/bodyset/thigh</socket_parent_frame><location>0 -0.3 0</location></PathPoint>'
+             '<PathPoint name="b"><socket_parent_frame>/bodyset/shank</socket_parent_frame><location>0 -0.1 0</location></PathPoint>'
+             '</objects></PathPointSet></GeometryPath><resting_length>0.2</resting_length></Ligament>')
+    (tmp_path / "m.osim").write_text(TWO_BODY.replace("</Thelen2003Muscle>", "</Thelen2003Muscle>" + extra))
+    scales = {"thigh": (1.2, 1.2, 1.2)}
+    with pytest.raises(ModelError, match="HuntCrossleyForce"):
+        torchmsk.load_model(tmp_path / "m.osim")
+    model = torchmsk.load_model(tmp_path / "m.osim", skip=["HuntCrossleyForce", "Ligament"])
+    with pytest.raises(ConfigError, match=r"Ligament lig at .*\['GeometryPath', 'PathPointSet'\], which "
+                                          r"scaling changes"):
+        write_scaled_osim(scale_model(model, scales).spec, tmp_path / "out.osim", scales=scales)
+    (tmp_path / "m.osim").write_text(TWO_BODY.replace("</Thelen2003Muscle>", "</Thelen2003Muscle>" + contact))
+    model = torchmsk.load_model(tmp_path / "m.osim", skip=["HuntCrossleyForce"])
+    write_scaled_osim(scale_model(model, scales).spec, tmp_path / "out.osim", scales=scales)
+    assert contact in (tmp_path / "out.osim").read_text()
+    assert torchmsk.load_model(tmp_path / "out.osim", skip=["HuntCrossleyForce"]).spec.body("thigh").mass == \
+        pytest.approx(10 * 1.2 ** 3)

@@ -42,6 +42,10 @@ def add_parser(sub) -> None:
     p.add_argument("--static-pose", default=None, metavar="FILE.mot",
                    help="also write the MarkerPlacer's static pose (degrees; the setup's "
                         "output_motion_file)")
+    p.add_argument("--skip", action="append", default=[], metavar="TAG",
+                   help="leave out generic-model elements with this tag instead of failing "
+                        "(repeatable); they are written back unscaled, which is refused for paths, "
+                        "frames and wrap objects")
     p.add_argument("--device", default=None, help="torch device, e.g. cuda")
     p.set_defaults(run=run)
 
@@ -49,7 +53,7 @@ def add_parser(sub) -> None:
 def run(args) -> int:
     from ..optim.scale_tool import scale
     result = scale(args.setup, model=args.model, static=args.static, mass=args.mass, out=args.out,
-                   device=args.device)
+                   skip=args.skip, device=args.device)
     uniform = {b: f for b, f in result.factors.items() if f != (1.0, 1.0, 1.0)}
     print(f"scaled {result.model_file} with {result.setup.file}")
     for body, f in uniform.items():

@@ -199,6 +199,26 @@ def _is_identity_or_same(frames: _Frames, path: str, marker) -> bool:
     return direct == identity
 
 
+_SCALED_PARTS = {"GeometryPath", "PathPointSet", "PhysicalOffsetFrame", "WrapObjectSet",
+                 "attached_geometry"}
+
+
+def _check_skipped(model: ET.Element, skipped: list[str]) -> None:
+    """Elements left out when the model was read (``"TAG NAME at FILE:LINE (...)"`` entries) may
+    stay as they are only if OpenSim's scaling would not change them either."""
+    for entry in skipped:
+        tag, _, rest = entry.partition(" ")
+        name = "" if rest.startswith("at ") else rest.split(" at ", 1)[0]
+        for element in model.iter(tag):
+            if (element.get("name") or "") != name:
+                continue
+            parts = sorted({d.tag for d in element.iter() if isinstance(d.tag, str)} & _SCALED_PARTS)
+            if parts:
+                raise ConfigError(f"{entry}: the model was read without this element, and it has "
+                                  f"{parts}, which scaling changes; a scaled copy would keep it "
+                                  f"unscaled. Remove it from the model or read it without skip")
+
+
 def write_scaled_osim(spec, path: str | os.PathLike, *, scales: dict, source: str | None = None,
                       name: str | None = None) -> None:
     """Write ``spec`` (a scaled :class:`~torchmsk.model.spec.ModelSpec`) as an ``.osim`` file.
@@ -212,19 +232,18 @@ def write_scaled_osim(spec, path: str | os.PathLike, *, scales: dict, source: st
         source: the generic model file the spec was read from (default ``spec.file``).
         name: the model's new name (OpenSim's ScaleTool names it after the subject).
     Raises:
-        ConfigError when the spec left elements of the file out (``spec.skipped``): they would be
-        written unscaled; ModelError when the spec and the file disagree on an element.
+        ConfigError when an element the spec left out (``spec.skipped``) holds what OpenSim would
+        scale (a path, a frame, wrap objects, geometry): it would be written unscaled (others,
+        such as contact forces, are written as they were, as OpenSim leaves them); ModelError
+        when the spec and the file disagree on an element.
     """
-    if spec.skipped:
-        raise ConfigError(f"the model was read without {len(spec.skipped)} element(s) "
-                          f"({spec.skipped[:3]}...); a scaled copy would keep them unscaled. Load "
-                          f"the model without skip= to write it")
     source = Path(source or spec.file)
     parser = ET.XMLParser(target=ET.TreeBuilder(insert_comments=True))
     tree = ET.parse(source, parser=parser)
     model = tree.getroot().find("Model")
     if model is None:
         raise ModelError(f"{source}: no <Model> element")
+    _check_skipped(model, spec.skipped)
     if name:
         model.set("name", name)
     unit = (1.0, 1.0, 1.0)

@@ -200,7 +200,7 @@ def _place_markers(model, q: torch.Tensor, data: MarkerData, rows: np.ndarray):
 
 
 def scale(setup, *, model: str | os.PathLike | None = None, static: str | os.PathLike | None = None,
-          mass: float | None = None, out: str | os.PathLike | None = None,
+          mass: float | None = None, out: str | os.PathLike | None = None, skip=(),
           dtype: torch.dtype = torch.float64, device: str | torch.device | None = None,
           **ik_options) -> ScaleResult:
     """Run an OpenSim ScaleTool setup (see the module docstring).
@@ -214,6 +214,9 @@ def scale(setup, *, model: str | os.PathLike | None = None, static: str | os.Pat
         mass: the subject's mass (kg), instead of the setup's ``<mass>`` (<= 0: keep the
             model's total).
         out: write the scaled model there (``.osim``, :func:`torchmsk.io.osim_writer.write_scaled_osim`).
+        skip: element tags of the generic model to leave out when reading it (as
+            :func:`torchmsk.load_model`); the written model keeps them as they were, which is
+            refused for elements that scaling would change (paths, frames, wrap objects).
         dtype, device: of the returned model.
         ik_options: passed to :func:`torchmsk.optim.ik.solve_ik` for the placer's IK.
     Returns:
@@ -232,7 +235,7 @@ def scale(setup, *, model: str | os.PathLike | None = None, static: str | os.Pat
     mass = setup.mass if mass is None else float(mass)
     if not math.isfinite(mass):
         raise ConfigError(f"subject mass must be a number, got {mass}")
-    generic = load_model(files["model"], dtype=dtype, device=device)
+    generic = load_model(files["model"], skip=skip, dtype=dtype, device=device)
     if "marker_set" in files:
         markers = read_marker_set(files["marker_set"], generic.body_names)
         generic = Model(replace_markers(generic.spec, markers)).to(dtype=dtype, device=device)
