@@ -260,3 +260,24 @@ def test_read_actuators_defaults_flags_and_errors(tmp_path):
     ]:
         with pytest.raises(ModelError, match=message):
             read_actuators(_write(tmp_path / "bad.xml", body))
+
+
+def test_model_own_point_and_torque_actuators(data_root, tmp_path):
+    """Actuators in the model's own ForceSet (OpenSim 4 format) read as in an actuator file: a
+    body-fixed PointActuator and a TorqueActuator between two bodies, columns against finite
+    differences."""
+    from torchmsk.dynamics.actuators import from_model
+    text = (data_root / GAIT).read_text()
+    own = """<PointActuator name="push"><body>torso</body><point>0.1 0.3 0</point><direction>1 0 0</direction>
+<optimal_force>10</optimal_force></PointActuator>
+<TorqueActuator name="twist"><bodyA>tibia_l</bodyA><bodyB>femur_l</bodyB><axis>0 0 1</axis>
+<torque_is_global>false</torque_is_global><optimal_force>2</optimal_force></TorqueActuator>"""
+    head, sep, tail = text.partition('<ForceSet name="forceset">')
+    path = tmp_path / "with_actuators.osim"
+    path.write_text(head + sep + tail.replace("<objects>", "<objects>" + own, 1))
+    model = torchmsk.load_model(path)
+    acts = from_model(model)
+    assert [(a.name, a.type, a.optimal_force) for a in acts] == [("push", "PointActuator", 10.0),
+                                                                 ("twist", "TorqueActuator", 2.0)]
+    assert acts[0].where.startswith(str(path)) and not acts[0].force_is_global
+    _check_columns(model, acts, _pose(model, 2, seed=5))

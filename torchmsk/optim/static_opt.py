@@ -6,7 +6,9 @@ equality constraints). Two criteria:
 
 - ``"activation-squared"`` — OpenSim's StaticOptimization: x are activations (and actuator
   controls), B's muscle columns are moment arm × the rigid-tendon active force per unit activation
-  (F0 f̃_L f̃_V cos α, no passive force), bounds [min activation (0.01), 1];
+  (F0 f̃_L f̃_V cos α, no passive force; without cos α for Millard2012 muscles, as OpenSim 4.6
+  computes it: :func:`opensim_force_per_activation`), bounds [min activation (0.01), 1]; the
+  rows are the unconstrained coordinates (coupled ones folded, locked ones left out);
 - ``"crowninshield"`` — the paper's criterion (Crowninshield & Brand 1981, n = 2): x are tendon
   forces with weights 1/PCSA² (PCSA ∝ F0: the objective is Σ (f/F0)²), bounded by the Hill model's
   f_min/f_max (eq. 7); activations then follow from the forces (Appendix 2).
@@ -24,7 +26,7 @@ import torch
 from ..errors import ConfigError
 from .minnorm import solve_min_norm
 
-__all__ = ["StaticOptimizationResult", "static_optimization"]
+__all__ = ["StaticOptimizationResult", "static_optimization", "opensim_force_per_activation"]
 
 # muscle classes whose OpenSim 4.6 calcInextensibleTendonActiveFiberForce (SO's force per unit
 # activation) is the fibre's active force F0 f_L f_V, not its component along the tendon
