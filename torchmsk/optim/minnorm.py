@@ -90,7 +90,8 @@ def solve_min_norm(B: torch.Tensor, tau: torch.Tensor, lower: torch.Tensor, uppe
         trial_z = z[:, None] + steps[:, None] * zd[:, None]
         vals = _dual_from_z(trial_z, Ba, ta[:, None], trial_lam, wa[:, None], lo[:, None], hi[:, None])[0]
         ok = vals >= value - 1e-12 * value.abs()
-        # no ascent at any step length: the dual is flat to round-off along d; keep λ
+        # no trial step keeps the dual from falling (d far too long where the Newton matrix is
+        # singular): keep λ and raise μ
         step = torch.where(ok.any(-1), steps[ok.float().argmax(-1)], 0.0)
         grow = torch.where(step < 2.0 ** -6, 100.0, torch.where(step == 1.0, 0.1, 1.0))
         mu = mu.index_copy(0, active, (mu[active] * grow).clamp(ridge, 1.0))
