@@ -251,7 +251,12 @@ def test_read_actuators_defaults_flags_and_errors(tmp_path):
     assert "a.xml:" in fx.where
     for body, message in [
         ('<objects><PointActuator name="p"><body>pelvis</body><direction>0 0 0</direction></PointActuator></objects>', "zero direction"),
-        ('<objects><TorqueActuator name="t"><axis>1 0</axis><bodyA>pelvis</bodyA></TorqueActuator></objects>', "3 numbers"),
+        ('<objects><TorqueActuator name="t"><axis>1 0</axis><bodyA>pelvis</bodyA></TorqueActuator></objects>', "3 finite numbers"),
+        ('<objects><PointActuator name="p"><body>b</body><point>0 nan 0</point></PointActuator></objects>', "3 finite numbers"),
+        ('<objects><CoordinateActuator name="c"><coordinate>q</coordinate><max_control>NaN</max_control>'
+         '</CoordinateActuator></objects>', "is NaN"),
+        ('<objects><CoordinateActuator name="c"><coordinate>q</coordinate><optimal_force>x</optimal_force>'
+         '</CoordinateActuator></objects>', "must be a number"),
         ('<objects><CoordinateActuator name="c"><coordinate>q</coordinate><min_control>2</min_control>'
          '<max_control>1</max_control></CoordinateActuator></objects>', "min_control"),
         ('<objects><PointActuator name="p"><point>0 0 0</point></PointActuator></objects>', "names no <body>"),

@@ -53,17 +53,13 @@ def _num(value, default: float, key: str, where: str) -> float:
         return default
     if isinstance(value, bool):
         raise ModelError(f"{where}: <{key}> must be a number, got {value!r}")
-    if isinstance(value, (int, float)):
-        return float(value)
-    text = str(value).strip().lower()
-    if text in ("inf", "infinity", "+inf", "+infinity"):
-        return math.inf
-    if text in ("-inf", "-infinity"):
-        return -math.inf
     try:
-        return float(text)
+        out = float(str(value).strip().lower().replace("infinity", "inf"))
     except ValueError:
         raise ModelError(f"{where}: <{key}> must be a number, got {value!r}") from None
+    if math.isnan(out):
+        raise ModelError(f"{where}: <{key}> is NaN")
+    return out
 
 
 def _vec(value, default: tuple, key: str, where: str) -> tuple[float, float, float]:
@@ -73,9 +69,9 @@ def _vec(value, default: tuple, key: str, where: str) -> tuple[float, float, flo
     try:
         out = tuple(float(v) for v in parts)
     except (TypeError, ValueError):
-        raise ModelError(f"{where}: <{key}> must be 3 numbers, got {value!r}") from None
-    if len(out) != 3:
-        raise ModelError(f"{where}: <{key}> must be 3 numbers, got {value!r}")
+        raise ModelError(f"{where}: <{key}> must be 3 finite numbers, got {value!r}") from None
+    if len(out) != 3 or not all(math.isfinite(v) for v in out):
+        raise ModelError(f"{where}: <{key}> must be 3 finite numbers, got {value!r}")
     return out
 
 
