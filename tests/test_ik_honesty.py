@@ -98,6 +98,24 @@ def test_without_the_global_solve_local_minima_are_flagged_not_solved(models):
     assert (res.status[off] != "solved").all()
 
 
+def test_rank_rule_against_numpy():
+    """The rank rule (Jacobi-scaled smallest eigenvalue <= 1e-10, by a Cholesky test) against
+    numpy's eigvalsh of the same scaled matrices: random Gram matrices J^T J of 5 coordinates with
+    column scales from 1e-3 to 1e3, some with J's last column a combination of the others (exactly
+    singular) or nearly so."""
+    from torchmsk.optim.ik.determinacy import RANK_TOLERANCE, rank_deficient
+    rng = np.random.default_rng(0)
+    J = rng.normal(size=(40, 9, 5)) * np.logspace(-3, 3, 5)
+    J[:10, :, 4] = J[:10, :, :4] @ rng.normal(size=4)                     # exactly dependent
+    J[10:20, :, 4] = J[10:20, :, :4] @ rng.normal(size=4) + 1e-7 * rng.normal(size=(10, 9))
+    H = np.einsum("bki,bkj->bij", J, J)
+    d = np.sqrt(np.einsum("bii->bi", H))
+    ev = np.linalg.eigvalsh(H / d[:, :, None] / d[:, None, :])[:, 0]
+    ours = rank_deficient(torch.as_tensor(H), torch.ones(5, dtype=torch.bool)).numpy()
+    np.testing.assert_array_equal(ours, ev <= RANK_TOLERANCE)
+    assert ours[:10].all() and not ours[20:].any()
+
+
 def test_single_frames_get_the_global_solve(models):
     """A frame alone has no typical error to stand out from, so a trial shorter than 8 frames
     gets the coarse global solve on every frame: 6 random Rajagopal poses solved one at a time

@@ -46,10 +46,14 @@ def rank_deficient(H: torch.Tensor, needed: torch.Tensor, tolerance: float = RAN
         return torch.zeros(H.shape[0], dtype=torch.bool, device=H.device)
     Hn = H[:, idx][:, :, idx]
     d = torch.diagonal(Hn, dim1=-2, dim2=-1)
-    zero = d <= 1e-12 * d.amax(-1, keepdim=True)
+    # a column of round-off only (a marker on the axis): Jacobi scaling would blow it up to look
+    # like information; real columns (lever arms of millimetres) stand ~1e-6 of the largest
+    zero = d <= 1e-20 * d.amax(-1, keepdim=True)
     s = d.clamp_min(1e-300).rsqrt()
     S = Hn * s[:, :, None] * s[:, None, :]
-    return zero.any(-1) | (torch.linalg.eigvalsh(S)[:, 0] <= tolerance)
+    # smallest eigenvalue <= tolerance exactly when S - tolerance I is not positive definite
+    eye = torch.eye(len(idx), dtype=H.dtype, device=H.device)
+    return zero.any(-1) | (torch.linalg.cholesky_ex(S - tolerance * eye)[1] != 0)
 
 
 def runs(mask: np.ndarray) -> list[tuple[int, int]]:
