@@ -36,7 +36,7 @@ from .model.guards import check_coordinates
 from .muscle.hill import HillMuscles, select_muscles
 from .optim.feasibility import PULL_LEVER, Feasibility
 
-__all__ = ["PhysiologicalLoss", "LossParts", "finite_differences"]
+__all__ = ["PhysiologicalLoss", "JointsLoss", "LossParts", "finite_differences", "model_family"]
 
 DEFAULT_WEIGHTS = {"tau_ext": 1.0, "balance": 1.0, "pull": 1.0, "limits": 100.0, "skate": 1.0,
                    "penetration": 100.0}
@@ -200,6 +200,24 @@ class PhysiologicalLoss(nn.Module):
     def contact(self) -> GroundContact:
         return self.feasibility.contact
 
+    @classmethod
+    def from_joints(cls, model, skeleton: str = "smpl22", fps: float = 20.0, up: str = "y", *,
+                    iterations: int = 60, tol: float = 1e-10, **kwargs) -> "JointsLoss":
+        """The loss on joint positions ``(B, T, J, 3)``: :class:`~torchmsk.adapters.joints.JointsToModel`
+        (its IK's gradient by the implicit function theorem) then this loss, built with
+        ``kwargs`` (``ground_height`` defaults to ``"auto"``: the joints' floor is not the soles')."""
+        from .adapters.joints import JointsToModel
+        kwargs.setdefault("ground_height", "auto")
+        ik = JointsToModel(model, skeleton=skeleton, up=up, fps=fps, iterations=iterations, tol=tol)
+        return JointsLoss(cls(model, **kwargs), ik, features=False)
+
+    @classmethod
+    def from_humanml3d(cls, model, **kwargs) -> "JointsLoss":
+        """The loss on HumanML3D features ``(B, T, 263)`` (de-normalised; 20 fps, Y up):
+        :func:`~torchmsk.adapters.humanml3d.features_to_joints`, then :meth:`from_joints`."""
+        inner = cls.from_joints(model, skeleton="smpl22", fps=20.0, up="y", **kwargs)
+        return JointsLoss(inner.loss, inner.ik, features=True)
+
     def _check(self, q: torch.Tensor, fps: float):
         if not isinstance(q, torch.Tensor) or q.dim() != 3:
             raise MotionError("q must be a (B, T, n_q) tensor")
@@ -289,3 +307,22 @@ class PhysiologicalLoss(nn.Module):
         w = self.weights
         loss = sum(w[k] * getattr(parts, k) for k in DEFAULT_WEIGHTS).mean(-1)
         return (loss, parts) if return_parts else loss
+
+
+class JointsLoss(nn.Module):
+    """:class:`PhysiologicalLoss` on joint positions or HumanML3D features (built by
+    :meth:`PhysiologicalLoss.from_joints` / :meth:`~PhysiologicalLoss.from_humanml3d`)."""
+
+    def __init__(self, loss: PhysiologicalLoss, ik, features: bool):
+        super().__init__()
+        self.loss, self.ik, self.features = loss, ik, features
+
+    def forward(self, x: torch.Tensor, contact: torch.Tensor | None = None, return_parts: bool = False):
+        """Per-sample losses ``(B,)`` (and :class:`LossParts`) of joints ``(B, T, J, 3)`` or
+        features ``(B, T, 263)``."""
+        if self.features:
+            from .adapters.humanml3d import features_to_joints
+            x = features_to_joints(x)
+        if x.dim() != 4:
+            raise MotionError(f"joint positions must be a (B, T, J, 3) tensor, got {tuple(x.shape)}")
+        return self.loss(self.ik(x), self.ik.fps, contact=contact, return_parts=return_parts)

@@ -4,8 +4,8 @@ features ⇄ SMPL-22 joints (:mod:`.humanml3d`), joint positions ⇄ OpenSim coo
 from __future__ import annotations
 
 from .humanml3d import features_to_joints, joints_to_features
-from .joints import model_joints
+from .joints import JointsToModel, model_joints
 from .skeletons import SKELETONS, get_skeleton
 
-__all__ = ["features_to_joints", "joints_to_features", "model_joints", "SKELETONS",
+__all__ = ["features_to_joints", "joints_to_features", "JointsToModel", "model_joints", "SKELETONS",
            "get_skeleton"]

@@ -133,3 +133,178 @@ def check_up(j: torch.Tensor, skeleton: Skeleton, up: str = "y") -> None:
                           f"along {sign}{guess.upper()} (in the Y-up frame), not +Y: the data look "
                           f"{'Z' if guess != 'y' else 'upside-down Y'}-up; pass the right up= (HumanML3D is Y-up, "
                           f"AMASS/SMPL-X raw data Z-up)")
+
+
+# coordinates the SMPL-22 joints leave unobserved (the toes: SMPL has no toe tip; the forearm's
+# spin and the wrist: no hand markers) get a weak pull to the default pose, per rad² against
+# marker weights that sum to 1 (1e-3 costs a 20° deviation as much as ~1 cm of marker error, as in
+# the BVH maps). Two more are seen only in combinations: the foot's roll (subtalar), with the ankle
+# angle, by the toe joint — on two branches that place it alike — and, while the knee is straight,
+# the thigh's spin (hip rotation) trades with the foot's roll. A weak pull (3e-5) picks the branch
+# near neutral and splits the trade (on the subject01 walk's own FK joints: hip rotation 1.8°/5.0°
+# RMS right/left, every other hip/knee/ankle angle within 0.6°; 1e-4 gives 2.4°/6.1°, 1e-6 lets the
+# right ankle flip branch). Every other coordinate gets 1e-6 (conditioning only).
+UNOBSERVED = ("mtp_angle", "pro_sup", "wrist_flex", "wrist_dev")
+WEAK = ("subtalar_angle", "hip_rotation")
+PRIOR_UNOBSERVED = 1e-3
+PRIOR_WEAK = 3e-5
+PRIOR = 1e-6
+ROOT = ("pelvis_tilt", "pelvis_list", "pelvis_rotation", "pelvis_tx", "pelvis_ty", "pelvis_tz")
+
+
+class _ImplicitIK(torch.autograd.Function):
+    """q*(x) = argmin_q E(q, x), E = ½ Σ_m w_m ‖f_m(q) − x_m‖² + ½ Σ_k λ_k (q_k − q0_k)², with
+    the gradient of the implicit function theorem: at the solution ∇_q E = 0, so
+    dq*/dx = H⁻¹ Jᵀ W (H = ∇²_q E, the exact Hessian, by automatic differentiation of ∇_q E;
+    coordinates at a range limit, locked or coupled are held: their rows are dropped)."""
+
+    @staticmethod
+    def forward(ctx, x, ik):
+        with torch.no_grad():
+            q, held = ik._solve(x)
+        ctx.ik = ik
+        ctx.save_for_backward(x, q, held)
+        return q
+
+    @staticmethod
+    def backward(ctx, grad_q):
+        x, q, held = ctx.saved_tensors
+        ik = ctx.ik
+        with torch.enable_grad():
+            qv = q.detach().requires_grad_()
+            g = ik._gradient(qv, x.detach())                                   # (N, n_q)
+            n = q.shape[-1]
+            H = torch.stack([torch.autograd.grad(g[:, i].sum(), qv, retain_graph=i < n - 1)[0]
+                             for i in range(n)], -2)                            # (N, n_q, n_q)
+        free = ~held
+        eye = torch.eye(n, dtype=q.dtype, device=q.device)
+        pair = free[:, :, None] & free[:, None, :]
+        H = torch.where(pair, H, eye.expand_as(H))
+        u = torch.linalg.solve(H, torch.where(free, grad_q, torch.zeros_like(grad_q)))
+        with torch.no_grad():
+            _, _, J = ik.model.point_kinematics(q, ik.jmap.body, ik.jmap.local)  # (N, M, 3, n_q)
+            grad_x = ik.w[:, None] * torch.einsum("nmci,ni->nmc", J, u)
+        return grad_x, None
+
+
+class JointsToModel(nn.Module):
+    """Joint positions ``(..., T, J, 3)`` → model coordinates ``(..., T, n_q)`` (radians / metres,
+    the model's order, couplers enforced), by batched inverse kinematics on virtual markers.
+
+    Every frame is fitted independently (all frames of all motions in one batch): Levenberg–
+    Marquardt on E(q) = ½ Σ_m w_m ‖f_m(q) − x_m‖² + ½ Σ_k λ_k (q_k − q0_k)² — f_m the model's joint
+    points of :func:`joint_map` (weights normalised to sum 1), q0 the default pose, λ
+    :data:`PRIOR_UNOBSERVED` for the coordinates the joints do not observe (:data:`UNOBSERVED`) and
+    :data:`PRIOR` for the others (none for the pelvis) — projected onto the coordinate ranges
+    (every coordinate's, whether the file clamps it or not; the pelvis is free), from the default pose placed and turned onto each
+    frame's pelvis and hips. The range limits fix the knee's sign (flexion only). Gradients flow to
+    the joints by the implicit function theorem (:class:`_ImplicitIK`), not through the iterations.
+
+    Args:
+        model: a Delp-family :class:`torchmsk.Model` (gait2392, Rajagopal2016), the body the
+            joints are fitted to (no scaling to each sample's bone lengths).
+        skeleton: the joints' skeleton (``"smpl22"``).
+        up: the joints' up axis, ``"y"`` (HumanML3D) or ``"z"``; checked against the data
+            (:func:`check_up`).
+        fps: the joints' frame rate (kept for the losses built on it).
+        iterations: at most this many Levenberg–Marquardt steps; tol: stop when no frame's step
+            exceeds it (rad or m).
+    """
+
+    def __init__(self, model, skeleton: str = "smpl22", up: str = "y", fps: float = 20.0, *,
+                 iterations: int = 60, tol: float = 1e-10):
+        super().__init__()
+        self.skeleton = get_skeleton(skeleton) if isinstance(skeleton, str) else skeleton
+        to_y_up(torch.zeros(3), up)                         # validates up
+        if not (isinstance(fps, (int, float)) and fps > 0):
+            raise ConfigError(f"fps must be a positive number, got {fps!r}")
+        self.model, self.up, self.fps = model, up, float(fps)
+        self.iterations, self.tol = int(iterations), float(tol)
+        self.jmap = joint_map(model, self.skeleton)
+        names = list(model.coordinate_names)
+        missing = [c for c in ROOT if c not in names]
+        if missing:
+            raise ModelError(f"model {model.spec.name!r} lacks the pelvis coordinates {missing} "
+                             f"JointsToModel places the body with")
+        self._root = [names.index(c) for c in ROOT]
+        dt, dev = model.dtype, model.device
+        self.w = self.jmap.weight / self.jmap.weight.sum()
+        lam = torch.tensor([0.0 if c in ROOT else PRIOR_UNOBSERVED if c.startswith(UNOBSERVED)
+                            else PRIOR_WEAK if c.startswith(WEAK) else PRIOR
+                            for c in names], dtype=dt, device=dev)
+        self.lam = lam
+        self.fixed = (model.locked | model.dependent).to(dev)
+        limited = torch.ones_like(model.clamped)          # every range, clamped in the file or not
+        limited[self._root] = False
+        self.lo = torch.where(limited, model.range_lo, torch.full_like(model.range_lo, -torch.inf))
+        self.hi = torch.where(limited, model.range_hi, torch.full_like(model.range_hi, torch.inf))
+        self.q0 = torch.maximum(torch.minimum(model.default_pose(), self.hi), self.lo)
+
+    # ---- the fit ------------------------------------------------------------------------------------
+    def _initial(self, x: torch.Tensor) -> torch.Tensor:
+        """The default pose turned to each frame's hips and placed on its pelvis ``(N, n_q)``."""
+        sk = self.skeleton
+        r_hip, l_hip = sk.face[0], sk.face[1]
+        d = x[:, r_hip] - x[:, l_hip]
+        yaw = torch.atan2(d[:, 0], d[:, 2])                                   # R_y(yaw) ẑ = d
+        q = self.q0.expand(len(x), -1).clone()
+        tilt, lst, rot, tx, ty, tz = self._root
+        q[:, [tilt, lst]] = 0.0
+        q[:, rot] = yaw
+        q[:, [tx, ty, tz]] = 0.0
+        p = self.model.points_in_ground(*self.model.body_poses(q), self.jmap.body, self.jmap.local)
+        pelvis = sk.names.index("pelvis") if "pelvis" in sk.names else 0
+        q[:, [tx, ty, tz]] = x[:, pelvis] - p[:, pelvis]
+        return q
+
+    def _energy(self, q, p, x):
+        r = p - x
+        return 0.5 * ((r * r).sum(-1) * self.w).sum(-1) + 0.5 * (self.lam * (q - self.q0) ** 2).sum(-1)
+
+    def _gradient(self, q: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """∇_q E ``(N, n_q)`` (differentiable in q: the backward's Hessian)."""
+        _, p, J = self.model.point_kinematics(q, self.jmap.body, self.jmap.local)
+        return torch.einsum("nmci,nmc->ni", J, self.w[:, None] * (p - x)) + self.lam * (q - self.q0)
+
+    def _solve(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Minimisers ``(N, n_q)`` for joints ``x (N, J, 3)`` and the held mask ``(N, n_q)``."""
+        m = self.model
+        q = self._initial(x)
+        n = q.shape[-1]
+        eye = torch.eye(n, dtype=q.dtype, device=q.device)
+        mu = torch.full((len(q),), 1e-3, dtype=q.dtype, device=q.device)
+        _, p, J = m.point_kinematics(q, self.jmap.body, self.jmap.local)
+        E = self._energy(q, p, x)
+        free = ~self.fixed
+        for _ in range(self.iterations):
+            Jw = J * self.w[:, None, None]
+            H = torch.einsum("nmci,nmck->nik", Jw, J) + torch.diag(self.lam)
+            g = torch.einsum("nmci,nmc->ni", Jw, p - x) + self.lam * (q - self.q0)
+            at_lo, at_hi = (q <= self.lo) & (g > 0), (q >= self.hi) & (g < 0)
+            act = free[None] & ~at_lo & ~at_hi
+            pair = act[:, :, None] & act[:, None, :]
+            A = torch.where(pair, H + mu[:, None, None] * (H * eye + 1e-9 * eye), eye.expand_as(H))
+            step = -torch.linalg.solve(A, torch.where(act, g, torch.zeros_like(g)))
+            q_new = torch.maximum(torch.minimum(q + step, self.hi), self.lo)
+            _, p_new, J_new = m.point_kinematics(q_new, self.jmap.body, self.jmap.local)
+            E_new = self._energy(q_new, p_new, x)
+            ok = E_new <= E * (1 + 1e-12)          # round-off: E stops resolving steps below ~1e-8
+            q = torch.where(ok[:, None], q_new, q)
+            p = torch.where(ok[:, None, None], p_new, p)
+            J = torch.where(ok[:, None, None, None], J_new, J)
+            E = torch.where(ok, E_new, E)
+            mu = torch.where(ok, mu * 0.3, mu * 10.0).clamp(1e-12, 1e12)
+            if bool((step.abs().amax(-1) < self.tol).all()):
+                break
+        g = self._gradient(q, x)
+        held = self.fixed[None] | ((q <= self.lo) & (g >= 0)) | ((q >= self.hi) & (g <= 0))
+        return q, held
+
+    def forward(self, joints: torch.Tensor) -> torch.Tensor:
+        """Coordinates ``(..., T, n_q)`` of joints ``(..., T, J, 3)`` (metres, ``up`` as declared)."""
+        check_joints(joints, self.skeleton.n_joints)
+        x = to_y_up(joints.to(self.model.dtype), self.up)
+        check_up(x.detach(), self.skeleton, self.up)
+        lead = x.shape[:-2]
+        q = _ImplicitIK.apply(x.reshape(-1, self.skeleton.n_joints, 3), self)
+        return self.model.enforce_couplers(q).reshape(lead + (q.shape[-1],))

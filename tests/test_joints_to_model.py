@@ -1,0 +1,139 @@
+"""JointsToModel: joints made by the model's own FK from the subject01 walk → recovered coordinates
+(hip/knee/ankle within 2° RMS) and FK joints within 1 cm RMS; Y/Z-up; coordinate limits; the
+implicit gradient against gradcheck's finite differences of the IK and a directional finite
+difference on real frames; PhysiologicalLoss.from_joints / from_humanml3d; bad input."""
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+import torchmsk
+from torchmsk.adapters.humanml3d import joints_to_features
+from torchmsk.adapters.joints import JointsToModel, model_joints
+from torchmsk.errors import ConfigError, MotionError
+
+PIPE = "opensim-models/Pipelines/Gait2392_Simbody/"
+
+
+@pytest.fixture(scope="module")
+def walk(data_root):
+    model = torchmsk.load_model(data_root / PIPE / "OutputReference/subject01_simbody.osim")
+    q = torchmsk.read_motion(data_root / PIPE / "subject01_walk1_ik.mot").resample(20).to_model(model)
+    return model, q, model_joints(model, q)
+
+
+def test_recovers_the_walk(walk):
+    """Joints made by the model's FK: the hip (3 angles), knee and ankle angles of both legs within 2°
+    RMS of the captured coordinates together; each within 1°, but for the hip rotation, which the
+    joints see only through the foot while the knee is straight (JointsToModel's prior; < 6°); the
+    fitted model's joints within 1 cm RMS of the input."""
+    model, q, j = walk
+    qr = JointsToModel(model)(j)
+    names = model.coordinate_names
+    idx = [names.index(f"{c}_{s}") for s in "rl" for c in ("hip_flexion", "hip_adduction", "hip_rotation",
+                                                           "knee_angle", "ankle_angle")]
+    err = torch.rad2deg(qr[:, idx] - q[:, idx])
+    assert err.pow(2).mean().sqrt() < 2.0
+    per = err.pow(2).mean(0).sqrt()
+    for k, i in enumerate(idx):
+        assert per[k] < (6.0 if "hip_rotation" in names[i] else 1.0), (names[i], per[k])
+    fit = (model_joints(model, qr) - j).norm(dim=-1).pow(2).mean().sqrt().item()
+    assert fit < 0.01
+
+
+def test_z_up_and_detection(walk):
+    """The same joints given Z-up ((x, y, z) → (x, −z, y)) with up='z' give the same coordinates;
+    Z-up joints declared Y-up are refused with a message naming the axis."""
+    model, q, j = walk
+    jz = torch.stack([j[..., 0], -j[..., 2], j[..., 1]], -1)
+    a = JointsToModel(model)(j[:10])
+    b = JointsToModel(model, up="z")(jz[:10])
+    assert (a - b).abs().max() < 1e-8
+    with pytest.raises(MotionError, match=r"up='y'.*\+Z"):
+        JointsToModel(model)(jz[:10])
+
+
+def test_knee_sign_and_limits(walk):
+    """A knee bent backwards (joints by FK with the right knee hyperextended 35°, past its 10° range
+    limit) cannot be reached: the knee stops at the limit, and holds there in the gradient."""
+    model, q, j = walk
+    k = model.coordinate_names.index("knee_angle_r")
+    qb = q[20:23].clone()
+    qb[:, k] = math.radians(35.0)
+    x = model_joints(model, qb).requires_grad_()
+    qh = JointsToModel(model)(x)
+    assert torch.allclose(qh[:, k].detach(), model.range_hi[k].expand(3))
+    g, = torch.autograd.grad(qh[:, k].sum(), x)
+    assert g.abs().max() == 0
+    # within the range the knee is free: its gradient is not zero
+    qf = JointsToModel(model)(model_joints(model, q[20:23]).requires_grad_())
+    assert qf[:, k].max() < model.range_hi[k] - 0.05
+
+
+def test_gradcheck_joints_to_model(walk):
+    """Implicit-function gradient vs gradcheck's finite differences of the IK (float64, 3 frames of
+    joints off the model's own by a few mm, so that the exact Hessian's second-order term counts)."""
+    model, q, j = walk
+    g = torch.Generator().manual_seed(0)
+    x = (j[30:33] + 0.005 * torch.randn(j[30:33].shape, generator=g, dtype=j.dtype)).requires_grad_()
+    ik = JointsToModel(model, iterations=200, tol=1e-13)
+    assert torch.autograd.gradcheck(ik, (x,), eps=1e-6, atol=1e-5, rtol=1e-4, fast_mode=True)
+
+
+def test_implicit_gradient_vs_directional_finite_difference(walk):
+    """uᵀ (dq/dx) v by the backward against (q(x + εv) − q(x − εv)) / 2ε on real frames with 1 cm noise."""
+    model, q, j = walk
+    g = torch.Generator().manual_seed(1)
+    x = j[40:45] + 0.01 * torch.randn(j[40:45].shape, generator=g, dtype=j.dtype)
+    v = torch.randn(x.shape, generator=g, dtype=x.dtype)
+    u = torch.randn(x.shape[:-2] + (model.n_q,), generator=g, dtype=x.dtype)
+    ik = JointsToModel(model, iterations=200, tol=1e-13)
+    xg = x.clone().requires_grad_()
+    analytic = (torch.autograd.grad((ik(xg) * u).sum(), xg)[0] * v).sum()
+    eps = 1e-6
+    fd = ((ik(x + eps * v) - ik(x - eps * v)) * u).sum() / (2 * eps)
+    assert math.isclose(analytic.item(), fd.item(), rel_tol=1e-5)
+
+
+def test_from_joints_and_humanml3d(walk):
+    """PhysiologicalLoss.from_joints: per-sample losses (B,) and parts; from_humanml3d on the same
+    motion's HumanML3D features gives the same value as from_joints on the recovered joints; a
+    directional gradcheck (float64, fixed contact labels) through IK + loss."""
+    model, q, j = walk
+    batch = torch.stack([j[0:12], j[10:22]])
+    loss = torchmsk.PhysiologicalLoss.from_joints(model, skeleton="smpl22", fps=20)
+    value, parts = loss(batch, return_parts=True)
+    assert value.shape == (2,) and parts.tau_ext.shape == (2, 12) and torch.isfinite(value).all()
+    feats = joints_to_features(batch)
+    from torchmsk.adapters.humanml3d import features_to_joints
+    h = torchmsk.PhysiologicalLoss.from_humanml3d(model)
+    assert torch.allclose(h(feats), loss(features_to_joints(feats)), rtol=1e-9)
+    x0 = batch[:1, :4]
+    with torch.no_grad():
+        contact = loss(x0, return_parts=True)[1].contact
+    basis = torch.randn((3,) + x0.shape, generator=torch.Generator().manual_seed(2), dtype=x0.dtype) * 0.01
+    z = torch.zeros(3, dtype=x0.dtype, requires_grad=True)
+    tight = torchmsk.PhysiologicalLoss.from_joints(model, fps=20, iterations=200, tol=1e-13)
+    f = lambda z: tight(x0 + torch.einsum("k,k...->...", z, basis), contact=contact)
+    assert torch.autograd.gradcheck(f, (z,), eps=1e-6, atol=1e-6, rtol=1e-3)
+
+
+def test_bad_input(walk):
+    model, q, j = walk
+    ik = JointsToModel(model)
+    with pytest.raises(MotionError, match=r"\(\.\.\., T, 22, 3\)"):
+        ik(j[..., :2])
+    with pytest.raises(MotionError, match="at least 3"):
+        ik(j[:2])
+    bad = j[:5].clone()
+    bad[1, 4, 0] = float("nan")
+    with pytest.raises(MotionError, match="NaN"):
+        ik(bad)
+    with pytest.raises(ConfigError, match="unknown skeleton 'smpl24'"):
+        JointsToModel(model, skeleton="smpl24")
+    with pytest.raises(ConfigError, match="up must be"):
+        JointsToModel(model, up="x")
+    with pytest.raises(MotionError, match="263"):
+        torchmsk.PhysiologicalLoss.from_humanml3d(model)(torch.zeros(1, 10, 262, dtype=torch.float64))
