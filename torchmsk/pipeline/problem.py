@@ -67,7 +67,8 @@ def load_motion(model, motion: MotionConfig) -> tuple[np.ndarray, torch.Tensor]:
             raise MotionError(f"{motion.bvh}: no frames in [{motion.start}, {motion.end}] (motion.start, motion.end)")
         first = int(np.argmax(keep))
         data.motion = data.motion[keep]
-        result = run_bvh_ik(model, data, read_bvh_map(motion.map))
+        # a frame the BVH points cannot determine would flow on as NaN: refuse, naming it
+        result = run_bvh_ik(model, data, read_bvh_map(motion.map), undetermined="error")
         times = t[first] + np.arange(data.n_frames) * data.frame_time
         q = result.q.detach().cpu().numpy()
     times, q = _uniform(np.asarray(times, float), np.asarray(q, float), motion.fps)
