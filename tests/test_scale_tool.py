@@ -356,6 +356,11 @@ def test_bad_input_is_named_before_the_work(case, monkeypatch):
     with pytest.raises(MotionError, match=r"static\.trc.*misses \(NaN\) markers \['S2'\] in 1 of the 6 "
                                           r"frames.*first at 0\.04 s"):
         scale_tool.scale(case())
+    # a placer time range between two frames
+    setup = scale_tool.read_scale_setup(case())
+    setup.placer.time_range = (0.021, 0.039)
+    with pytest.raises(ConfigError, match=r"<time_range> \(0\.021, 0\.039\) holds no frame of .*static\.trc"):
+        scale_tool.scale(setup)
     # a setup naming files that are not there
     with pytest.raises(ConfigError, match=r"cannot run as written:\n  - <GenericModelMaker><model_file> "
                                           r"names .*elsewhere\.osim, which does not exist"):

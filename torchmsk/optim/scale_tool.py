@@ -118,6 +118,9 @@ def _placer_rows(data: MarkerData, placer: MarkerPlacerSetup) -> tuple[np.ndarra
                           f"inside {data.file} ({t[0]:g}..{t[-1]:g} s); the placer averages the "
                           f"frames of a time range with end > start")
     ik_rows = (t >= t0) & (t <= t1)
+    if not ik_rows.any():
+        raise ConfigError(f"{placer.where}: <time_range> {placer.time_range} holds no frame of "
+                          f"{data.file} (frames every {np.median(np.diff(t)) if len(t) > 1 else 0:g} s)")
     i0, i1 = frame_range(t, t0, t1)
     place_rows = np.zeros(len(t), bool)
     place_rows[i0:i1 + 1] = True
