@@ -6,5 +6,5 @@ repetitions: 50
 rest: 0.0                    # s of rest between repetitions (recovery phase)
 model: giat                  # giat (Appendix 3) | 3cc-r
 criterion: crowninshield     # static optimisation criterion: crowninshield (Appendix 1) | activation-squared
-save: [1, 20, 50]            # repetitions whose full outputs (motion, activations, ground) are kept; all get a report line
+save: [1, 20, 50]            # repetitions whose full outputs (motion, activations, ground) are kept, and always the last; all get a report line
 with: []
