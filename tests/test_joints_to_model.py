@@ -137,3 +137,21 @@ def test_bad_input(walk):
         JointsToModel(model, up="x")
     with pytest.raises(MotionError, match="263"):
         torchmsk.PhysiologicalLoss.from_humanml3d(model)(torch.zeros(1, 10, 262, dtype=torch.float64))
+
+
+def test_rajagopal_full_body(data_root):
+    """Rajagopal2016 (arms: shoulders, elbows, wrists on humerus, ulna, hand): joints of its own FK
+    along a made-up motion (hip, knee, arm, elbow, trunk, a 143° turn) → coordinates within 0.5°."""
+    m = torchmsk.load_model(data_root / "opensim-models/Models/Rajagopal/Rajagopal2016.osim")
+    names = m.coordinate_names
+    t = torch.linspace(0, 1, 8, dtype=m.dtype)
+    q = m.default_pose().expand(8, -1).clone()
+    moves = {"hip_flexion_r": 0.5, "knee_angle_r": 0.8, "arm_flex_r": 0.4, "elbow_flex_r": 0.9,
+             "lumbar_extension": -0.2, "pelvis_rotation": 2.5}
+    for c, a in moves.items():
+        q[:, names.index(c)] = a * t + 0.05
+    q = m.enforce_couplers(q)
+    qr = JointsToModel(m)(model_joints(m, q))
+    for c in moves:
+        i = names.index(c)
+        assert (qr[:, i] - q[:, i]).abs().max() < math.radians(0.5), c
