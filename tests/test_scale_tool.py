@@ -572,3 +572,32 @@ def test_skipped_elements(tmp_path):
     assert contact in (tmp_path / "out.osim").read_text()
     assert torchmsk.load_model(tmp_path / "out.osim", skip=["HuntCrossleyForce"]).spec.body("thigh").mass == \
         pytest.approx(10 * 1.2 ** 3)
+
+
+def test_translational_coupler_scales(tmp_path):
+    """CoordinateCouplerConstraint::extendScale: a coupler driving a translation multiplies its
+    scale_factor by the joint parent's (uniform) factor; non-uniform factors are refused, as in
+    OpenSim; the written file carries the new factor."""
+    slide = ('<Coordinate name="q_slide"><default_value>0</default_value></Coordinate>')
+    text = TWO_BODY.replace('<range>-2 0.5</range></Coordinate>', '<range>-2 0.5</range></Coordinate>' + slide)
+    text = text.replace('<TransformAxis name="translation1"><axis>1 0 0</axis></TransformAxis>\n'
+                        '          <TransformAxis name="translation2"><coordinates>q_knee',
+                        '<TransformAxis name="translation1"><coordinates>q_slide</coordinates><axis>1 0 0</axis>'
+                        '<LinearFunction><coefficients>1 0</coefficients></LinearFunction></TransformAxis>\n'
+                        '          <TransformAxis name="translation2"><coordinates>q_knee')
+    text = text.replace("</JointSet>", "</JointSet><ConstraintSet><objects><CoordinateCouplerConstraint name="
+                        '"slide_coupler"><coupled_coordinates_function><LinearFunction><coefficients>0.02 0'
+                        "</coefficients></LinearFunction></coupled_coordinates_function>"
+                        "<independent_coordinate_names>q_knee</independent_coordinate_names>"
+                        "<dependent_coordinate_name>q_slide</dependent_coordinate_name>"
+                        "<scale_factor>1</scale_factor></CoordinateCouplerConstraint></objects></ConstraintSet>")
+    (tmp_path / "m.osim").write_text(text)
+    model = torchmsk.load_model(tmp_path / "m.osim")
+    assert [c.name for c in model.spec.couplers] == ["slide_coupler"]
+    scaled = scale_model(model, {"thigh": (1.25, 1.25, 1.25)})
+    assert scaled.spec.couplers[0].scale_factor == pytest.approx(1.25)
+    write_scaled_osim(scaled.spec, tmp_path / "out.osim", scales={"thigh": (1.25,) * 3})
+    assert torchmsk.load_model(tmp_path / "out.osim").spec.couplers[0].scale_factor == pytest.approx(1.25)
+    with pytest.raises(ModelError, match=r"coupler 'slide_coupler' drives the translation 'q_slide'.*non-uniform"):
+        scale_model(model, {"thigh": (1.25, 1.0, 1.0)})
+    assert scale_model(model, {"shank": (2.0, 1.0, 1.0)}).spec.couplers[0].scale_factor == 1.0
