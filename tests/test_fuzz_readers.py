@@ -23,8 +23,10 @@ import torchmsk
 from torchmsk.errors import TorchmskError
 from torchmsk.io.bvh import read_bvh
 from torchmsk.io.external_loads import read_external_loads
+from torchmsk.io.ik_setup import read_ik_setup
 from torchmsk.io.storage import read_storage
 from torchmsk.io.trc import read_trc
+from torchmsk.io.vtp import read_vtp
 from torchmsk.model.osim import read_osim
 
 pytestmark = pytest.mark.data
@@ -63,6 +65,7 @@ def sources(data_root) -> dict[str, str]:
         "osim": (data_root / "opensim-models/Models/Arm26/arm26.osim").read_text(),
         "grf_xml": (data_root / PIPE / "subject01_walk1_grf.xml").read_text(),
         "grf_mot": _head(data_root / PIPE / "subject01_walk1_grf.mot", "endheader", 12),
+        "ik_setup": (data_root / PIPE / "subject01_Setup_IK.xml").read_text(),
     })
 
 
@@ -86,11 +89,11 @@ def mutated(draw, text: str, table: bool) -> bytes:
             cut = draw(st.integers(0, len("\n".join(lines))))
             lines = "\n".join(lines)[:cut].splitlines()
         elif op == "flip":
-            blob = bytearray("\n".join(lines).encode())
+            blob = bytearray("\n".join(lines).encode("utf-8", "surrogateescape"))
             for _ in range(draw(st.integers(1, 8))):
                 if blob:
                     blob[draw(st.integers(0, len(blob) - 1))] = draw(st.integers(0, 255))
-            lines = blob.decode("utf-8", errors="replace").splitlines()
+            lines = blob.decode("utf-8", "surrogateescape").splitlines()
         elif op == "cell":
             k = draw(st.integers(0, len(lines) - 1))
             cells = re.split(r"(\s+)", lines[k])
@@ -229,3 +232,25 @@ def test_fuzz_external_loads(sources, folder, data, which):
         for f in loads.forces:
             loads.sample(f.force_columns, [float(loads.data.time[0])])
     _only_documented_errors(read, folder / "grf.xml", xml.encode() if isinstance(xml, str) else xml)
+
+
+@FUZZ
+@given(data=st.data())
+def test_fuzz_ik_setup(sources, folder, data):
+    _only_documented_errors(read_ik_setup, folder / "setup_ik.xml", data.draw(mutated(sources["ik_setup"], table=False)))
+
+
+# VTK-written meshes in every encoding torchmsk reads (tests/data/vtp: ascii, binary, zlib,
+# lzma, appended raw / base64), bytes kept as they are (surrogate escapes round-trip them)
+VTP = {p.name: p.read_bytes().decode("utf-8", "surrogateescape")
+       for p in sorted((Path(__file__).parent / "data" / "vtp").glob("*.vtp"))}
+
+
+@FUZZ
+@given(data=st.data(), which=st.sampled_from(sorted(VTP)))
+def test_fuzz_vtp(tmp_path_factory, data, which):
+    def read(path):
+        mesh = read_vtp(path)
+        assert mesh.points.ndim == 2 and mesh.points.shape[-1] == 3
+    path = tmp_path_factory.getbasetemp() / "fuzz_bone.vtp"
+    _only_documented_errors(read, path, data.draw(mutated(VTP[which], table=False)))

@@ -133,7 +133,10 @@ def _split_appended(raw: bytes, where: str) -> tuple[bytes, bytes | str | None]:
     tag = raw[start:tag_end + 1].decode("ascii", "replace")
     data = raw[underscore + 1:end]
     if 'encoding="base64"' in tag:
-        data = data.decode("ascii").strip()
+        try:
+            data = data.decode("ascii").strip()
+        except UnicodeDecodeError:
+            raise ModelError(f"{where}: <AppendedData encoding='base64'> holds non-ASCII bytes") from None
     elif 'encoding="raw"' not in tag:
         raise ModelError(f"{where}: <AppendedData> encoding must be 'raw' or 'base64', got {tag!r}")
     return raw[:start] + b"<AppendedData/>" + raw[end + len(b"</AppendedData>"):], data
@@ -206,7 +209,7 @@ def _binary_blob(source: bytes | str, pos: int, enc: _Encoding, where: str) -> b
         if len(out) != expected:
             raise ValueError(f"decompressed {len(out)} bytes, header says {expected}")
         return out
-    except (ValueError, zlib.error, lzma.LZMAError, base64.binascii.Error) as e:
+    except (ValueError, IndexError, OverflowError, zlib.error, lzma.LZMAError, base64.binascii.Error) as e:
         raise ModelError(f"{where}: corrupt binary data ({e}); the file is truncated or was "
                          "written with a different header_type/compressor than it declares") from e
 
@@ -236,12 +239,24 @@ def _data_array(el: ElementTree.Element, enc: _Encoding, where: str) -> np.ndarr
         offset = el.get("offset")
         if offset is None:
             raise ModelError(f"{label}: format='appended' without an offset attribute")
-        blob = _binary_blob(enc.appended, int(offset), enc, label)
+        blob = _binary_blob(enc.appended, _count(el, "offset", 0, label), enc, label)
     else:
         raise ModelError(f"{label}: format must be ascii, binary or appended, got {fmt!r}")
     if len(blob) % dtype.itemsize:
         raise ModelError(f"{label}: {len(blob)} bytes is not a whole number of {vtk_type} values")
     return np.frombuffer(blob, dtype).astype(dtype.newbyteorder("="))
+
+
+def _count(el: ElementTree.Element, name: str, default: int, where: str) -> int:
+    """A non-negative integer attribute (a count or an offset)."""
+    text = el.get(name)
+    try:
+        value = default if text is None else int(text)
+    except ValueError:
+        value = -1
+    if value < 0:
+        raise ModelError(f"{where}: {name}={text!r} is not a non-negative integer")
+    return value
 
 
 def _cells(piece: ElementTree.Element, tag: str, enc: _Encoding, where: str
@@ -284,7 +299,7 @@ def read_vtp(path: str | os.PathLike) -> PolyData:
     piece = root.find("PolyData/Piece")
     if piece is None:
         raise ModelError(f"{where}: no <PolyData><Piece> element")
-    n_points = int(piece.get("NumberOfPoints", "0"))
+    n_points = _count(piece, "NumberOfPoints", 0, where)
     points_el = piece.find("Points/DataArray")
     if points_el is None:
         raise ModelError(f"{where}: <Piece> has no <Points><DataArray>")
@@ -295,7 +310,7 @@ def read_vtp(path: str | os.PathLike) -> PolyData:
     points = points.reshape(n_points, 3)
     polys = _cells(piece, "Polys", enc, where)
     conn, offs = polys if polys is not None else (np.zeros(0, np.int64), np.zeros(0, np.int64))
-    if len(offs) != int(piece.get("NumberOfPolys", len(offs))):
+    if len(offs) != _count(piece, "NumberOfPolys", len(offs), where):
         raise ModelError(f"{where}: <Polys> has {len(offs)} cells, NumberOfPolys says "
                          f"{piece.get('NumberOfPolys')}")
     strips = _cells(piece, "Strips", enc, where)
@@ -309,9 +324,9 @@ def read_vtp(path: str | os.PathLike) -> PolyData:
         wanted = point_data.get("Normals", "Normals")
         for a in point_data.findall("DataArray"):
             if a.get("Name") == wanted and a.get("NumberOfComponents", "1") == "3":
-                normals = _data_array(a, enc, where).astype(np.float64).reshape(-1, 3)
-                if len(normals) != n_points:
-                    normals = None      # a writer's mistake; normals can be recomputed
+                normals = _data_array(a, enc, where).astype(np.float64)
+                # a writer's mistake; normals can be recomputed
+                normals = normals.reshape(n_points, 3) if normals.size == 3 * n_points else None
     return PolyData(points, conn, offs, strips, normals, where)
 
 
