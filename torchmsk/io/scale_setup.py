@@ -70,7 +70,6 @@ class ScaleSetup:
     scaler: ModelScalerSetup | None
     placer: MarkerPlacerSetup | None
     file: str
-    model_where: str = ""               # the <model_file> element, for messages
 
 
 def _time_range(node: Node) -> tuple[float, float]:
@@ -152,7 +151,6 @@ def read_scale_setup(path: str | os.PathLike) -> ScaleSetup:
     maker = tool.find("GenericModelMaker")
     scaler = tool.find("ModelScaler")
     placer = tool.find("MarkerPlacer")
-    model_node = maker.find("model_file") if maker is not None else None
     return ScaleSetup(
         name=tool.name or path.stem,
         mass=_float(tool, "mass", -1.0),
@@ -162,5 +160,4 @@ def read_scale_setup(path: str | os.PathLike) -> ScaleSetup:
                 else None),
         placer=(_placer(placer, base) if placer is not None and placer.bool("apply", True)
                 else None),
-        file=str(path),
-        model_where=(model_node or maker or tool).where())
+        file=str(path))
