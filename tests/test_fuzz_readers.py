@@ -29,8 +29,6 @@ from torchmsk.io.trc import read_trc
 from torchmsk.io.vtp import read_vtp
 from torchmsk.model.osim import read_osim
 
-pytestmark = pytest.mark.data
-
 PIPE = "opensim-models/Pipelines/Gait2392_Simbody/"
 # TORCHMSK_FUZZ_EXAMPLES=2000 TORCHMSK_FUZZ_RANDOM=1 explores further (not in CI)
 EXAMPLES = int(os.environ.get("TORCHMSK_FUZZ_EXAMPLES", "200"))

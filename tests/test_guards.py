@@ -22,8 +22,6 @@ from torchmsk.errors import ModelError, MotionError
 from torchmsk.io.external_loads import read_external_loads
 from torchmsk.model.guards import check_coordinates
 
-pytestmark = pytest.mark.data
-
 PIPE = "opensim-models/Pipelines/Gait2392_Simbody/"
 SUBJECT = PIPE + "OutputReference/subject01_simbody.osim"
 WALK = PIPE + "subject01_walk1_ik.mot"
