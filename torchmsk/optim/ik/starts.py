@@ -277,19 +277,21 @@ def _units(model, prob: _Problem, free: torch.Tensor) -> list[_Unit]:
     return [u for u in units if len(u.coords)]
 
 
-def _sample_box(model, free: torch.Tensor, heading: int | None) -> tuple[torch.Tensor, torch.Tensor]:
+def _sample_box(model, heading: int | None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Where random starts are drawn, ``lo, hi (n_q,)``: the model's ranges (whatever the IK's
     bounds), a full turn for rotations whose range is wider or missing and for the root's
-    heading (a subject may face any way), nothing for other unbounded translations."""
+    heading (a subject may face any way); ``drawn (n_q,)`` is False for other unbounded
+    translations, which keep their current value (the root's are placed by a Gauss–Newton step)."""
     lo, hi = model.range_lo.clone(), model.range_hi.clone()
     angle = _angles(model)
     wide = (hi - lo > 2 * math.pi) | ~torch.isfinite(hi - lo)
     q0 = model.default_pose()
-    lo = torch.where(wide & angle, q0 - math.pi, torch.where(wide, q0, lo))
-    hi = torch.where(wide & angle, q0 + math.pi, torch.where(wide, q0, hi))
+    lo = torch.where(wide & angle, q0 - math.pi, lo)
+    hi = torch.where(wide & angle, q0 + math.pi, hi)
     if heading is not None:
         lo[heading], hi[heading] = q0[heading] - math.pi, q0[heading] + math.pi
-    return lo, hi
+    drawn = angle | ~wide
+    return torch.where(drawn, lo, 0.0), torch.where(drawn, hi, 0.0), drawn
 
 
 def _global_restart(model, q: torch.Tensor, cost: torch.Tensor, converged: torch.Tensor,
@@ -304,10 +306,10 @@ def _global_restart(model, q: torch.Tensor, cost: torch.Tensor, converged: torch
     units = _units(model, prob, free)
     if not units or len(rows) == 0:
         return q, cost, converged, 0
-    root, heading = _root_coordinates(model)
+    heading = _root_coordinates(model)[1]
     shift = torch.zeros_like(free)
     shift[_root_translations(model)] = True
-    lo_s, hi_s = _sample_box(model, free, heading)
+    lo_s, hi_s, drawn = _sample_box(model, heading)
     gen = torch.Generator().manual_seed(0)
     R, n, K = len(rows), model.n_q, n_starts + 1
     qr = q[rows].clone()
@@ -323,7 +325,8 @@ def _global_restart(model, q: torch.Tensor, cost: torch.Tensor, converged: torch
             mask[i, u.coords] = True
         starts = qr.expand(U, K, R, n).clone()
         u01 = torch.rand(U, K - 1, R, n, generator=gen, dtype=q.dtype).to(q.device)
-        starts[:, 1:] = torch.where(mask[:, None, None], lo_s + u01 * (hi_s - lo_s), starts[:, 1:])
+        draw = (mask & drawn)[:, None, None]
+        starts[:, 1:] = torch.where(draw, lo_s + u01 * (hi_s - lo_s), starts[:, 1:])
         starts = torch.minimum(torch.maximum(starts, prob.lo), prob.hi).flatten(0, 2)   # (B, n)
         sw = prob.sqrt_w[rows][:, markers]                                            # (R, Ms)
         sw = (sw[None, None] * own[:, None, None]).expand(U, K, R, -1).flatten(0, 2)
