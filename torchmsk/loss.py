@@ -38,6 +38,8 @@ from .optim.feasibility import PULL_LEVER, Feasibility
 
 __all__ = ["PhysiologicalLoss", "JointsLoss", "LossParts", "finite_differences", "model_family"]
 
+ZMP_CAP = 1.0       # m, the largest ZMP distance outside the support polygon LossParts reports
+
 DEFAULT_WEIGHTS = {"tau_ext": 1.0, "balance": 1.0, "pull": 1.0, "limits": 100.0, "skate": 1.0,
                    "penetration": 100.0}
 
@@ -92,7 +94,9 @@ class LossParts:
     contact: torch.Tensor        # (B, T, K) bool: the contact used
     # diagnostics (not in the loss): mean over muscles of a², a = (f − f_min)/(f_max − f_min) from
     # the QP's forces (the activation itself with rigid tendons); the ZMP's distance outside the
-    # support polygon (m, 0 inside or in flight); frames with support (any contact point in contact)
+    # support polygon (m, 0 inside or in flight; at most ZMP_CAP: where the motion asks the ground
+    # for almost no normal force the ZMP runs off to infinity); frames with support (any contact
+    # point in contact)
     effort: torch.Tensor | None = None
     zmp_distance: torch.Tensor | None = None
     support: torch.Tensor | None = None
@@ -288,8 +292,8 @@ class PhysiologicalLoss(nn.Module):
             penetration=(torch.relu(-h) ** 2).sum(-1),
             contact=contact,
             effort=self._effort(terms, B, T),
-            zmp_distance=(terms.balance.zmp - terms.balance.cop).detach().norm(dim=-1).reshape(B, T)
-            * contact.any(-1).to(q.dtype),
+            zmp_distance=(terms.balance.zmp - terms.balance.cop).detach().norm(dim=-1).clamp(max=ZMP_CAP)
+            .reshape(B, T) * contact.any(-1).to(q.dtype),
             support=contact.any(-1))
         return self._combine(parts, return_parts)
 

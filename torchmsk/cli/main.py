@@ -6,9 +6,9 @@ import os
 import sys
 
 from ..errors import TorchmskError
-from . import convert, ik, inspect_model, inverse_dynamics, muscles, render, scale, static_optimization
+from . import convert, ik, inspect_model, inverse_dynamics, muscles, render, scale, score, static_optimization
 
-TOOLS = [convert, inspect_model, muscles, scale, ik, inverse_dynamics, static_optimization, render]
+TOOLS = [convert, inspect_model, muscles, scale, ik, inverse_dynamics, static_optimization, render, score]
 
 
 def parser() -> argparse.ArgumentParser:

@@ -1,0 +1,66 @@
+"""``torchmsk score`` end to end on real motions and their noised copies (HumanML3D features and
+joints .npy of the subject01 walk seen from its belt, a CMU BVH clip, an OpenSim .mot): the CSV,
+summary JSON and histograms, captured better than noised on every metric, and bad input."""
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+import pytest
+import torch
+
+import torchmsk
+from torchmsk.adapters.humanml3d import joints_to_features
+from torchmsk.adapters.joints import model_joints
+from torchmsk.cli.main import main
+
+PIPE = "opensim-models/Pipelines/Gait2392_Simbody/"
+
+
+@pytest.fixture(scope="module")
+def motions(data_root, tmp_path_factory):
+    d = tmp_path_factory.mktemp("motions")
+    m = torchmsk.load_model(data_root / PIPE / "OutputReference/subject01_simbody.osim")
+    q = torchmsk.read_motion(data_root / PIPE / "subject01_walk1_ik.mot").resample(20).to_model(m)
+    j = model_joints(m, q)
+    t = torch.arange(len(j), dtype=j.dtype) / 20
+    j = j - (t[:, None] * j.new_tensor([-1.15, 0.0, 0.0]))[:, None, :]       # the belt's frame
+    noisy = j + 0.02 * torch.randn(j.shape, generator=torch.Generator().manual_seed(0), dtype=j.dtype)
+    np.save(d / "walk_joints.npy", j.numpy())
+    np.save(d / "walk_joints_noised.npy", noisy.numpy())
+    np.save(d / "walk_h3d.npy", joints_to_features(j).numpy())
+    np.save(d / "walk_h3d_noised.npy", joints_to_features(noisy).numpy())
+    return d
+
+
+def test_score_writes_and_ranks(motions, data_root, tmp_path, monkeypatch):
+    monkeypatch.setenv("TORCHMSK_DATA", str(data_root))
+    out = tmp_path / "out"
+    rc = main(["score", str(motions), str(data_root / "cmu-mocap/cmu_131_02_start_walk_stop.bvh"),
+               "--out", str(out)])
+    assert rc == 0
+    rows = {r["file"]: r for r in csv.DictReader(open(out / "metrics.csv"))}
+    assert set(rows) == {"walk_joints.npy", "walk_joints_noised.npy", "walk_h3d.npy", "walk_h3d_noised.npy",
+                         "cmu_131_02_start_walk_stop.bvh"}
+    assert rows["walk_h3d.npy"]["format"] == "humanml3d" and rows["cmu_131_02_start_walk_stop.bvh"]["format"] == "bvh"
+    metrics = [k for k in rows["walk_joints.npy"] if k not in ("file", "format", "frames")]
+    worse = [(a, k, rows[a][k], rows[b][k]) for a, b in (("walk_joints.npy", "walk_joints_noised.npy"),
+                                                         ("walk_h3d.npy", "walk_h3d_noised.npy"))
+             for k in metrics if not float(rows[a][k]) < float(rows[b][k])]
+    # HumanML3D puts each clip's lowest joint on the floor (y = 0, the floor its metrics use): neither
+    # penetrates, and the noise, lowering that floor, lifts the feet out of Skate's 5 cm contact band
+    # as much as it makes them slide (12.80 vs 12.77 mm here)
+    assert {(a, k) for a, k, _, _ in worse} <= {("walk_h3d.npy", "penetrate_mm"), ("walk_h3d.npy", "skate_mm")}, worse
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["motions"] == 5 and set(summary["pfc"]) >= {"mean", "median", "p5", "p95"}
+    assert (out / "hist_tau_ext_rms_Nm_kg.png").stat().st_size > 0
+
+
+def test_score_bad_input(tmp_path, capsys):
+    bad = tmp_path / "bad.npy"
+    np.save(bad, np.zeros((10, 21, 3)))
+    assert main(["score", str(bad), "--out", str(tmp_path / "o")]) == 1
+    assert "neither HumanML3D features" in capsys.readouterr().err
+    assert main(["score", str(tmp_path / "missing.npy"), "--out", str(tmp_path / "o")]) == 1
+    assert "no such file" in capsys.readouterr().err
