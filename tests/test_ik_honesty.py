@@ -267,3 +267,24 @@ def test_cli_reports_and_leaves_out_undetermined_frames(data_root, s01_setup, tm
     ns.update(undetermined="error")
     with pytest.raises(MotionError, match="frames 3-5"):
         cli.run(argparse.Namespace(**ns))
+
+
+def test_equivalent_coordinates_are_the_same_pose(models):
+    """Angles moved by whole turns and by the Euler dual of subject01's three-axis joints (pelvis,
+    hips, lumbar: R_a(α) R_b(β) R_c(γ) = R_a(α+π) R_b(π−β) R_c(γ+π) for orthogonal axes) give the
+    same markers through the model's forward kinematics (1e-12 m), and every angle that has an
+    equivalent inside its range lands inside it (knees — spline-driven translations — untouched)."""
+    from torchmsk.optim.ik.determinacy import euler_duals, nearest_equivalent, periodic
+    model = models["subject01"]
+    which = periodic(model)
+    assert not bool(which[model.coordinate_index["knee_angle_r"]])
+    duals = {tuple(model.coordinate_names[i] for i in d) for d in euler_duals(model, which)}
+    assert ("hip_flexion_r", "hip_adduction_r", "hip_rotation_r") in duals and len(duals) == 4
+    q = _random_poses(model, 50, seed=4)
+    turns = torch.randint(-2, 3, q.shape, generator=torch.Generator().manual_seed(1)).to(q)
+    far = torch.where(which, q + 2 * math.pi * turns, q)
+    for a, b, c in euler_duals(model, which)[:2]:            # pelvis and right hip as the dual
+        far[:25, a], far[:25, b], far[:25, c] = far[:25, a] + math.pi, math.pi - far[:25, b], far[:25, c] + math.pi
+    back = nearest_equivalent(model, far, which)
+    assert float((model.markers(back) - model.markers(q)).abs().max()) < 1e-12
+    assert torch.allclose(back, q, atol=1e-12)             # q was in range: the one in-range equivalent
