@@ -16,7 +16,7 @@ from ..dynamics.tool import PreparedMotion
 from ..effects import Body, Fatigue, Outcome, World, blend
 from ..optim.converter import Conversion, ConvertSettings
 from ..optim.trajectory import BSplineTrajectory
-from .checkpoint import Checkpoint, Task, evaluate, no_steps
+from .checkpoint import Checkpoint, Task, evaluate
 from .config import EffectContactConfig, OptimConfig
 from .problem import Problem, ground_velocity
 
