@@ -128,6 +128,19 @@ def test_tensor_guard_names_sample_and_frame(model):
     check_coordinates(model, q[:1], where="my q")                 # the good sample passes
 
 
+def test_tensor_guard_without_a_model_range(data_root):
+    """A rotational coordinate the model gives no range: beyond a full turn is refused, below is not."""
+    m = torchmsk.load_model(data_root / SUBJECT)
+    i = m.coordinate_index["lumbar_rotation"]
+    m.range_lo[i], m.range_hi[i] = -math.inf, math.inf
+    q = m.default_pose().expand(3, m.n_q).clone()
+    q[1, i] = 6.0
+    check_coordinates(m, q, where="open range")
+    q[2, i] = -6.5
+    with pytest.raises(MotionError, match=r"'lumbar_rotation' is -6\.5 rad at frame 2, beyond a full turn"):
+        check_coordinates(m, q, where="open range")
+
+
 def test_tensor_guard_is_silent_under_torch_compile(model):
     """No host sync inside a graph: fullgraph compilation (a graph break would raise) of a function
     calling the guard succeeds, and the compiled function does not check."""

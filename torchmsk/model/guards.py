@@ -19,8 +19,9 @@ from ..errors import MotionError
 __all__ = ["check_coordinates", "ENVELOPE_RANGES", "ANGLE_TOLERANCE", "LENGTH_TOLERANCE"]
 
 # A rotational coordinate is implausible when it lies outside the model's range by more than
-# ENVELOPE_RANGES range widths, or outside the range beyond a full turn (|q| > 2π): no joint
-# turns that far, and degrees read as radians land there (a 40° knee reads 40 rad).
+# ENVELOPE_RANGES range widths, or outside the range (or where the model gives none) beyond a
+# full turn (|q| > 2π): no joint turns that far, and degrees read as radians land there (a 40°
+# knee reads 40 rad).
 ENVELOPE_RANGES = 3.0
 # Outside the range by more than this is worth a warning (OpenSim's IK of unclamped coordinates
 # strays a few degrees).
@@ -56,7 +57,8 @@ def check_coordinates(model, q: torch.Tensor, *, where: str, time=None, in_degre
 
     Raises:
         MotionError: a rotational coordinate outside its range by more than
-            :data:`ENVELOPE_RANGES` range widths, or outside it with ``|q| > 2π``; the message
+            :data:`ENVELOPE_RANGES` range widths, or outside it (or without a range) with
+            ``|q| > 2π``; the message
             names the coordinates, the first such frame and, where ``q`` read as degrees fits the
             model, the ``inDegrees`` flag.
 
@@ -74,7 +76,10 @@ def check_coordinates(model, q: torch.Tensor, *, where: str, time=None, in_degre
                               device=q.device)
     outside = torch.relu(q - hi) + torch.relu(lo - q)                       # (F, n)
     width = (hi - lo).clamp(min=angle_tolerance)
-    far = rotational & (outside > 0) & ((outside > ENVELOPE_RANGES * width) | (q.abs() > 2 * math.pi))
+    turn = q.abs() > 2 * math.pi
+    # beyond a full turn is implausible outside the range, and anywhere when the model gives none
+    far = rotational & (((outside > 0) & ((outside > ENVELOPE_RANGES * width) | turn))
+                        | (torch.isinf(width) & turn))
     tolerance = torch.where(rotational, q.new_tensor(angle_tolerance), q.new_tensor(length_tolerance))
     beyond = outside > tolerance
     far_n, beyond_n, worst = torch.stack([far.sum(0).to(q), beyond.sum(0).to(q), outside.amax(0)]).tolist()
@@ -98,9 +103,11 @@ def _refuse(model, q, lead, far, far_n, where, time, in_degrees, angle_tolerance
     lo, hi = float(model.range_lo[i]), float(model.range_hi[i])
     lead = lead if time is None else (len(time),)
     listed = ", ".join(f"{names[j]} ({int(far_n[j])} frames)" for j in bad[:8]) + (" ..." if len(bad) > 8 else "")
+    limits = (f"far outside its range [{lo:.4g}, {hi:.4g}] rad" if math.isfinite(hi - lo) else
+              "beyond a full turn (the model gives it no range)")
     msg = (f"{where}: coordinate {names[i]!r} is {float(q[first_frame, i]):.4g} rad at "
-           f"{_frame_text(first_frame, lead, time)}, far outside its range [{lo:.4g}, {hi:.4g}] rad of "
-           f"model {model.spec.name!r}; implausible rotational coordinates: {listed}.")
+           f"{_frame_text(first_frame, lead, time)}, {limits} in model {model.spec.name!r}; "
+           f"implausible rotational coordinates: {listed}.")
     cols = q[:, bad] * (math.pi / 180)
     fits = bool(((cols >= model.range_lo[bad].to(q) - angle_tolerance)
                  & (cols <= model.range_hi[bad].to(q) + angle_tolerance)).all())
