@@ -104,8 +104,8 @@ def _frames(x, s: slice):
 def _cat(parts: list):
     """The per-frame results of consecutive chunks joined along the frames (inverse of :func:`_frames`)."""
     first = parts[0]
-    if first is None:
-        return None
+    if first is None or len(parts) == 1:
+        return first
     if isinstance(first, torch.Tensor):
         return torch.cat(parts)
     if isinstance(first, BodyLoads):
