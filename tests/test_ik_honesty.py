@@ -24,8 +24,6 @@ from torchmsk.io.ik_setup import read_ik_setup
 from torchmsk.io.trc import read_trc, write_trc
 from torchmsk.optim.ik import run_ik, solve_ik
 
-pytestmark = pytest.mark.data
-
 S01 = "opensim-models/Pipelines/Gait2392_Simbody"
 MODELS = {"subject01": f"{S01}/OutputReference/subject01_simbody.osim",
           "rajagopal": "opensim-models/Models/Rajagopal/Rajagopal2016.osim",
