@@ -64,6 +64,23 @@ def test_outputs_are_complete_and_readable(short_run, data_root):
     assert len(ground["frames"]) == 31
 
 
+def test_report_carries_naturalness_of_the_files_it_wrote(short_run):
+    """report.json's naturalness of the captured and converted motions, against the lumbar
+    extension and knee columns of the .mot files the run wrote (read back here, degrees)."""
+    report = json.loads((short_run / "report.json").read_text())
+    nat = report["naturalness"]
+    assert set(nat) == {"captured", "converted"}          # no effect: no base conversion
+    for which in ("captured", "converted"):
+        mot = read_storage(short_run / f"motion_{which}.mot")
+        col = {name: mot.data[:, i] for i, name in enumerate(mot.labels)}
+        m = nat[which]
+        assert m["lumbar_extension_mean_deg"]["value"] == pytest.approx(col["lumbar_extension"].mean(), abs=1e-6)
+        assert m["knee_flexion_r_peak_deg"]["value"] == pytest.approx(-col["knee_angle_r"].min(), abs=1e-6)
+        assert m["lumbar_extension_mean_deg"]["band"] is None or len(m["lumbar_extension_mean_deg"]["band"]) == 2
+    assert nat["converted"]["effort_mean_a2"]["value"] > 0          # static optimisation's activations
+    assert nat["captured"]["effort_mean_a2"]["value"] is None
+
+
 def test_replay_through_inverse_dynamics_gives_the_runs_torques(short_run, data_root, tmp_path):
     """The written motion and ground reactions, through `torchmsk id` (quintic-spline derivatives
     of the samples, as OpenSim's tool): the run's own torques within 2% of each peak away from the

@@ -9,3 +9,4 @@ start: 4.80               # s
 end: 5.6
 fps: 60
 lowpass: 12.0             # Hz: a kick is faster than a walk
+kind: kick                # walk | kick | null: the naturalness measures and literature bands in report.json

@@ -6,3 +6,4 @@ start: 0.5                # s
 end: 2.5                  # s
 fps: null                 # resample to this rate (null: keep the file's)
 lowpass: 6.0              # Hz: OpenSim's zero-lag low-pass of the captured coordinates (null: none)
+kind: walk                # walk | kick | null: the naturalness measures and literature bands in report.json

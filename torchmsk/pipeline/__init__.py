@@ -33,6 +33,7 @@ import torch
 from ..effects import Body, Outcome, World
 from ..io.motion import write_motion
 from ..io.storage import atomic_write_text
+from ..metrics.naturalness import naturalness
 from ..render.rundir import write_run_json
 from . import stages
 from .checkpoint import Checkpoint, Interrupted, Task, evaluate
@@ -114,7 +115,9 @@ def _run(config: RunConfig, run_dir: Path, ckpt: Checkpoint) -> dict:
                                                          Outcome(final, body, env))
 
     # outputs: the reference ("original") and the converted motion
-    write_conversion(run_dir, problem, final, stages.static_optimization_of(final, body, criterion))
+    so = stages.static_optimization_of(final, body, criterion)
+    write_conversion(run_dir, problem, final, so)
+    report["naturalness"] = _naturalness(problem, config, retargeted if effects else None, final, env, so)
     if effects:
         write_motion(run_dir / "motion_original.mot", model, retargeted.times.detach().cpu().numpy(), retargeted.q)
         labels = {"original": "feasible", "converted": ", ".join(e.name for e in effects)}
@@ -131,3 +134,26 @@ def _run(config: RunConfig, run_dir: Path, ckpt: Checkpoint) -> dict:
     report["J_initial"] = summary["J_initial"] if effects else report["retarget"]["J_initial"]
     report.setdefault("effect_metrics", {})
     return report
+
+
+def _naturalness(problem: Problem, config: RunConfig, base, final, env: World, so) -> dict:
+    """The naturalness measures (:mod:`torchmsk.metrics.naturalness`) of the captured motion, the
+    base conversion (when an effect applies) and the result, each with the literature bands of
+    the motion's ``motion.kind`` (a walk under a slope's gravity: the uphill bands)."""
+    kind = config.motion.kind
+    if kind == "walk" and any(e.name == "slope" for e in config.effects):
+        result_kind = "uphill"
+    else:
+        result_kind = kind
+    contact, model = problem.contact, problem.model
+    common = dict(contact_foot=contact.foot, ground_height=float(contact.plane.point @ contact.plane.normal),
+                  ground_velocity=ground_velocity(contact))
+    out = {"captured": naturalness(model, problem.times, problem.q, contact=problem.phases, kind=kind,
+                                   gravity=model.gravity, **common)}
+    if base is not None:
+        out["base"] = naturalness(model, base.times.detach(), base.q.detach(), contact=base.terms.balance.contact,
+                                  reference_q=problem.q, kind=kind, gravity=model.gravity, **common)
+    out["converted"] = naturalness(model, final.times.detach(), final.q.detach(),
+                                   contact=final.terms.balance.contact, reference_q=problem.q, kind=result_kind,
+                                   activations=so.activation, gravity=env.gravity, **common)
+    return out

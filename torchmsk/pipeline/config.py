@@ -59,6 +59,8 @@ class MotionConfig:
     end: float | None                        # s
     fps: float | None = field(metadata={"gt": 0.0})
     lowpass: float | None = field(metadata={"gt": 0.0})     # Hz
+    # what the motion is (which naturalness measures and literature bands report.json gets)
+    kind: str | None = field(metadata={"choices": ("walk", "kick", None), "hash": False})
 
 
 def _ground_height(value, key):
