@@ -267,35 +267,43 @@ class JointsToModel(nn.Module):
         return torch.einsum("nmci,nmc->ni", J, self.w[:, None] * (p - x)) + self.lam * (q - self.q0)
 
     def _solve(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Minimisers ``(N, n_q)`` for joints ``x (N, J, 3)`` and the held mask ``(N, n_q)``."""
-        m = self.model
+        """Minimisers ``(N, n_q)`` for joints ``x (N, J, 3)`` and the held mask ``(N, n_q)``.
+        Frames iterate until their own step is below ``tol`` (the others stop being computed)."""
+        m, body, local = self.model, self.jmap.body, self.jmap.local
         q = self._initial(x)
         n = q.shape[-1]
         eye = torch.eye(n, dtype=q.dtype, device=q.device)
-        mu = torch.full((len(q),), 1e-3, dtype=q.dtype, device=q.device)
-        _, p, J = m.point_kinematics(q, self.jmap.body, self.jmap.local)
-        E = self._energy(q, p, x)
         free = ~self.fixed
+        idx = torch.arange(len(q), device=q.device)                      # frames still moving
+        qa, xa = q, x
+        mu = torch.full((len(q),), 1e-3, dtype=q.dtype, device=q.device)
+        _, p, J = m.point_kinematics(qa, body, local)
+        E = self._energy(qa, p, xa)
         for _ in range(self.iterations):
             Jw = J * self.w[:, None, None]
             H = torch.einsum("nmci,nmck->nik", Jw, J) + torch.diag(self.lam)
-            g = torch.einsum("nmci,nmc->ni", Jw, p - x) + self.lam * (q - self.q0)
-            at_lo, at_hi = (q <= self.lo) & (g > 0), (q >= self.hi) & (g < 0)
+            g = torch.einsum("nmci,nmc->ni", Jw, p - xa) + self.lam * (qa - self.q0)
+            at_lo, at_hi = (qa <= self.lo) & (g > 0), (qa >= self.hi) & (g < 0)
             act = free[None] & ~at_lo & ~at_hi
             pair = act[:, :, None] & act[:, None, :]
             A = torch.where(pair, H + mu[:, None, None] * (H * eye + 1e-9 * eye), eye.expand_as(H))
             step = -torch.linalg.solve(A, torch.where(act, g, torch.zeros_like(g)))
-            q_new = torch.maximum(torch.minimum(q + step, self.hi), self.lo)
-            _, p_new, J_new = m.point_kinematics(q_new, self.jmap.body, self.jmap.local)
-            E_new = self._energy(q_new, p_new, x)
+            q_new = torch.maximum(torch.minimum(qa + step, self.hi), self.lo)
+            _, p_new, J_new = m.point_kinematics(q_new, body, local)
+            E_new = self._energy(q_new, p_new, xa)
             ok = E_new <= E * (1 + 1e-12)          # round-off: E stops resolving steps below ~1e-8
-            q = torch.where(ok[:, None], q_new, q)
+            qa = torch.where(ok[:, None], q_new, qa)
             p = torch.where(ok[:, None, None], p_new, p)
             J = torch.where(ok[:, None, None, None], J_new, J)
             E = torch.where(ok, E_new, E)
             mu = torch.where(ok, mu * 0.3, mu * 10.0).clamp(1e-12, 1e12)
-            if bool((step.abs().amax(-1) < self.tol).all()):
+            q = q.index_copy(0, idx, qa)
+            moving = step.abs().amax(-1) >= self.tol
+            if not bool(moving.any()):
                 break
+            if not bool(moving.all()):
+                keep = moving.nonzero().squeeze(-1)
+                idx, qa, xa, p, J, E, mu = (t.index_select(0, keep) for t in (idx, qa, xa, p, J, E, mu))
         g = self._gradient(q, x)
         held = self.fixed[None] | ((q <= self.lo) & (g >= 0)) | ((q >= self.hi) & (g <= 0))
         return q, held
