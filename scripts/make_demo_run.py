@@ -31,7 +31,7 @@ import torch
 import torchmsk
 from torchmsk.data import data_root
 from torchmsk.io.storage import read_storage, write_storage
-from torchmsk.render.rundir import GroundFrame, write_ground_json, write_run_json
+from torchmsk.io.rundir import GroundFrame, write_ground_json, write_run_json
 
 MODEL = "opensim-models/Pipelines/Gait2392_Simbody/OutputReference/subject01_simbody.osim"
 MOTION = "opensim-models/Pipelines/Gait2392_Simbody/subject01_walk1_ik.mot"

@@ -116,7 +116,7 @@ def natural(run_dir: Path, name: str) -> dict:
     from torchmsk.io.storage import read_storage
     from torchmsk.metrics.naturalness import EXPERIMENT_KIND, check_bands, naturalness
     from torchmsk.model.model import load_model
-    from torchmsk.render.rundir import read_run_dir
+    from torchmsk.io.rundir import read_run_dir
 
     run = read_run_dir(run_dir)
     model = load_model(run.model_file)

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from torchmsk.render.rundir import read_run_dir
+from torchmsk.io.rundir import read_run_dir
 from torchmsk.render.video import VideoSettings, render_still, render_video
 
 

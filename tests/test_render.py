@@ -60,7 +60,7 @@ def run_dir(model, tmp_path_factory):
     slower as 'converted', activations on part of the muscles, a ground.json."""
     import torchmsk
     from torchmsk.io.storage import write_storage
-    from torchmsk.render.rundir import GroundFrame, write_ground_json, write_run_json
+    from torchmsk.io.rundir import GroundFrame, write_ground_json, write_run_json
     out = tmp_path_factory.mktemp("run")
     motion = torchmsk.read_motion(MOTION).window(0.5, 0.9)
     q = motion.to_model(model)
@@ -158,8 +158,8 @@ def test_inside_polygon_analytic():
 
 
 def test_ground_json_round_trip_and_errors(tmp_path):
-    """The schema in torchmsk.render.rundir: written, read back; malformed content is named."""
-    from torchmsk.render.rundir import GroundFrame, read_ground_json, write_ground_json
+    """The schema in torchmsk.io.rundir: written, read back; malformed content is named."""
+    from torchmsk.io.rundir import GroundFrame, read_ground_json, write_ground_json
     f = GroundFrame(contacts=np.array([[0.1, 0, 0.2]]), polygon=np.zeros((0, 3)), zmp=None,
                     grf_points=np.array([[0.1, 0, 0.2]]), grf_forces=np.array([[1.0, 700.0, -2.0]]),
                     balance_violation=3.5)
@@ -177,7 +177,7 @@ def test_ground_json_round_trip_and_errors(tmp_path):
 
 
 def test_run_dir_contract_errors_say_what_is_missing(tmp_path):
-    from torchmsk.render.rundir import read_run_dir, write_run_json
+    from torchmsk.io.rundir import read_run_dir, write_run_json
     with pytest.raises(DataNotFoundError, match="does not exist"):
         read_run_dir(tmp_path / "nope")
     with pytest.raises(DataNotFoundError, match="run.json is missing"):
@@ -192,7 +192,7 @@ def test_run_dir_contract_errors_say_what_is_missing(tmp_path):
 
 
 def test_history_keeps_numbers_and_skips_the_stage_column(tmp_path):
-    from torchmsk.render.rundir import _read_history
+    from torchmsk.io.rundir import _read_history
     path = tmp_path / "history.csv"
     path.write_text("iteration,stage,objective,J\n0,lm,3.5,2.0\n1,lbfgs,1.5,1.0\n")
     h = _read_history(path)
@@ -276,7 +276,7 @@ def test_figures_are_written(model, run_dir, tmp_path):
     """Every figure the run has data for is a PNG (no display needed)."""
     from torchmsk.io.storage import write_storage
     from torchmsk.render.figures import make_figures, plot_fatigue, plot_objective, plot_residuals
-    from torchmsk.render.rundir import read_run_dir
+    from torchmsk.io.rundir import read_run_dir
     written = make_figures(read_run_dir(run_dir), tmp_path, model=model)
     assert {p.name for p in written} == {"coordinates.png", "activations.png", "zmp.png"}
     write_storage(tmp_path / "fatigue.sto", [1, 20, 50], model.muscle_names[:5],

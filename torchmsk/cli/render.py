@@ -5,7 +5,7 @@ figures, offscreen (EGL; Mesa's llvmpipe without a GPU).
     torchmsk render --run RUN_DIR --still frame.png --time 1.2
     torchmsk render --run RUN_DIR --figures RUN_DIR/figures
 
-The run directory's contract is in ``torchmsk.render.rundir``. Without a working offscreen
+The run directory's contract is in ``torchmsk.io.rundir``. Without a working offscreen
 OpenGL it stops with a message that says what to install (before loading anything else)."""
 from __future__ import annotations
 
@@ -73,7 +73,7 @@ def run(args) -> int:
         from ..render.gl import check_gl
         renderer = check_gl()           # fails here, with what to install, if GL cannot work
         print(f"offscreen OpenGL: {renderer}")
-    from ..render.rundir import read_run_dir
+    from ..io.rundir import read_run_dir
     run_dir = read_run_dir(args.run_dir)
     if args.out:
         from ..render.video import render_video

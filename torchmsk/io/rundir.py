@@ -61,8 +61,8 @@ import numpy as np
 
 from ..data import resolve
 from ..errors import ConfigError, DataNotFoundError, MotionError
-from ..io.motion import Motion, read_motion
-from ..io.storage import Storage, atomic_write_text, read_storage
+from .motion import Motion, read_motion
+from .storage import Storage, atomic_write_text, read_storage
 
 __all__ = ["GroundFrame", "GroundTrack", "RunDir", "read_run_dir", "read_ground_json",
            "write_ground_json", "write_run_json", "check_activations", "REQUIRED"]
@@ -260,7 +260,7 @@ def read_run_dir(path: str | os.PathLike) -> RunDir:
         if not (run / name).is_file():
             raise DataNotFoundError(f"{run}: {name} is missing; a run directory holds "
                                     f"{', '.join(REQUIRED)} and motion_converted.mot "
-                                    "(see torchmsk.render.rundir)")
+                                    "(see torchmsk.io.rundir)")
     try:
         info = json.loads((run / "run.json").read_text(encoding="utf-8"))
     except json.JSONDecodeError as e:

@@ -10,7 +10,7 @@ The package: :mod:`~torchmsk.pipeline.config` (the typed, validated config and i
 :mod:`~torchmsk.pipeline.checkpoint` (resuming, one evaluation path), and
 :mod:`~torchmsk.pipeline.outputs` (writing).
 
-A run writes its directory atomically (see :mod:`torchmsk.render.rundir` for the contract the
+A run writes its directory atomically (see :mod:`torchmsk.io.rundir` for the contract the
 renderer reads): the captured, reference and converted motions (OpenSim ``.mot``), muscle
 activations and forces (``.sto``, static optimisation of the converted motion), the ground
 reactions it needs (GRF ``.mot`` + ``ExternalLoads`` ``.xml``), ``ground.json``,
@@ -32,9 +32,9 @@ import torch
 
 from ..effects import Body, Outcome, World
 from ..io.motion import write_motion
+from ..io.rundir import write_run_json
 from ..io.storage import atomic_write_text
 from ..metrics.naturalness import naturalness
-from ..render.rundir import write_run_json
 from . import stages
 from .checkpoint import Checkpoint, Interrupted, Task, evaluate
 from .config import RunConfig, config_changes, config_hash, parse_config

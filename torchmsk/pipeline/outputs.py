@@ -1,5 +1,5 @@
 """What a run writes (writing only; the static optimisation comes from the stages). Every file
-is written atomically; :mod:`torchmsk.render.rundir` holds the contract the renderer reads."""
+is written atomically; :mod:`torchmsk.io.rundir` holds the contract the renderer reads."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -10,10 +10,10 @@ import torch
 from ..dynamics.labels import coordinate_force_labels
 from ..io.grf import write_ground_reactions
 from ..io.motion import write_motion
+from ..io.rundir import GroundFrame, write_ground_json
 from ..io.storage import atomic_write_text, write_storage
 from ..optim.converter import Conversion
 from ..optim.feasibility import actuated_coordinates
-from ..render.rundir import GroundFrame, write_ground_json
 from .problem import Problem
 
 __all__ = ["write_conversion", "write_repetitions"]

@@ -22,8 +22,8 @@ import numpy as np
 
 from ..atomic import atomic_path
 from ..errors import ConfigError
+from ..io.rundir import GroundTrack, RunDir, read_run_dir
 from ..io.storage import Storage
-from .rundir import GroundTrack, RunDir, read_run_dir
 
 __all__ = ["plot_coordinates", "plot_activations", "plot_residuals", "plot_objective",
            "plot_fatigue", "plot_zmp", "make_figures", "inside_polygon"]

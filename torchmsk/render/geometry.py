@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .rundir import GroundFrame
+from ..io.rundir import GroundFrame
 
 __all__ = ["SceneStyle", "muscle_segments", "muscle_radii", "activation_colors", "tubes", "spheres",
            "overlay_geometry", "ground_geometry"]

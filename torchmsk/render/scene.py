@@ -15,6 +15,7 @@ from typing import Sequence
 
 import numpy as np
 
+from ..io.rundir import GroundFrame
 from .camera import Camera
 from .geometry import (
     ground_geometry,
@@ -27,7 +28,6 @@ from .geometry import (
 )
 from .gl import _offscreen, _pyrender, _tune
 from .meshes import BodyMesh
-from .rundir import GroundFrame
 
 __all__ = ["ModelScene"]
 

@@ -30,12 +30,12 @@ import torch
 from ..atomic import atomic_path
 from ..errors import ConfigError
 from ..io.motion import Motion
+from ..io.rundir import GroundTrack, RunDir, check_activations, read_run_dir
 from ..io.storage import Storage
 from .camera import Camera, follow
 from .geometry import SceneStyle, activation_colors
 from .gl import check_gl
 from .meshes import MeshSettings, body_meshes
-from .rundir import GroundTrack, RunDir, check_activations, read_run_dir
 from .scene import ModelScene
 
 __all__ = ["VideoSettings", "ComparisonRenderer", "render_video", "render_still",
