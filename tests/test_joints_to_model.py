@@ -155,3 +155,17 @@ def test_rajagopal_full_body(data_root):
     for c in moves:
         i = names.index(c)
         assert (qr[:, i] - q[:, i]).abs().max() < math.radians(0.5), c
+
+
+def test_float32_matches_float64(walk, data_root):
+    """The same joints through from_joints in float32 (model.float()) and float64: losses within 1 %,
+    finite gradients."""
+    model, q, j = walk
+    batch = torch.stack([j[0:20], j[30:50]])
+    v64 = torchmsk.PhysiologicalLoss.from_joints(model, fps=20)(batch)
+    m32 = torchmsk.load_model(data_root / PIPE / "OutputReference/subject01_simbody.osim").float()
+    x = batch.float().requires_grad_()
+    v32 = torchmsk.PhysiologicalLoss.from_joints(m32, fps=20)(x)
+    v32.sum().backward()
+    assert v32.dtype == torch.float32 and torch.isfinite(x.grad).all()
+    assert torch.allclose(v32.double(), v64, rtol=1e-2)

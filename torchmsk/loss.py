@@ -206,7 +206,7 @@ class PhysiologicalLoss(nn.Module):
 
     @classmethod
     def from_joints(cls, model, skeleton: str = "smpl22", fps: float = 20.0, up: str = "y", *,
-                    iterations: int = 60, tol: float = 1e-10, **kwargs) -> "JointsLoss":
+                    iterations: int = 60, tol: float | None = None, **kwargs) -> "JointsLoss":
         """The loss on joint positions ``(B, T, J, 3)``: :class:`~torchmsk.adapters.joints.JointsToModel`
         (its IK's gradient by the implicit function theorem) then this loss, built with
         ``kwargs`` (``ground_height`` defaults to ``"auto"``: the joints' floor is not the soles')."""

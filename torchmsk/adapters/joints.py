@@ -207,18 +207,20 @@ class JointsToModel(nn.Module):
         up: the joints' up axis, ``"y"`` (HumanML3D) or ``"z"``; checked against the data
             (:func:`check_up`).
         fps: the joints' frame rate (kept for the losses built on it).
-        iterations: at most this many Levenberg–Marquardt steps; tol: stop when no frame's step
-            exceeds it (rad or m).
+        iterations: at most this many Levenberg–Marquardt steps; tol: a frame stops when its step
+            is below it (rad or m; default 1e-10 in float64, 1e-5 in float32).
     """
 
     def __init__(self, model, skeleton: str = "smpl22", up: str = "y", fps: float = 20.0, *,
-                 iterations: int = 60, tol: float = 1e-10):
+                 iterations: int = 60, tol: float | None = None):
         super().__init__()
         self.skeleton = get_skeleton(skeleton) if isinstance(skeleton, str) else skeleton
         to_y_up(torch.zeros(3), up)                         # validates up
         if not (isinstance(fps, (int, float)) and fps > 0):
             raise ConfigError(f"fps must be a positive number, got {fps!r}")
         self.model, self.up, self.fps = model, up, float(fps)
+        if tol is None:         # what the dtype resolves
+            tol = 1e-10 if model.dtype == torch.float64 else 1e-5
         self.iterations, self.tol = int(iterations), float(tol)
         self.jmap = joint_map(model, self.skeleton)
         names = list(model.coordinate_names)
