@@ -70,3 +70,26 @@ def test_loss_of_a_held_pendulum_by_hand(tmp_path, theta, f0):
     assert parts.balance.abs().max() == 0 and parts.skate.abs().max() == 0    # no feet: no ground
     assert float(value[0]) == pytest.approx(expected, rel=1e-9, abs=1e-12)
     assert torch.allclose(parts.tau_ext[0], torch.full((5,), expected, dtype=torch.float64), rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize("make, match", [
+    (lambda q: q[:0], r"q is empty \(\(0, 5, 1\)\)"),
+    (lambda q: q.float(), r"q is float32 but the model is float64: pass q.to\(model.dtype\)"),
+    (lambda q: q.half(), r"q is float16 but the model is float64"),
+    (lambda q: q.long(), r"q is int64 but the model is float64"),
+])
+def test_bad_inputs_are_named_before_any_work(tmp_path, make, match):
+    """An empty batch or a q whose dtype is not the model's: one clear MotionError (they were raw
+    reshape / matmul dtype errors from deep inside)."""
+    from torchmsk.errors import MotionError
+    model, _ = _model(tmp_path, 0.0, 50.0)
+    loss = torchmsk.PhysiologicalLoss(model, family="degroote2016", tendon="rigid", passive=False)
+    with pytest.raises(MotionError, match=match):
+        loss(make(torch.zeros(2, 5, 1, dtype=torch.float64)), fps=60.0)
+
+
+def test_half_precision_model_is_refused(tmp_path):
+    from torchmsk.errors import ConfigError
+    model, _ = _model(tmp_path, 0.0, 50.0)
+    with pytest.raises(ConfigError, match="needs a float32 or float64 model, got torch.float16"):
+        torchmsk.PhysiologicalLoss(model.half(), family="degroote2016")

@@ -158,6 +158,9 @@ class PhysiologicalLoss(nn.Module):
                  speed_threshold: float = 0.6, split: str = "zmp", regularization: float = 0.0,
                  ground="auto", paths="exact", compile: bool = False, check: bool = True):
         super().__init__()
+        if model.dtype not in (torch.float32, torch.float64):
+            raise ConfigError(f"the loss needs a float32 or float64 model, got {model.dtype} (half precision "
+                              f"cannot resolve the muscle equilibrium and the QP): model.to(torch.float32)")
         self.check = check
         unknown = set(weights or {}) - set(DEFAULT_WEIGHTS)
         if unknown:
@@ -231,6 +234,14 @@ class PhysiologicalLoss(nn.Module):
                               f"model.coordinate_names)")
         if not (isinstance(fps, (int, float)) and fps > 0):
             raise ConfigError(f"fps must be a positive number, got {fps!r}")
+        if q.shape[0] == 0 or q.shape[1] == 0:
+            raise MotionError(f"q is empty ({tuple(q.shape)}): the loss needs at least one sample of 3 frames")
+        if q.dtype != self.model.dtype:
+            raise MotionError(f"q is {str(q.dtype).removeprefix('torch.')} but the model is "
+                              f"{str(self.model.dtype).removeprefix('torch.')}: pass q.to(model.dtype), or move "
+                              f"the model (and build the loss) with model.to(dtype)")
+        if q.device != self.model.device:
+            raise MotionError(f"q is on {q.device} but the model on {self.model.device}: move one of them")
         if not torch.isfinite(q).all():
             b, t = (~torch.isfinite(q)).any(-1).nonzero()[0].tolist()
             raise MotionError(f"q has NaN/inf values (first at sample {b}, frame {t})")
