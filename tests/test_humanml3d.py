@@ -148,6 +148,8 @@ def test_bad_input(walk_joints):
         joints_to_features(torch.zeros(5, 24, 3))
     with pytest.raises(MotionError, match="at least 3"):
         joints_to_features(walk_joints[:2])
+    with pytest.raises(MotionError, match="at least 3"):
+        features_to_joints(torch.zeros(2, 263))
     bad = walk_joints[:10].clone()
     bad[4, 7, 1] = float("nan")
     with pytest.raises(MotionError, match="NaN.*joint 7 left_ankle"):

@@ -96,6 +96,8 @@ def features_to_joints(x: torch.Tensor) -> torch.Tensor:
         shape = tuple(x.shape) if isinstance(x, torch.Tensor) else type(x).__name__
         raise MotionError(f"HumanML3D features must be a (..., T, {N_FEATURES}) tensor, got {shape} "
                           f"(joint positions (..., T, 22, 3) go to the joints path instead)")
+    if x.shape[-2] < 3:
+        raise MotionError(f"HumanML3D features have {x.shape[-2]} frames; at least 3 are needed")
     if not torch.isfinite(x).all():
         idx = (~torch.isfinite(x)).nonzero()[0].tolist()
         raise MotionError(f"HumanML3D features have NaN/inf values (first at index {tuple(idx)})")
