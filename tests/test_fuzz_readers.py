@@ -252,3 +252,14 @@ def test_fuzz_vtp(tmp_path_factory, data, which):
         assert mesh.points.ndim == 2 and mesh.points.shape[-1] == 3
     path = tmp_path_factory.getbasetemp() / "fuzz_bone.vtp"
     _only_documented_errors(read, path, data.draw(mutated(VTP[which], table=False)))
+
+
+def test_trc_without_seen_markers_cannot_detect_up(tmp_path):
+    """up=None on a file where no marker is ever seen: torchmsk's error, not numpy's All-NaN ValueError."""
+    path = tmp_path / "blank.trc"
+    path.write_text("PathFileType\t4\t(X/Y/Z)\tblank.trc\nDataRate\tCameraRate\tNumFrames\tNumMarkers\tUnits\n"
+                    "60\t60\t2\t2\tmm\nFrame#\tTime\tA\t\t\tB\t\t\n\t\tX1\tY1\tZ1\tX2\tY2\tZ2\n\n"
+                    "1\t0.0\t\t\t\t\t\t\n2\t0.0167\t\t\t\t\t\t\n")
+    assert read_trc(path).xyz.shape == (2, 2, 3)
+    with pytest.raises(TorchmskError, match="vertical axis.*--up"):
+        read_trc(path, up=None)

@@ -106,6 +106,11 @@ def detect_up_axis(xyz: np.ndarray) -> str:
     median over frames; its sign puts the markers above the floor (lab origins lie on the floor,
     so the highest marker is farther from 0 than the lowest). Returns 'x', 'y', 'z' or with a
     leading '-'."""
+    seen = np.isfinite(xyz).all(-1)                                      # (T, M)
+    if seen.sum(1).max(initial=0) < 2:
+        raise MotionError("cannot detect the vertical axis: no frame has two markers seen; "
+                          "give it (up='y', 'z', ...; CLI: --up)")
+    xyz = xyz[seen.sum(1) >= 2]
     spread = np.nanmax(xyz, axis=1) - np.nanmin(xyz, axis=1)          # (T, 3)
     axis = int(np.nanargmax(np.nanmedian(spread, axis=0)))
     v = xyz[..., axis]
