@@ -47,8 +47,8 @@ def time_range(text: str | None, motion, name: str = "--time-range") -> tuple[fl
     if not text:
         return None
     start, end = float_list(text, name, 2)
-    if not (math.isfinite(start) and math.isfinite(end) and start <= end):
-        raise ConfigError(f"{name} {text}: expected START,END with finite START <= END")
+    if start > end:
+        raise ConfigError(f"{name} {text}: expected START,END with START <= END")
     lo, hi = float(motion.time[0]), float(motion.time[-1])
     if start < lo - 1e-6 or end > hi + 1e-6:
         raise ConfigError(f"{name} {text}: the motion {motion.where} covers {lo:g}..{hi:g} s; "
