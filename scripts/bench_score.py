@@ -9,8 +9,9 @@ Fixed workload, gait2392 scaled to subject01 (23 coordinates, 92 muscles), defau
    motions per second (the HumanML3D test split is 4,384 motions), and the time split into the IK
    and the rest.
 2. **from_joints vs coordinates**: forward + backward of ``PhysiologicalLoss.from_joints`` on
-   B = 64 windows × T = 60 frames of the same joints (20 fps) against the coordinate-input loss on
-   the IK's coordinates of the same windows (the peer, in the same run): the ratio.
+   B = 64 windows × T = 60 frames of the same joints (20 fps; IK to 1e-7, exact and Gauss–Newton
+   Hessians in the backward) against the coordinate-input loss on the IK's coordinates of the
+   same windows (the peer, in the same run): the ratio.
 
 Run:  TORCHMSK_DATA=../shared/data .venv/bin/python scripts/bench_score.py [--threads 2]
       [--device cuda] [--dtype float32] [--motions 64] [--batch 16] [--repeats 3]
@@ -86,7 +87,7 @@ def main() -> None:
         score(items, model, 20.0, args.batch)
         sync(dev)
         best = min(best, time.perf_counter() - t0)
-    ik = JointsToModel(model, fps=20.0, iterations=30, tol=1e-7)
+    ik = JointsToModel(model, fps=20.0, iterations=30, tol=1e-4)
     x = torch.stack([j for _, _, j, _ in items[:args.batch]]).to(dev, dtype)
     t0 = time.perf_counter()
     with torch.no_grad():
@@ -115,17 +116,21 @@ def main() -> None:
         coord(y, 20.0, contact=contact).sum().backward()
         sync(dev)
 
-    times = {}
-    for name, fn in (("from_joints", fb_joints), ("coordinates", fb_coords)):
+    def best_of(fn):
         fn()
         t = float("inf")
         for _ in range(args.repeats):
             t0 = time.perf_counter()
             fn()
             t = min(t, time.perf_counter() - t0)
-        times[name] = t
-    print(f"forward+backward, B = 64, T = 60: from_joints {times['from_joints']:.2f} s, coordinate loss "
-          f"{times['coordinates']:.2f} s: ratio {times['from_joints'] / times['coordinates']:.2f}")
+        return t
+
+    t_c = best_of(fb_coords)
+    for hessian in ("exact", "gauss-newton"):
+        jl.ik.hessian = hessian
+        t_j = best_of(fb_joints)
+        print(f"forward+backward, B = 64, T = 60: from_joints ({hessian} Hessian) {t_j:.2f} s, "
+              f"coordinate loss {t_c:.2f} s: ratio {t_j / t_c:.2f}")
 
 
 if __name__ == "__main__":

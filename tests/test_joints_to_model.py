@@ -169,3 +169,23 @@ def test_float32_matches_float64(walk, data_root):
     v32.sum().backward()
     assert v32.dtype == torch.float32 and torch.isfinite(x.grad).all()
     assert torch.allclose(v32.double(), v64, rtol=1e-2)
+
+
+def test_gauss_newton_hessian_close_at_small_residual(walk):
+    """hessian='gauss-newton' drops the residual-curvature term: on the model's own FK joints (fitted
+    to under 1 mm; the priors leave a small residual) its gradient stays within 5 % of the exact
+    one (3.4 %); on joints 2 cm off it is far off (88 %)."""
+    model, q, j = walk
+    u = torch.randn(3, model.n_q, generator=torch.Generator().manual_seed(3), dtype=j.dtype)
+
+    def gap(x):
+        g = {}
+        for hessian in ("gauss-newton", "exact"):
+            xg = x.clone().requires_grad_()
+            (JointsToModel(model, hessian=hessian)(xg) * u).sum().backward()
+            g[hessian] = xg.grad
+        return ((g["gauss-newton"] - g["exact"]).norm() / g["exact"].norm()).item()
+    x0 = j[10:13]
+    clean = gap(x0)
+    noisy = gap(x0 + 0.02 * torch.randn(x0.shape, generator=torch.Generator().manual_seed(4), dtype=j.dtype))
+    assert clean < 0.05 and noisy > 3 * clean, (clean, noisy)

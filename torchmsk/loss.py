@@ -209,13 +209,15 @@ class PhysiologicalLoss(nn.Module):
 
     @classmethod
     def from_joints(cls, model, skeleton: str = "smpl22", fps: float = 20.0, up: str = "y", *,
-                    iterations: int = 60, tol: float | None = None, **kwargs) -> "JointsLoss":
+                    iterations: int = 60, tol: float | None = None, hessian: str = "exact",
+                    **kwargs) -> "JointsLoss":
         """The loss on joint positions ``(B, T, J, 3)``: :class:`~torchmsk.adapters.joints.JointsToModel`
         (its IK's gradient by the implicit function theorem) then this loss, built with
         ``kwargs`` (``ground_height`` defaults to ``"auto"``: the joints' floor is not the soles')."""
         from .adapters.joints import JointsToModel
         kwargs.setdefault("ground_height", "auto")
-        ik = JointsToModel(model, skeleton=skeleton, up=up, fps=fps, iterations=iterations, tol=tol)
+        ik = JointsToModel(model, skeleton=skeleton, up=up, fps=fps, iterations=iterations, tol=tol,
+                           hessian=hessian)
         return JointsLoss(cls(model, **kwargs), ik, features=False)
 
     @classmethod

@@ -170,12 +170,17 @@ class _ImplicitIK(torch.autograd.Function):
     def backward(ctx, grad_q):
         x, q, held = ctx.saved_tensors
         ik = ctx.ik
-        with torch.enable_grad():
-            qv = q.detach().requires_grad_()
-            g = ik._gradient(qv, x.detach())                                   # (N, n_q)
-            n = q.shape[-1]
-            H = torch.stack([torch.autograd.grad(g[:, i].sum(), qv, retain_graph=i < n - 1)[0]
-                             for i in range(n)], -2)                            # (N, n_q, n_q)
+        n = q.shape[-1]
+        if ik.hessian == "exact":
+            with torch.enable_grad():
+                qv = q.detach().requires_grad_()
+                g = ik._gradient(qv, x.detach())                               # (N, n_q)
+                H = torch.stack([torch.autograd.grad(g[:, i].sum(), qv, retain_graph=i < n - 1)[0]
+                                 for i in range(n)], -2)                        # (N, n_q, n_q)
+        else:                   # Gauss–Newton: JᵀWJ + Λ, exact where the joints are fitted exactly
+            with torch.no_grad():
+                _, _, J = ik.model.point_kinematics(q, ik.jmap.body, ik.jmap.local)
+                H = torch.einsum("nmci,nmck->nik", J * ik.w[:, None, None], J) + torch.diag(ik.lam)
         free = ~held
         eye = torch.eye(n, dtype=q.dtype, device=q.device)
         pair = free[:, :, None] & free[:, None, :]
@@ -209,16 +214,23 @@ class JointsToModel(nn.Module):
         fps: the joints' frame rate (kept for the losses built on it).
         iterations: at most this many Levenberg–Marquardt steps; tol: a frame stops when its step
             is below it (rad or m; default 1e-10 in float64, 1e-5 in float32).
+        hessian: the backward's ∇²E: ``"exact"`` (default; n_q extra backward passes through the
+            kinematics) or ``"gauss-newton"`` (JᵀWJ + Λ, no extra passes: the gradient of the
+            usual GN formula, exact only where the joints are fitted with zero residual: 3 % off
+            on the model's own FK joints, 88 % off on joints 2 cm away from any pose of the body).
     """
 
     def __init__(self, model, skeleton: str = "smpl22", up: str = "y", fps: float = 20.0, *,
-                 iterations: int = 60, tol: float | None = None):
+                 iterations: int = 60, tol: float | None = None, hessian: str = "exact"):
         super().__init__()
         self.skeleton = get_skeleton(skeleton) if isinstance(skeleton, str) else skeleton
         to_y_up(torch.zeros(3), up)                         # validates up
         if not (isinstance(fps, (int, float)) and fps > 0):
             raise ConfigError(f"fps must be a positive number, got {fps!r}")
         self.model, self.up, self.fps = model, up, float(fps)
+        if hessian not in ("exact", "gauss-newton"):
+            raise ConfigError(f"hessian must be 'exact' or 'gauss-newton', got {hessian!r}")
+        self.hessian = hessian
         if tol is None:         # what the dtype resolves
             tol = 1e-10 if model.dtype == torch.float64 else 1e-5
         self.iterations, self.tol = int(iterations), float(tol)

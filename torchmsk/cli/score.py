@@ -131,8 +131,8 @@ def score(items, model, fps: float, batch: int, progress=None) -> list[dict]:
     from ..adapters.joints import JointsToModel, model_joints
     from ..loss import PhysiologicalLoss
     from ..metrics.plausibility import joint_metrics, model_metrics
-    # metrics need no more than 0.1 µrad (the loss's gradients do: JointsToModel's default)
-    ik = JointsToModel(model, fps=fps, iterations=30, tol=1e-7 if model.dtype == torch.float64 else 1e-5)
+    # metrics need no more than 1e-4 rad (0.006°; the loss's gradients want JointsToModel's default)
+    ik = JointsToModel(model, fps=fps, iterations=30, tol=1e-4)
     loss = PhysiologicalLoss(model, ground_height="auto", ground_velocity="auto")
     rows = [None] * len(items)
     groups: dict[tuple, list[int]] = {}
