@@ -110,6 +110,11 @@ def test_from_joints_and_humanml3d(walk):
     from torchmsk.adapters.humanml3d import features_to_joints
     h = torchmsk.PhysiologicalLoss.from_humanml3d(model)
     assert torch.allclose(h(feats), loss(features_to_joints(feats)), rtol=1e-9)
+    mean, std = feats.mean((0, 1)), feats.std((0, 1)) + 0.1           # a model's normalised output
+    hn = torchmsk.PhysiologicalLoss.from_humanml3d(model, mean=mean, std=std)
+    assert torch.allclose(hn((feats - mean) / std), h(feats), rtol=1e-9)
+    with pytest.raises(ConfigError, match="both mean and std"):
+        torchmsk.PhysiologicalLoss.from_humanml3d(model, mean=mean)
     x0 = batch[:1, :4]
     with torch.no_grad():
         contact = loss(x0, return_parts=True)[1].contact

@@ -221,11 +221,21 @@ class PhysiologicalLoss(nn.Module):
         return JointsLoss(cls(model, **kwargs), ik, features=False)
 
     @classmethod
-    def from_humanml3d(cls, model, **kwargs) -> "JointsLoss":
-        """The loss on HumanML3D features ``(B, T, 263)`` (de-normalised; 20 fps, Y up):
-        :func:`~torchmsk.adapters.humanml3d.features_to_joints`, then :meth:`from_joints`."""
+    def from_humanml3d(cls, model, mean=None, std=None, **kwargs) -> "JointsLoss":
+        """The loss on HumanML3D features ``(B, T, 263)`` (20 fps, Y up):
+        :func:`~torchmsk.adapters.humanml3d.features_to_joints`, then :meth:`from_joints`. With
+        ``mean``, ``std`` ``(263,)`` (the dataset's ``Mean.npy``, ``Std.npy``) the input is a
+        model's normalised output, de-normalised first as ``x * std + mean``."""
         inner = cls.from_joints(model, skeleton="smpl22", fps=20.0, up="y", **kwargs)
-        return JointsLoss(inner.loss, inner.ik, features=True)
+        stats = None
+        if (mean is None) != (std is None):
+            raise ConfigError("from_humanml3d: give both mean and std (the dataset's Mean.npy, Std.npy) or neither")
+        if mean is not None:
+            stats = tuple(torch.as_tensor(v, dtype=model.dtype, device=model.device) for v in (mean, std))
+            if any(v.shape != (263,) for v in stats):
+                raise ConfigError(f"from_humanml3d: mean and std must have 263 values, got "
+                                  f"{tuple(stats[0].shape)} and {tuple(stats[1].shape)}")
+        return JointsLoss(inner.loss, inner.ik, features=True, stats=stats)
 
     def _check(self, q: torch.Tensor, fps: float):
         if not isinstance(q, torch.Tensor) or q.dim() != 3:
@@ -330,15 +340,17 @@ class JointsLoss(nn.Module):
     """:class:`PhysiologicalLoss` on joint positions or HumanML3D features (built by
     :meth:`PhysiologicalLoss.from_joints` / :meth:`~PhysiologicalLoss.from_humanml3d`)."""
 
-    def __init__(self, loss: PhysiologicalLoss, ik, features: bool):
+    def __init__(self, loss: PhysiologicalLoss, ik, features: bool, stats=None):
         super().__init__()
-        self.loss, self.ik, self.features = loss, ik, features
+        self.loss, self.ik, self.features, self.stats = loss, ik, features, stats
 
     def forward(self, x: torch.Tensor, contact: torch.Tensor | None = None, return_parts: bool = False):
         """Per-sample losses ``(B,)`` (and :class:`LossParts`) of joints ``(B, T, J, 3)`` or
         features ``(B, T, 263)``."""
         if self.features:
             from .adapters.humanml3d import features_to_joints
+            if self.stats is not None:
+                x = x * self.stats[1] + self.stats[0]
             x = features_to_joints(x)
         if x.dim() != 4:
             raise MotionError(f"joint positions must be a (B, T, J, 3) tensor, got {tuple(x.shape)}")
