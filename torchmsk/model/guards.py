@@ -102,7 +102,8 @@ def _refuse(model, q, lead, far, far_n, where, time, in_degrees, angle_tolerance
     i = int(far[first_frame].nonzero()[0, 0])
     lo, hi = float(model.range_lo[i]), float(model.range_hi[i])
     lead = lead if time is None else (len(time),)
-    listed = ", ".join(f"{names[j]} ({int(far_n[j])} frames)" for j in bad[:8]) + (" ..." if len(bad) > 8 else "")
+    listed = (", ".join(f"{names[j]} ({int(far_n[j])} frames)" for j in bad[:8])
+              + (f" and {len(bad) - 8} more" if len(bad) > 8 else ""))
     limits = (f"far outside its range [{lo:.4g}, {hi:.4g}] rad" if math.isfinite(hi - lo) else
               "beyond a full turn (the model gives it no range)")
     msg = (f"{where}: coordinate {names[i]!r} is {float(q[first_frame, i]):.4g} rad at "
