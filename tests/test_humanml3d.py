@@ -29,11 +29,17 @@ def walk_joints(data_root):
     return model_joints(model, q)
 
 
-@pytest.fixture(scope="module")
-def bvh_clip(data_root):
-    bvh = read_bvh(data_root / "cmu-mocap/cmu_131_02_start_walk_stop.bvh")
-    j = bvh_joints(bvh, "cmu-cgspeed", 0.0254 / 0.45)[::6]          # 120 -> 20 fps
-    return torch.as_tensor(j)
+@pytest.fixture(scope="module", params=["cgspeed", "poser"])
+def bvh_clip(data_root, request):
+    """A CMU clip's joints at 20 fps in either BVH layout (the 131 walk; the 10_01 kick)."""
+    if request.param == "cgspeed":
+        bvh = read_bvh(data_root / "cmu-mocap/cmu_131_02_start_walk_stop.bvh")
+        j = bvh_joints(bvh, "cmu-cgspeed", 0.0254 / 0.45)
+    else:
+        bvh = read_bvh(data_root / "cmu-mocap/cmu_10_01_soccer_kick_poserskel.bvh")
+        j = bvh_joints(bvh, "cmu-poser", 0.01)
+    step = int(round(1.0 / (FPS * bvh.frame_time)))
+    return torch.as_tensor(j[::step])
 
 
 def _rest():

@@ -63,7 +63,8 @@ SKELETONS = {"smpl22": SMPL22}
 # SMPL-22 joint -> BVH joint (or (joint, offset in its frame, BVH units)), per CMU layout (the shared
 # cmu-mocap files: cgspeed's `Hips` root and the Poser `hip` root). cgspeed's lowerback, lowerneck
 # and collars sit at zero offsets from their parents: SMPL's spine1/spine3/collars are placed part
-# way along the next bone instead.
+# way along the next bone instead; Poser has one chest joint for SMPL's spine2 and spine3: spine3
+# is placed a fifth of the way up to the neck.
 BVH_LAYOUTS = {
     "cmu-cgspeed": {
         "pelvis": "Hips", "left_hip": "LeftHip", "right_hip": "RightHip", "spine1": ("lowerback", (0, 1.0, 0)),
@@ -76,7 +77,7 @@ BVH_LAYOUTS = {
     "cmu-poser": {
         "pelvis": "hip", "left_hip": "lThigh", "right_hip": "rThigh", "spine1": "abdomen",
         "left_knee": "lShin", "right_knee": "rShin", "spine2": "chest", "left_ankle": "lFoot",
-        "right_ankle": "rFoot", "spine3": "chest", "left_foot": "lFoot/End", "right_foot": "rFoot/End",
+        "right_ankle": "rFoot", "spine3": ("chest", (0, 5.0, 0)), "left_foot": "lFoot/End", "right_foot": "rFoot/End",
         "neck": "neck", "left_collar": "lCollar", "right_collar": "rCollar", "head": "head",
         "left_shoulder": "lShldr", "right_shoulder": "rShldr", "left_elbow": "lForeArm",
         "right_elbow": "rForeArm", "left_wrist": "lHand", "right_wrist": "rHand"},
