@@ -23,7 +23,7 @@ import torchmsk
 from torchmsk.errors import TorchmskError
 from torchmsk.io.bvh import read_bvh
 from torchmsk.io.external_loads import read_external_loads
-from torchmsk.io.ik_setup import read_ik_setup
+from torchmsk.io.ik_setup import read_ik_setup, read_marker_set, read_measurements, read_scale_set
 from torchmsk.io.storage import read_storage
 from torchmsk.io.trc import read_trc
 from torchmsk.io.vtp import read_vtp
@@ -64,6 +64,9 @@ def sources(data_root) -> dict[str, str]:
         "grf_xml": (data_root / PIPE / "subject01_walk1_grf.xml").read_text(),
         "grf_mot": _head(data_root / PIPE / "subject01_walk1_grf.mot", "endheader", 12),
         "ik_setup": (data_root / PIPE / "subject01_Setup_IK.xml").read_text(),
+        "marker_set": (data_root / PIPE / "gait2392_Scale_MarkerSet.xml").read_text(),
+        "scale_setup": (data_root / PIPE / "subject01_Setup_Scale.xml").read_text(),
+        "scale_set": (data_root / "opensim-models/Pipelines/Rajagopal/Scale/scaleSet_applied_walk.xml").read_text(),
     })
 
 
@@ -236,6 +239,18 @@ def test_fuzz_external_loads(sources, folder, data, which):
 @given(data=st.data())
 def test_fuzz_ik_setup(sources, folder, data):
     _only_documented_errors(read_ik_setup, folder / "setup_ik.xml", data.draw(mutated(sources["ik_setup"], table=False)))
+
+
+GAIT_BODIES = ["ground", "pelvis", "femur_r", "tibia_r", "talus_r", "calcn_r", "toes_r", "femur_l", "tibia_l",
+               "talus_l", "calcn_l", "toes_l", "torso"]
+
+
+@FUZZ
+@given(data=st.data(), which=st.sampled_from(["marker_set", "scale_set", "scale_setup"]))
+def test_fuzz_scale_files(sources, folder, data, which):
+    read = {"marker_set": lambda p: read_marker_set(p, GAIT_BODIES), "scale_set": read_scale_set,
+            "scale_setup": read_measurements}[which]
+    _only_documented_errors(read, folder / f"{which}.xml", data.draw(mutated(sources[which], table=False)))
 
 
 # VTK-written meshes in every encoding torchmsk reads (tests/data/vtp: ascii, binary, zlib,
