@@ -25,6 +25,18 @@ lean_weight: 0.0          # (N m)^2 per m^2 of the centre of mass's ground point
                           # lean a turned gravity, a slope, needs even where the ZMP is already inside)
 lean_start_steps: 0       # with lean_weight > 0: L-BFGS iterations on the kinematic terms alone (footprints,
                           # ranges, reference, accelerations, lean) before each conversion: a leaning start
+# naturalness terms (0: off; each a residual block, so every optimiser sees it); J (eq. 11) stays the paper's
+effort_weight: 0.0        # (N m)^2 per unit of Σ_m (f_m/F0_m)^2, the feasibility QP's muscle forces over their peak
+                          # isometric forces (Crowninshield's criterion), per second; one residual column per frame
+trunk_weight: 0.0         # (N m)^2 per unit^2 of the torso body's up axis away from the reference's, each against
+                          # its own gravity (|difference| = 2 sin(angle/2), so ~ per rad^2 of trunk tilt), per second
+comfort_weight: 0.0       # (N m)^2 per rad^2 (m^2) outside a coordinate's comfort band, per second (inside the hard
+                          # range limit_weight holds)
+comfort_fraction: 0.8     # the comfort band: this central fraction of each rotational coordinate's range
+comfort_bands: {}         # explicit bands replacing it, degrees (m for translations), e.g.
+                          # +optim.comfort_bands.lumbar_extension=[-30,10]
+lbfgs_max_step: 0.1       # L-BFGS: the largest change of any variable in one iteration (rad of a B-spline
+                          # coefficient; translations in units of translation_scale m, the duration relative)
 progress: true
 checkpoint_every: 5       # LM/Adam/L-BFGS iterations between saves of the conversion in progress to RUN_DIR/checkpoint.pt
                           # (also saved on SIGTERM/SIGINT; 0: only finished stages); does not change the result

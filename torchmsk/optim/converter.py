@@ -34,7 +34,8 @@ from ..errors import ConfigError
 from .feasibility import PULL_LEVER, Feasibility, FeasibilityTerms
 from .trajectory import BSplineTrajectory
 
-__all__ = ["ConvertSettings", "Conversion", "MotionConverter", "feasibility_metrics"]
+__all__ = ["ConvertSettings", "Conversion", "MotionConverter", "feasibility_metrics", "lbfgs_direction",
+           "backtracking_line_search"]
 
 
 @dataclass(frozen=True)
@@ -67,7 +68,31 @@ class ConvertSettings:
     lean_start_steps: int = field(metadata={"ge": 0})      # with lean_weight > 0: L-BFGS iterations on the kinematic
                                         # residuals alone (footprints, ranges, reference, accelerations, lean) before the
                                         # optimisation: a leaning initial guess (0: off)
+    effort_weight: float = field(metadata={"ge": 0.0})     # (N·m)² per unit Σ (f/F0)² of the QP's muscle forces (0: off)
+    trunk_weight: float = field(metadata={"ge": 0.0})      # (N·m)² per unit² of the torso's up axis away from the
+                                        # reference's, each against its own gravity (≈ per rad² of tilt; 0: off)
+    comfort_weight: float = field(metadata={"ge": 0.0})    # (N·m)² per rad² (or m²) outside a coordinate's comfort band (0: off)
+    comfort_fraction: float = field(metadata={"gt": 0.0, "le": 1.0})  # the band: this central fraction of the range
+    comfort_bands: dict                                    # coordinate -> [lo, hi] in degrees (m for translations):
+                                        # explicit bands, replacing the fraction's for those coordinates
+    lbfgs_max_step: float = field(metadata={"gt": 0.0})    # L-BFGS: largest change of any variable per iteration
+                                        # (rad; translations in rad × translation_scale m, the duration relative)
     progress: bool = field(metadata={"hash": False})
+
+    def validate(self, key: str) -> None:
+        """The explicit comfort bands: finite ``[lo, hi]`` pairs with lo < hi (names are checked
+        against the model by :class:`MotionConverter`)."""
+        for name, band in self.comfort_bands.items():
+            where = f"{key}.comfort_bands.{name}"
+            ok = (isinstance(band, (list, tuple)) and len(band) == 2
+                  and all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in band))
+            if not ok:
+                raise ConfigError(f"{where}={band!r}: must be two finite numbers [lo, hi]")
+            if not band[0] < band[1]:
+                raise ConfigError(f"{where}={list(band)}: lo must be below hi")
+
+
+TORSO_BODIES = ("torso", "thorax", "trunk")   # the trunk body, by name (as torchmsk.metrics.naturalness)
 
 
 @dataclass
@@ -129,6 +154,63 @@ class MotionConverter:
         self._free = free
         self._rot = torch.tensor([c.motion_type == "rotational" for c in m.spec.coordinates],
                                  device=m.device)
+        if settings.comfort_weight > 0:
+            self._comfort_lo, self._comfort_hi = self.comfort_band()
+        if settings.trunk_weight > 0:
+            self._torso = next((m.body_index[b] for b in TORSO_BODIES if b in m.body_index), None)
+            if self._torso is None:
+                raise ConfigError(f"optim.trunk_weight={settings.trunk_weight:g}: the model has no torso body "
+                                  f"(none of {', '.join(TORSO_BODIES)}); set optim.trunk_weight=0")
+            self._gravity_turn = _rotation_between(-feasibility.gravity, -m.gravity.to(feasibility.gravity))
+
+    def comfort_band(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Each coordinate's comfort band ``(n_q,), (n_q,)``: the central ``comfort_fraction`` of
+        a rotational coordinate's range (translations: none), or its explicit ``comfort_bands``
+        entry (degrees for rotations, m for translations), which must lie inside the range (the
+        hard limits ``limit_weight`` holds)."""
+        s, m = self.settings, self.feasibility.model
+        mid, half = 0.5 * (m.range_hi + m.range_lo), 0.5 * s.comfort_fraction * (m.range_hi - m.range_lo)
+        inf = torch.full_like(mid, math.inf)
+        rot = self._rot.to(mid.device)
+        lo, hi = torch.where(rot, mid - half, -inf), torch.where(rot, mid + half, inf)
+        for name, (a, b) in s.comfort_bands.items():
+            k = m.coordinate_index.get(name)
+            if k is None:
+                raise ConfigError(f"optim.comfort_bands.{name}: the model has no such coordinate")
+            scale = math.pi / 180.0 if self._rot[k] else 1.0
+            a, b = a * scale, b * scale
+            if a < float(m.range_lo[k]) or b > float(m.range_hi[k]):
+                unit, f = ("deg", 180.0 / math.pi) if self._rot[k] else ("m", 1.0)
+                raise ConfigError(f"optim.comfort_bands.{name}={[a * f, b * f]}: must lie inside the coordinate's "
+                                  f"range [{float(m.range_lo[k]) * f:g}, {float(m.range_hi[k]) * f:g}] {unit}")
+            lo[k], hi[k] = a, b
+        return lo, hi
+
+    def torso_up(self, kin) -> torch.Tensor:
+        """The torso body's long (y) axis in ground ``(T, 3)``, turned by the rotation that takes
+        the world's gravity onto the model's own: its direction against gravity."""
+        return kin.R[..., self._torso, :, 1] @ self._gravity_turn.to(kin.R).transpose(-1, -2)
+
+    def trunk_offset(self, kin, q_ref: torch.Tensor) -> torch.Tensor:
+        """``(T, 3)`` the torso's up axis against the world's gravity minus the reference's against
+        the model's own gravity (:meth:`torso_up`); the difference of two unit vectors, so
+        ``‖·‖ = 2 sin(θ/2)`` for an angle θ between them (≈ θ, rad). The reference's is kept while
+        the same ``q_ref`` comes back."""
+        cached = getattr(self, "_trunk_reference", None)
+        if cached is None or cached[0] is not q_ref:
+            model = self.feasibility.model
+            with torch.no_grad():
+                R = model.kinematics(model.enforce_couplers(q_ref)).R
+            self._trunk_reference = (q_ref, R[..., self._torso, :, 1])
+        return self.torso_up(kin) - self._trunk_reference[1]
+
+    def effort(self, terms: FeasibilityTerms) -> torch.Tensor:
+        """Muscle effort per frame ``(T, 1)``: ``‖f*/F0‖ = (Σ_m (f*_m/F0_m)²)^½`` over the
+        feasibility QP's muscle forces (Crowninshield & Brand's criterion; F0 the peak isometric
+        forces). Its square is the effort the objective integrates; its gradient comes through the
+        QP's implicit gradients of f* on the active set."""
+        u = terms.muscle_force / self.feasibility.muscles.max_isometric_force.to(terms.muscle_force)
+        return torch.linalg.vector_norm(u, dim=-1, keepdim=True)
 
     def residuals(self, q, qd, qdd, q_ref, contact, footprints, qdd_ref=None):
         """Per-frame residuals ``ρ (T, R)`` whose weighted squares make the objective:
@@ -151,6 +233,8 @@ class MotionConverter:
         cols = [terms.tau_ext, b.s_margin, PULL_LEVER * b.force_residual]
         if s.friction_coefficient > 0:
             cols.append(PULL_LEVER * self.friction_excess(b, contact)[..., None])
+        if s.effort_weight > 0:
+            cols.append(math.sqrt(s.effort_weight) * self.effort(terms))
         cols += self.kinematic_blocks(terms.kin, q, qdd, q_ref, contact, footprints, qdd_ref)
         return [torch.cat(cols[:3], -1)] + cols[3:], terms
 
@@ -170,6 +254,11 @@ class MotionConverter:
             cols.append(math.sqrt(s.acceleration_weight) * (qdd - qdd_ref)[:, self._free])
         if s.lean_weight > 0:
             cols.append(math.sqrt(s.lean_weight) * self.lean_offset(q, q_ref, kin))
+        if s.trunk_weight > 0:
+            cols.append(math.sqrt(s.trunk_weight) * self.trunk_offset(kin, q_ref))
+        if s.comfort_weight > 0:
+            out = torch.relu(q - self._comfort_hi) + torch.relu(self._comfort_lo - q)
+            cols.append(math.sqrt(s.comfort_weight) * out[:, self._free])
         return cols
 
     def lean_start(self, traj: BSplineTrajectory, q_ref, contact, footprints, qdd_ref=None) -> float:
@@ -490,40 +579,140 @@ class MotionConverter:
                 return
 
     def _lbfgs(self, run: "_Run") -> None:
-        """L-BFGS iterations (strong-Wolfe line search) through autograd."""
+        """L-BFGS iterations through autograd: the two-loop direction (:func:`lbfgs_direction`)
+        from the last ``lbfgs_history`` steps, shortened so that no variable moves more than
+        ``lbfgs_max_step``, then Armijo backtracking (:func:`backtracking_line_search`) that
+        treats a non-finite value or gradient (a trial outside the domain: NaN) as too long a
+        step. A direction that finds no decrease is retried as steepest descent with the history
+        cleared; if that fails too the stage ends (a local minimum). Each iteration records the
+        accepted point."""
         s = self.settings
         if not s.lbfgs_steps:
             return
         params = run.params
-        opt = torch.optim.LBFGS(params, lr=1.0, max_iter=1, history_size=s.lbfgs_history,
-                                line_search_fn="strong_wolfe")
-        first = 0
+        device = params[0].device
         if (r := run.resumed("lbfgs")) is not None:
-            opt.load_state_dict(r["optimizer"])
+            st = {k: [t.to(device) for t in v] if isinstance(v, list) else v.to(device) if torch.is_tensor(v) else v
+                  for k, v in r["optimizer"].items()}
             first = r["step"]
+        else:
+            value, grad, _ = self._value_and_gradient(run)
+            if not (math.isfinite(value) and bool(torch.isfinite(grad).all())):
+                return
+            st, first = {"s": [], "y": [], "value": value, "grad": grad}, 0
         for k in range(first, s.lbfgs_steps):
-            state = {}
+            x0 = _flat(p.detach() for p in params)
 
-            def closure():
-                opt.zero_grad()
-                total, J, terms, *_rest, times_ = run.objective()
-                total.backward()
-                for p in params:  # L-BFGS flattens gradients with view()
-                    p.grad = p.grad.contiguous()
-                state.update(total=total.detach(), J=J.detach(), terms=terms, times=times_)
-                return total
-            try:
-                opt.step(closure)
-            except ValueError:       # a line-search trial left the feasible domain (NaN)
+            def phi(t, d):
+                with torch.no_grad():
+                    _unflat(params, x0 + t * d)
+                return self._value_and_gradient(run)
+            found = None
+            for history in ((st["s"], st["y"]), ([], [])) if st["s"] else (([], []),):
+                d = lbfgs_direction(st["grad"], *history)
+                slope = float(st["grad"] @ d)
+                step = min(1.0, s.lbfgs_max_step / max(float(d.abs().max()), 1e-300))
+                found = backtracking_line_search(lambda t: (lambda v: (v[0], v[1:]))(phi(t, d)),
+                                                 st["value"], slope, step)
+                if found is not None:
+                    break
+            if found is None:           # no decrease along any direction: a (local) minimum
+                with torch.no_grad():
+                    _unflat(params, x0)
                 return
-            value = float(state["total"])
-            if not math.isfinite(value):
-                return
+            t, value, (grad, (total, J, terms, times_)) = found
+            if not history[0]:
+                st["s"], st["y"] = [], []
+            step_taken, change = t * d, grad - st["grad"]
+            if float(step_taken @ change) > 1e-10 * float(step_taken.norm() * change.norm()):   # curvature
+                st["s"] = (st["s"] + [step_taken])[-s.lbfgs_history:]
+                st["y"] = (st["y"] + [change])[-s.lbfgs_history:]
+            st["value"], st["grad"] = value, grad
             run.keep_best(value)
-            last = run.done(run.record(state["total"], state["J"], state["terms"], state["times"], "lbfgs"))
-            run.iterated("lbfgs", s.lbfgs_steps if last else k + 1, optimizer=opt.state_dict())
+            last = run.done(run.record(total, J, terms, times_, "lbfgs"))
+            run.iterated("lbfgs", s.lbfgs_steps if last else k + 1, optimizer=dict(st))
             if last:
                 return
+
+    def _value_and_gradient(self, run: "_Run"):
+        """The objective at the current parameters and its gradient, flattened: ``(value,
+        gradient (P,), (total, J, terms, times))``; value is +inf where the value or the gradient
+        is not finite."""
+        params = run.params
+        for p in params:
+            p.grad = None
+        with torch.enable_grad():
+            total, J, terms, *_rest, times_ = run.objective()
+            grads = torch.autograd.grad(total, params, allow_unused=True)
+        grad = _flat(torch.zeros_like(p) if g is None else g for p, g in zip(params, grads))
+        value = float(total.detach())
+        if not (math.isfinite(value) and bool(torch.isfinite(grad).all())):
+            value = math.inf
+        return value, grad, (total.detach(), J.detach(), terms, times_)
+
+
+def _flat(tensors) -> torch.Tensor:
+    return torch.cat([t.reshape(-1) for t in tensors])
+
+
+def _unflat(params, x: torch.Tensor) -> None:
+    """Copy the flat vector ``x`` into ``params`` (in their order)."""
+    i = 0
+    for p in params:
+        p.copy_(x[i:i + p.numel()].reshape(p.shape))
+        i += p.numel()
+
+
+def lbfgs_direction(grad: torch.Tensor, s: list[torch.Tensor], y: list[torch.Tensor]) -> torch.Tensor:
+    """The L-BFGS search direction ``−H g (P,)`` by the two-loop recursion (Nocedal & Wright,
+    *Numerical Optimization*, Algorithm 7.4) from the steps ``s`` and gradient changes ``y``
+    (oldest first, each with ``sᵀy > 0``), with ``H₀ = (sᵀy / yᵀy) I`` of the newest pair
+    (``I`` without history: steepest descent)."""
+    q = grad.clone()
+    rho = [1.0 / (yi @ si) for si, yi in zip(s, y)]
+    alpha = []
+    for si, yi, ri in zip(reversed(s), reversed(y), reversed(rho)):
+        alpha.append(ri * (si @ q))
+        q = q - alpha[-1] * yi
+    if s:
+        q = q * ((s[-1] @ y[-1]) / (y[-1] @ y[-1]))
+    for si, yi, ri, ai in zip(s, y, rho, reversed(alpha)):
+        q = q + si * (ai - ri * (yi @ q))
+    return -q
+
+
+def backtracking_line_search(phi, value0: float, slope0: float, step: float, *, c1: float = 1e-4,
+                             shrink: float = 0.5, max_trials: int = 30):
+    """Armijo backtracking on ``φ(t) = f(x + t d)``: the first of ``step, step·shrink,
+    step·shrink², …`` whose value is finite and at most ``value0 + c1 t slope0`` (sufficient
+    decrease; ``slope0 = ∇f·d``). A non-finite value — a trial outside the objective's domain —
+    counts as a failed trial, so the search backs off into the domain instead of stopping.
+
+    ``phi(t)`` returns ``(value, payload)``. Returns ``(t, value, payload)`` of the accepted trial,
+    or None if ``d`` is no descent direction (``slope0 >= 0``) or no trial within ``max_trials``
+    is accepted."""
+    if not slope0 < 0:
+        return None
+    t = step
+    for _ in range(max_trials):
+        value, payload = phi(t)
+        if math.isfinite(value) and value <= value0 + c1 * t * slope0:
+            return t, value, payload
+        t *= shrink
+    return None
+
+
+def _rotation_between(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """The smallest rotation ``(3, 3)`` taking the direction of ``a (3,)`` onto that of ``b (3,)``
+    (Rodrigues; the identity, exactly, for equal directions)."""
+    a, b = a / a.norm(), b / b.norm()
+    v, c = torch.linalg.cross(a, b), a @ b
+    if float(c) <= -1.0 + 1e-12:
+        raise ConfigError("the world's gravity is opposite to the model's: no trunk orientation to keep")
+    K = torch.zeros(3, 3, dtype=a.dtype, device=a.device)
+    K[0, 1], K[0, 2], K[1, 2] = -v[2], v[1], -v[0]
+    K = K - K.T
+    return torch.eye(3, dtype=a.dtype, device=a.device) + K + K @ K / (1.0 + c)
 
 
 _PHASES = ("adam", "lm", "lbfgs")
