@@ -17,6 +17,7 @@ contact:
   height_threshold: 0.04  # m above the ground (fitted to the motion's lowest contact points)
   speed_threshold: 0.6    # m/s relative to the ground (a treadmill's belt speed is estimated)
   ground_height: auto     # auto | a number (m along the ground normal)
+  points: null            # null: the model's Delp-style feet (calcn/toes); or [{body, location: [x, y, z], foot: right|left}]
 
 resume: true              # continue from RUN_DIR/checkpoint.pt if it exists (same config)
 threads: null             # torch threads (null: torch's default)

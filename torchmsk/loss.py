@@ -34,7 +34,7 @@ from .dynamics.contact import GroundContact, GroundPlane
 from .errors import ConfigError, MotionError
 from .model.guards import check_coordinates
 from .muscle.hill import HillMuscles, select_muscles
-from .optim.feasibility import PULL_LEVER, Feasibility
+from .optim.feasibility import ACTUATOR_CAP, PULL_LEVER, Feasibility, select_actuators
 
 __all__ = ["PhysiologicalLoss", "JointsLoss", "LossParts", "finite_differences", "model_family"]
 
@@ -135,7 +135,24 @@ class PhysiologicalLoss(nn.Module):
             returned is one of its Clarke subgradients (as a ReLU's is). ε > 0 (e.g. 1e-4) makes
             the loss continuously differentiable there, at about ten times the QP's cost.
         ground: use the ground model (contact, balance, skate, penetration); ``"auto"``: when the
-            model has feet (Delp-style calcn/toes bodies) — an arm welded to ground has none.
+            model has feet (Delp-style calcn/toes bodies) or ``contact_points`` are given — an arm
+            welded to ground has none. ``True`` on a model without feet needs ``contact_points``.
+        contact_points: the contact points (:class:`~torchmsk.dynamics.contact.ContactPoint`: body,
+            location in the body's frame, foot); default the model's Delp-style feet
+            (:func:`~torchmsk.dynamics.contact.default_contact_points`).
+        actuators: ideal actuators that share the QP with the muscles
+            (:func:`~torchmsk.optim.feasibility.select_actuators`): ``"unmuscled"`` (default) — the
+            model's own ideal actuators plus a ±``max_torque`` torque actuator on each actuated
+            coordinate no muscle crosses and no actuator drives, so that a full-body model's arms
+            and lumbar (Rajagopal2016's own arm/lumbar actuators, Hamner2010's arms) are torque
+            driven and only the muscled coordinates are measured; ``"model"`` — the model's own only;
+            None — none (every actuated coordinate must be muscle driven: the paper's measure); or
+            a list of :class:`~torchmsk.dynamics.actuators.Actuator` (e.g.
+            ``read_actuators(FILE)``). gait2392 and arm26 have muscles everywhere and no
+            actuators: the default adds none there.
+        max_torque: the bound (N·m; N for point actuators) of an infinite control and of the
+            unmuscled coordinates' actuators (default
+            :data:`~torchmsk.optim.feasibility.ACTUATOR_CAP`, 1000).
         paths: ``"exact"`` (default: the model's path geometry) or a
             :class:`~torchmsk.model.polynomial_paths.PolynomialPaths` fitted around the motions the
             loss will see (``PolynomialPaths.fit(model, around=q_train)``): 1.5–2× faster
@@ -156,7 +173,8 @@ class PhysiologicalLoss(nn.Module):
                  passive: bool | None = None, weights: dict | None = None, gravity=None, strength=None, ground_height=0.0,
                  ground_velocity=(0.0, 0.0, 0.0), height_threshold: float = 0.04,
                  speed_threshold: float = 0.6, split: str = "zmp", regularization: float = 0.0,
-                 ground="auto", paths="exact", compile: bool = False, check: bool = True):
+                 ground="auto", paths="exact", compile: bool = False, check: bool = True,
+                 contact_points=None, actuators="unmuscled", max_torque: float = ACTUATOR_CAP):
         super().__init__()
         if model.dtype not in (torch.float32, torch.float64):
             raise ConfigError(f"the loss needs a float32 or float64 model, got {model.dtype} (half precision "
@@ -190,15 +208,20 @@ class PhysiologicalLoss(nn.Module):
         h0 = 0.0 if ground_height == "auto" else float(ground_height)
         plane = GroundPlane(up, [h0 * u for u in up])
         if ground == "auto":
-            ground = {"calcn_r", "calcn_l"} <= set(model.body_names)
-        contact = (GroundContact(model, plane=plane, split=split, height_threshold=height_threshold,
+            ground = contact_points is not None or {"calcn_r", "calcn_l"} <= set(model.body_names)
+        contact = (GroundContact(model, points=contact_points, plane=plane, split=split,
+                                 height_threshold=height_threshold,
                                  speed_threshold=speed_threshold).to(model.dtype) if ground else None)
         if isinstance(paths, str) and paths != "exact":
             raise ConfigError(f"paths must be 'exact' or a PolynomialPaths, got {paths!r}")
         if not isinstance(paths, str) and (getattr(paths, "names", None) != list(model.muscle_names)):
             raise ConfigError("paths was fitted for a model with other muscles than this one's")
+        if not (isinstance(max_torque, (int, float)) and 0 < max_torque < float("inf")):
+            raise ConfigError(f"max_torque must be a positive finite number (N·m), got {max_torque!r}")
         self.feasibility = Feasibility(model, muscles, contact, gravity=g, regularization=regularization,
-                                       paths=None if isinstance(paths, str) else paths, compiled=compile)
+                                       paths=None if isinstance(paths, str) else paths, compiled=compile,
+                                       actuators=select_actuators(model, actuators, bound=max_torque),
+                                       max_torque=max_torque)
         m = model
         self._free = ~(m.locked | m.dependent)
         self.mass = float(m.total_mass)

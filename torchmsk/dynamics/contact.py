@@ -47,17 +47,33 @@ class ContactPoint:
 
 # Sole points of Delp's foot (gait2392 and the models built on it: calcn and toes bodies, right
 # side; z mirrored on the left), from the foot.vtp / bofoot.vtp meshes: heel, first and fifth
-# metatarsal heads, hallux and fifth toe. Scaled by the body's mesh scale factors.
+# metatarsal heads, hallux and fifth toe — in the mesh's frame, at mesh scale 1.
 _DELP_FOOT = {
     "calcn": [("heel_medial", (0.012, -0.010, -0.010)), ("heel_lateral", (0.012, -0.010, 0.012)),
               ("meta1", (0.165, -0.010, -0.028)), ("meta5", (0.150, -0.010, 0.022))],
     "toes": [("hallux", (0.055, -0.009, -0.022)), ("toe5", (0.030, -0.009, 0.035))],
 }
+# the meshes those points were read from (OpenSim's Geometry folder; r_/l_ copies are the same)
+_DELP_MESH = {"calcn": "foot", "toes": "bofoot"}
+NO_FEET = ("give the contact points explicitly: contact.points=[{body: ..., location: [x, y, z], "
+           "foot: right|left}] in torchmsk convert, contact_points=[ContactPoint(...)] for "
+           "PhysiologicalLoss / GroundContact (or ground=False for a model held by its root joint)")
+
+
+def _delp_mesh(spec, part: str):
+    """The body's Delp foot mesh (foot.vtp / r_foot.vtp / bofoot.vtp / l_bofoot.vtp ...), or None."""
+    for m in spec.meshes:
+        stem = m.file.replace("\\", "/").rsplit("/", 1)[-1].rsplit(".", 1)[0].lower()
+        if stem.removeprefix("r_").removeprefix("l_") == _DELP_MESH[part]:
+            return m
+    return None
 
 
 def default_contact_points(model) -> list[ContactPoint]:
     """Sole contact points on the feet of models with Delp-style ``calcn_r/l`` and ``toes_r/l``
-    bodies (gait2392, Rajagopal2016, Hamner2010, ...), scaled like the bodies' meshes."""
+    bodies (gait2392, Rajagopal2016, Hamner2010, ...): Delp's sole points placed through each body's
+    foot mesh (its frame and scale factors, which OpenSim's ScaleTool and ``torchmsk scale`` scale
+    with the body). ConfigError naming ``contact.points`` for a model without such feet."""
     points = []
     for side, suffix, mirror in (("right", "_r", 1.0), ("left", "_l", -1.0)):
         for part, pts in _DELP_FOOT.items():
@@ -65,13 +81,23 @@ def default_contact_points(model) -> list[ContactPoint]:
             if body not in model.body_index:
                 continue
             spec = model.spec.body(body)
-            scale = np.asarray(spec.meshes[0].scale if spec.meshes else (1.0, 1.0, 1.0))
+            mesh = _delp_mesh(spec, part)
+            if mesh is None:
+                raise ConfigError(f"model {model.spec.name!r}: body {body!r} carries no Delp foot mesh "
+                                  f"({_DELP_MESH[part]}.vtp, r_/l_{_DELP_MESH[part]}.vtp; it has "
+                                  f"{[m.file for m in spec.meshes] or 'none'}), so where its sole lies is "
+                                  f"unknown: {NO_FEET}")
+            if mesh.frame.body != body:
+                raise ConfigError(f"model {model.spec.name!r}: the foot mesh {mesh.file} of {body!r} is "
+                                  f"attached to {mesh.frame.body!r}: {NO_FEET}")
+            R, p = np.asarray(mesh.frame.R, float), np.asarray(mesh.frame.p, float)
+            scale = np.asarray(mesh.scale, float)
             for name, loc in pts:
-                x = np.array(loc) * np.array([1.0, 1.0, mirror]) * scale
-                points.append(ContactPoint(f"{name}{suffix}", body, tuple(x), side))
+                x = R @ (np.array(loc) * np.array([1.0, 1.0, mirror]) * scale) + p
+                points.append(ContactPoint(f"{name}{suffix}", body, tuple(float(v) for v in x), side))
     if not points:
-        raise ConfigError(f"model {model.spec.name!r} has no calcn_r/l or toes_r/l bodies: give "
-                          f"contact points explicitly (body, location, foot)")
+        raise ConfigError(f"model {model.spec.name!r} has no calcn_r/l or toes_r/l bodies (Delp-style "
+                          f"feet): {NO_FEET}")
     return points
 
 

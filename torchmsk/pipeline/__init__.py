@@ -39,7 +39,7 @@ from . import stages
 from .checkpoint import Checkpoint, Interrupted, Task, evaluate
 from .config import RunConfig, config_changes, config_hash, parse_config
 from .outputs import write_conversion, write_repetitions
-from .problem import Problem, ground_velocity, load_problem
+from .problem import Problem, actuator_report, ground_velocity, load_problem
 
 __all__ = ["run", "Problem", "load_problem", "parse_config", "RunConfig", "Checkpoint", "Interrupted",
            "Task", "evaluate"]
@@ -89,6 +89,7 @@ def _run(config: RunConfig, run_dir: Path, ckpt: Checkpoint) -> dict:
     report = {"model": problem.model_key,
               "motion": {"file": motion.file, "bvh": motion.bvh, "start": motion.start, "end": motion.end},
               "frames": len(problem.times), "effects": [{"name": e.name, **dataclasses.asdict(e)} for e in effects],
+              "actuators": actuator_report(problem.actuators),
               "retarget": stages.report_of(retargeted)}
     final, body, env = retargeted, base.body, base.world
     criterion = "crowninshield"
@@ -115,7 +116,7 @@ def _run(config: RunConfig, run_dir: Path, ckpt: Checkpoint) -> dict:
                                                          Outcome(final, body, env))
 
     # outputs: the reference ("original") and the converted motion
-    so = stages.static_optimization_of(final, body, criterion)
+    so = stages.static_optimization_of(final, body, criterion, problem.actuators)
     write_conversion(run_dir, problem, final, so)
     report["naturalness"] = _naturalness(problem, config, retargeted if effects else None, final, env, so)
     if effects:

@@ -59,7 +59,7 @@ class Task:
     def converter(self, settings: ConvertSettings, paths=None) -> MotionConverter:
         p = self.problem
         feas = Feasibility(p.model, self.body.muscles, p.contact, gravity=self.world.gravity,
-                           loads=self.world.loads, paths=paths)
+                           loads=self.world.loads, paths=paths, actuators=p.actuators)
         return MotionConverter(feas, settings)
 
 

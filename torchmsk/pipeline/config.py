@@ -31,7 +31,8 @@ from ..effects import Effect, effect_class
 from ..errors import ConfigError
 from ..optim.converter import ConvertSettings
 
-__all__ = ["RunConfig", "ModelConfig", "MuscleConfig", "MotionConfig", "ContactConfig", "OptimConfig",
+__all__ = ["RunConfig", "ModelConfig", "ActuatorConfig", "ContactPointConfig", "MuscleConfig", "MotionConfig",
+           "ContactConfig", "OptimConfig",
            "EffectContactConfig", "parse_config", "parse_effects", "shipped_defaults", "default_settings",
            "config_hash", "config_changes", "plain"]
 
@@ -44,10 +45,23 @@ class MuscleConfig:
 
 
 @dataclass(frozen=True)
+class ActuatorConfig:
+    """``model.actuators``: the ideal actuators that share the feasibility QP with the muscles
+    (:func:`torchmsk.pipeline.problem.load_actuators`)."""
+    own: bool                                # the model's own Coordinate/Point/Torque actuators
+    files: tuple[str, ...]                   # OpenSim actuator (<ForceSet>) XML files
+    # N·m: a CoordinateActuator of this bound on each actuated coordinate no muscle crosses and
+    # no actuator drives (null: none)
+    unmuscled: float | None = field(metadata={"gt": 0.0})
+    max_torque: float = field(metadata={"gt": 0.0})   # N·m (N): the bound of an infinite control
+
+
+@dataclass(frozen=True)
 class ModelConfig:
     file: str
     skip: tuple[str, ...]
     muscle: MuscleConfig
+    actuators: ActuatorConfig
 
 
 @dataclass(frozen=True)
@@ -70,12 +84,21 @@ def _ground_height(value, key):
 
 
 @dataclass(frozen=True)
+class ContactPointConfig:
+    """One of ``contact.points``: a point fixed on ``body`` (``location`` in its frame, m)."""
+    body: str
+    location: tuple[float, float, float]
+    foot: str = field(metadata={"choices": ("right", "left")})
+
+
+@dataclass(frozen=True)
 class ContactConfig:
     split: str = field(metadata={"choices": ("zmp", "com")})
     margin: float = field(metadata={"ge": 0.0})              # m
     height_threshold: float = field(metadata={"gt": 0.0})    # m
     speed_threshold: float = field(metadata={"gt": 0.0})     # m/s
     ground_height: float | None = field(metadata={"parse": _ground_height})   # None: auto
+    points: tuple[ContactPointConfig, ...] | None   # None: the model's Delp-style feet
 
 
 @dataclass(frozen=True)

@@ -1,7 +1,9 @@
-"""The problem of a run, built once: model, muscles, captured motion, its ground contact and
-(``optim.paths=polynomial``) the muscle-path surrogate used inside the optimisation."""
+"""The problem of a run, built once: model, muscles, the ideal actuators beside them, captured
+motion, its ground contact and (``optim.paths=polynomial``) the muscle-path surrogate used inside
+the optimisation."""
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 from dataclasses import dataclass
@@ -9,14 +11,17 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ..dynamics.contact import GroundContact
-from ..errors import MotionError
+from ..dynamics.actuators import Actuator, check_actuators, from_model, read_actuators
+from ..dynamics.contact import ContactPoint, GroundContact
+from ..errors import ConfigError, MotionError
 from ..io.motion import read_motion
 from ..model.model import load_model
 from ..muscle.hill import HillMuscles
-from .config import MotionConfig, RunConfig, parse_config
+from ..optim.feasibility import actuated_coordinates, bounded_actuators, unmuscled_actuators
+from .config import ActuatorConfig, ContactConfig, MotionConfig, RunConfig, parse_config
 
-__all__ = ["Problem", "load_problem", "load_motion", "ground_velocity"]
+__all__ = ["Problem", "load_problem", "load_motion", "load_actuators", "contact_points", "ground_velocity",
+           "actuator_report"]
 
 log = logging.getLogger("torchmsk.convert")
 
@@ -32,6 +37,8 @@ class Problem:
     footprints: torch.Tensor     # (T, K, 3) captured contact point positions
     model_key: str
     paths: object = None         # PolynomialPaths used inside the optimisation (None: exact paths)
+    # ideal actuators sharing the QP with the muscles, infinite controls bounded (none on gait2392)
+    actuators: list = dataclasses.field(default_factory=list)
 
 
 def _uniform(times: np.ndarray, q: np.ndarray, fps: float | None) -> tuple[np.ndarray, np.ndarray]:
@@ -86,6 +93,55 @@ def load_motion(model, motion: MotionConfig) -> tuple[np.ndarray, torch.Tensor]:
     return times, model.enforce_couplers(torch.as_tensor(q, dtype=model.dtype, device=model.device))
 
 
+def load_actuators(model, cfg: ActuatorConfig) -> list[Actuator]:
+    """The ``model.actuators`` of a run: the model's own (``own``), those of the actuator files
+    (``files``), then a ±``unmuscled`` N·m CoordinateActuator on each actuated coordinate no muscle
+    crosses and none of those drives; infinite controls bounded at ±``max_torque``
+    (:func:`~torchmsk.optim.feasibility.bounded_actuators`). Checked against the model (ConfigError
+    naming the file and actuator)."""
+    acts = from_model(model) if cfg.own else []
+    for k, f in enumerate(cfg.files):
+        try:
+            acts += read_actuators(f)
+        except FileNotFoundError:
+            raise ConfigError(f"model.actuators.files[{k}]={f!r}: no such file") from None
+    check_actuators(model, acts)
+    if cfg.unmuscled is not None:
+        acts += unmuscled_actuators(model, cfg.unmuscled, acts)
+    acts = bounded_actuators(acts, cfg.max_torque)
+    actuated = {model.coordinate_names[i] for i in actuated_coordinates(model)}
+    for a in acts:
+        if a.type == "CoordinateActuator" and a.coordinate not in actuated and not bool(
+                model.dependent[model.coordinate_index[a.coordinate]]):
+            log.info("actuator %s drives %s, which is not actuated (locked or the root's): it changes nothing",
+                     a.name, a.coordinate)
+    return acts
+
+
+def actuator_report(actuators: list[Actuator]) -> list[dict]:
+    """What report.json says of each actuator: name, type, what it drives, force bounds."""
+    out = []
+    for a in actuators:
+        on = {"coordinate": a.coordinate} if a.type == "CoordinateActuator" else {"body": a.body}
+        out.append({"name": a.name, "type": a.type, **on, "min": a.min_control * a.optimal_force,
+                    "max": a.max_control * a.optimal_force})
+    return out
+
+
+def contact_points(model, cfg: ContactConfig) -> list[ContactPoint] | None:
+    """``contact.points`` as contact points (None: the model's Delp-style feet), named
+    ``<body>_<k>``; a body the model lacks is a ConfigError naming the entry."""
+    if not cfg.points:
+        return None
+    out = []
+    for k, p in enumerate(cfg.points):
+        if p.body not in model.body_index:
+            raise ConfigError(f"contact.points[{k}].body={p.body!r}: model {model.spec.name!r} has no such body "
+                              f"(its bodies: {', '.join(model.body_names)})")
+        out.append(ContactPoint(f"{p.body}_{k}", p.body, tuple(p.location), p.foot))
+    return out
+
+
 def load_problem(cfg) -> Problem:
     """Model, muscles, captured motion and its ground contact, from a run config (a
     :class:`RunConfig`, or a mapping :func:`parse_config` takes). The effects' names are checked
@@ -97,10 +153,15 @@ def load_problem(cfg) -> Problem:
     cfg.check(model)
     muscles = HillMuscles(model.spec.muscles, family=m.muscle.family, tendon=m.muscle.tendon,
                           passive=m.muscle.passive).to(dtype)
-    times, q = load_motion(model, cfg.motion)
+    actuators = load_actuators(model, m.actuators)
+    if actuators:
+        log.info("actuators beside the muscles: %s", "; ".join(
+            f"{a.name} ({a.type} {a.coordinate or a.body}, {a.min_control * a.optimal_force:g}.."
+            f"{a.max_control * a.optimal_force:g})" for a in actuators))
     c = cfg.contact
-    contact = GroundContact(model, split=c.split, margin=c.margin, height_threshold=c.height_threshold,
-                            speed_threshold=c.speed_threshold).to(dtype)
+    contact = GroundContact(model, points=contact_points(model, c), split=c.split, margin=c.margin,
+                            height_threshold=c.height_threshold, speed_threshold=c.speed_threshold).to(dtype)
+    times, q = load_motion(model, cfg.motion)
     x = contact.positions(model.kinematics(q))
     if c.ground_height is None:
         contact.fit_plane_height(x)
@@ -118,7 +179,7 @@ def load_problem(cfg) -> Problem:
         log.info("polynomial muscle paths inside the optimisation (held-out worst RMS: length %.2f mm, "
                  "moment arm %.2f mm); reports use the exact paths", 1e3 * w["length_rms"],
                  1e3 * w["moment_arm_rms"])
-    return Problem(model, muscles, contact, times, q, phases, x.detach(), str(m.file), paths)
+    return Problem(model, muscles, contact, times, q, phases, x.detach(), str(m.file), paths, actuators)
 
 
 def ground_velocity(contact: GroundContact) -> list[float]:

@@ -125,14 +125,17 @@ def effect(base: Task, retargeted: Conversion, body: Body, world: World, optim: 
     return final
 
 
-def static_optimization_of(conv: Conversion, body: Body, criterion: str = "crowninshield"):
-    """Static optimisation of a conversion's motion and torques (muscle forces, activations)."""
+def static_optimization_of(conv: Conversion, body: Body, criterion: str = "crowninshield", actuators=()):
+    """Static optimisation of a conversion's motion and torques (muscle forces, activations);
+    ``actuators`` (the run's, :attr:`Problem.actuators`) beside SO's default reserves."""
+    from ..dynamics.actuators import default_reserves
     from ..optim.static_opt import static_optimization
     times = conv.times.detach()
     prepared = PreparedMotion(times.cpu().numpy(), conv.q.detach(), conv.qd.detach(), conv.qdd.detach())
     with torch.no_grad():
         return static_optimization(body.model, prepared, conv.terms.tau.detach(), criterion=criterion,
-                                   muscles=body.muscles)
+                                   muscles=body.muscles,
+                                   actuators=list(actuators) + default_reserves(body.model) if actuators else None)
 
 
 @dataclass
