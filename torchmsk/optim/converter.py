@@ -92,6 +92,12 @@ class ConvertSettings:
                 raise ConfigError(f"{where}={list(band)}: lo must be below hi")
 
 
+# (N·m)²: the feasibility QP's Tikhonov term ½ ε Σ (f/F0)² while effort is optimised. It makes the
+# QP's forces unique — for ε → 0 the least-effort forces among those making the QP's torque A f* —
+# and smooth in the motion (the pure QP's f* is one point of a face of many: its effort jumps with
+# the solver's tie-breaking, and finite differences of it do not converge). J then carries ε Σ (f/F0)²
+# (~2e-3 (N·m)² per second on the walk); τ_ext moves by ~1e-4 N·m.
+EFFORT_REGULARIZATION = 1e-4
 TORSO_BODIES = ("torso", "thorax", "trunk")   # the trunk body, by name (as torchmsk.metrics.naturalness)
 
 
@@ -154,6 +160,11 @@ class MotionConverter:
         self._free = free
         self._rot = torch.tensor([c.motion_type == "rotational" for c in m.spec.coordinates],
                                  device=m.device)
+        if settings.effort_weight > 0 and not feasibility.regularization > 0:
+            raise ConfigError(f"optim.effort_weight={settings.effort_weight:g} needs the feasibility QP's Tikhonov term "
+                              f"(Feasibility(..., regularization=EFFORT_REGULARIZATION)): without it the QP's "
+                              f"muscle forces are not unique where muscles are redundant, and their effort is no "
+                              f"function of the motion")
         if settings.comfort_weight > 0:
             self._comfort_lo, self._comfort_hi = self.comfort_band()
         if settings.trunk_weight > 0:
@@ -181,7 +192,7 @@ class MotionConverter:
             a, b = a * scale, b * scale
             if a < float(m.range_lo[k]) or b > float(m.range_hi[k]):
                 unit, f = ("deg", 180.0 / math.pi) if self._rot[k] else ("m", 1.0)
-                raise ConfigError(f"optim.comfort_bands.{name}={[a * f, b * f]}: must lie inside the coordinate's "
+                raise ConfigError(f"optim.comfort_bands.{name}=[{a * f:g}, {b * f:g}]: must lie inside the coordinate's "
                                   f"range [{float(m.range_lo[k]) * f:g}, {float(m.range_hi[k]) * f:g}] {unit}")
             lo[k], hi[k] = a, b
         return lo, hi
@@ -208,7 +219,8 @@ class MotionConverter:
         """Muscle effort per frame ``(T, 1)``: ``‖f*/F0‖ = (Σ_m (f*_m/F0_m)²)^½`` over the
         feasibility QP's muscle forces (Crowninshield & Brand's criterion; F0 the peak isometric
         forces). Its square is the effort the objective integrates; its gradient comes through the
-        QP's implicit gradients of f* on the active set."""
+        QP's implicit gradients of f*, unique with the QP's Tikhonov term
+        (:data:`EFFORT_REGULARIZATION`)."""
         u = terms.muscle_force / self.feasibility.muscles.max_isometric_force.to(terms.muscle_force)
         return torch.linalg.vector_norm(u, dim=-1, keepdim=True)
 

@@ -29,7 +29,7 @@ import torch
 from ..atomic import atomic_path
 from ..effects import Body, World
 from ..errors import ConfigError
-from ..optim.converter import Conversion, ConvertSettings, MotionConverter, cpu_state
+from ..optim.converter import EFFORT_REGULARIZATION, Conversion, ConvertSettings, MotionConverter, cpu_state
 from ..optim.feasibility import Feasibility
 from ..optim.trajectory import BSplineTrajectory
 from .problem import Problem
@@ -59,7 +59,8 @@ class Task:
     def converter(self, settings: ConvertSettings, paths=None) -> MotionConverter:
         p = self.problem
         feas = Feasibility(p.model, self.body.muscles, p.contact, gravity=self.world.gravity,
-                           loads=self.world.loads, paths=paths, actuators=p.actuators)
+                           loads=self.world.loads, paths=paths, actuators=p.actuators,
+                           regularization=EFFORT_REGULARIZATION if settings.effort_weight > 0 else 0.0)
         return MotionConverter(feas, settings)
 
 
