@@ -608,24 +608,22 @@ class MotionConverter:
                   for k, v in r["optimizer"].items()}
             first = r["step"]
         else:
-            value, grad, _ = self._value_and_gradient(run)
-            if not (math.isfinite(value) and bool(torch.isfinite(grad).all())):
+            value, (grad, _) = self._value_and_gradient(run)
+            if not math.isfinite(value):
                 return
             st, first = {"s": [], "y": [], "value": value, "grad": grad}, 0
         for k in range(first, s.lbfgs_steps):
             x0 = _flat(p.detach() for p in params)
-
-            def phi(t, d):
-                with torch.no_grad():
-                    _unflat(params, x0 + t * d)
-                return self._value_and_gradient(run)
             found = None
             for history in ((st["s"], st["y"]), ([], [])) if st["s"] else (([], []),):
                 d = lbfgs_direction(st["grad"], *history)
-                slope = float(st["grad"] @ d)
+
+                def phi(t):
+                    with torch.no_grad():
+                        _unflat(params, x0 + t * d)
+                    return self._value_and_gradient(run)
                 step = min(1.0, s.lbfgs_max_step / max(float(d.abs().max()), 1e-300))
-                found = backtracking_line_search(lambda t: (lambda v: (v[0], v[1:]))(phi(t, d)),
-                                                 st["value"], slope, step)
+                found = backtracking_line_search(phi, st["value"], float(st["grad"] @ d), step)
                 if found is not None:
                     break
             if found is None:           # no decrease along any direction: a (local) minimum
@@ -648,11 +646,9 @@ class MotionConverter:
 
     def _value_and_gradient(self, run: "_Run"):
         """The objective at the current parameters and its gradient, flattened: ``(value,
-        gradient (P,), (total, J, terms, times))``; value is +inf where the value or the gradient
-        is not finite."""
+        (gradient (P,), (total, J, terms, times)))``; value is +inf where the value or the
+        gradient is not finite."""
         params = run.params
-        for p in params:
-            p.grad = None
         with torch.enable_grad():
             total, J, terms, *_rest, times_ = run.objective()
             grads = torch.autograd.grad(total, params, allow_unused=True)
@@ -660,7 +656,7 @@ class MotionConverter:
         value = float(total.detach())
         if not (math.isfinite(value) and bool(torch.isfinite(grad).all())):
             value = math.inf
-        return value, grad, (total.detach(), J.detach(), terms, times_)
+        return value, (grad, (total.detach(), J.detach(), terms, times_))
 
 
 def _flat(tensors) -> torch.Tensor:
