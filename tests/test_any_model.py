@@ -397,6 +397,7 @@ def test_loss_on_rajagopal_gradcheck_and_captured_below_noisy(walk):
     noisy = captured + torch.deg2rad(torch.tensor(1.0, dtype=torch.float64)) * torch.randn(
         captured.shape, generator=g, dtype=torch.float64) * free
     a, b = plain(captured, 100.0), plain(model.enforce_couplers(noisy), 100.0)
+    print(f"rajagopal loss: captured {float(a):.4g}, 1 deg noise {float(b):.4g}")
     assert float(a) < float(b), (float(a), float(b))
 
 
@@ -424,7 +425,8 @@ def test_rajagopal_smoke_conversion(walk, data_root, tmp_path, monkeypatch):
     wall = time.perf_counter() - t0
     print(f"rajagopal smoke: {wall:.1f} s, J {report['J_initial']:.4g} -> {report['J_final']:.4g}, "
           f"tau_ext_rms {report['tau_ext_rms']:.3g}, balance_rms {report['balance_rms']:.3g}, "
-          f"iterations {report['iterations']}")
+          f"zmp inside {report['zmp_inside_fraction']:.3f}, iterations {report['iterations']}, "
+          f"conversion {report['retarget']['wall_s']:.1f} s")
     names = [a["name"] for a in report["actuators"]]
     assert "shoulder_flex_r" in names and "lumbar_ext" in names
     saved = json.loads((tmp_path / "run" / "report.json").read_text())
