@@ -201,7 +201,8 @@ class Feasibility(nn.Module):
 
     def __init__(self, model, muscles: HillMuscles, contact: GroundContact | None, *, gravity=None,
                  loads: list[nn.Module] | None = None, actuators: list[Actuator] | None = None,
-                 max_torque: float = ACTUATOR_CAP, regularization: float = 0.0, paths: nn.Module | None = None, compiled: bool = False):
+                 max_torque: float = ACTUATOR_CAP, regularization: float = 0.0, paths: nn.Module | None = None,
+                 compiled: bool = False):
         super().__init__()
         self.paths = paths
         self.compiled = bool(compiled)
@@ -230,6 +231,7 @@ class Feasibility(nn.Module):
                 and a.coordinate not in dependent]
         self.idle_actuators = [a.name for a in idle]
         self.actuators = [a for a in acts if a.name not in self.idle_actuators]
+        self._unit = [dataclasses.replace(a, optimal_force=1.0) for a in self.actuators]   # columns per N·m (N)
         # columns that need the frame's Jacobians (a point or torque actuator, or a coordinate
         # actuator on a coupled coordinate); the others are constant unit columns
         self._posed = any(a.type != "CoordinateActuator" or a.coordinate in dependent for a in self.actuators)
@@ -248,12 +250,15 @@ class Feasibility(nn.Module):
     def actuator_names(self) -> list[str]:
         return [a.name for a in self.actuators]
 
-    def actuator_columns(self, q: torch.Tensor) -> torch.Tensor:
+    def actuator_columns(self, q: torch.Tensor, kin=None) -> torch.Tensor:
         """Generalized force per unit force of each actuator on the actuated coordinates,
-        ``(..., n_act, n_actuators)`` (coupled coordinates folded onto their independent ones)."""
-        kin = self.model.kinematics(q, jacobians=True) if self._posed else self.model.kinematics(q)
-        unit = [dataclasses.replace(a, optimal_force=1.0) for a in self.actuators]
-        return generalized_columns(self.model, unit, kin).index_select(-2, self.actuated)
+        ``(..., n_act, n_actuators)`` (coupled coordinates folded onto their independent ones);
+        ``kin``: the kinematics of ``q`` if at hand (used when no column needs Jacobians)."""
+        if self._posed:
+            kin = self.model.kinematics(q, jacobians=True)
+        elif kin is None:
+            kin = self.model.kinematics(q)
+        return generalized_columns(self.model, self._unit, kin).index_select(-2, self.actuated)
 
     def external_loads(self, kin) -> BodyLoads | None:
         return BodyLoads.cat([f(kin) for f in self.loads])
@@ -290,7 +295,7 @@ class Feasibility(nn.Module):
         lo, hi = f_min, torch.maximum(f_max, f_min)
         if self.actuators:
             T = q.shape[0]
-            A = torch.cat([A, self.actuator_columns(q)], -1)
+            A = torch.cat([A, self.actuator_columns(q, kin)], -1)
             lo = torch.cat([lo, self.actuator_lo.expand(T, -1)], -1)
             hi = torch.cat([hi, self.actuator_hi.expand(T, -1)], -1)
         M = f_min.shape[-1]
