@@ -177,7 +177,7 @@ def repetitions(base: Task, retargeted: Conversion, body: Body, world: World, fa
         strength_converted = body.muscles.strength.clone()
         if rep > 1:
             conv = convert(task, s, ckpt, f"rep_{rep:03d}", trajectory=conv.trajectory)
-        so = static_optimization_of(conv, body, fatigue.criterion)
+        so = static_optimization_of(conv, body, fatigue.criterion, base.problem.actuators)
         times = conv.times.detach()
         with torch.no_grad():
             a = so.activation.clamp(0.0, 1.0)
