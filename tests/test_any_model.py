@@ -309,6 +309,14 @@ def test_a_model_without_feet_is_a_clear_error(data_root, tmp_path):
     assert pts == [ContactPoint("r_ulna_radius_hand_0", "r_ulna_radius_hand", (0.0, -0.2, 0.0), "right"),
                    ContactPoint("base_1", "base", (0.1, 0.0, 0.0), "left")]
     assert GroundContact(arm, points=pts).names == ["r_ulna_radius_hand_0", "base_1"]
+    # a foot body without Delp's foot mesh: where its sole lies is unknown
+    spec = torchmsk.load_model(data_root / RAJAGOPAL).spec
+    mesh = spec.body("calcn_l").meshes[0]
+    spec.body("calcn_l").meshes = []
+    with pytest.raises(ConfigError, match=r"'calcn_l' carries no Delp foot mesh.*contact\.points="):
+        default_contact_points(torchmsk.Model(spec))
+    spec.body("calcn_l").meshes = [dataclasses.replace(mesh, file="geometry/Foot_L.stl")]
+    assert len(default_contact_points(torchmsk.Model(spec))) == 12
 
 
 def test_model_actuators_config(data_root, tmp_path):

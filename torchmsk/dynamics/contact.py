@@ -61,10 +61,12 @@ NO_FEET = ("give the contact points explicitly: contact.points=[{body: ..., loca
 
 
 def _delp_mesh(spec, part: str):
-    """The body's Delp foot mesh (foot.vtp / r_foot.vtp / bofoot.vtp / l_bofoot.vtp ...), or None."""
+    """The body's Delp foot mesh (foot.vtp, r_foot.vtp, foot_l.vtp, l_bofoot.vtp ...), or None."""
     for m in spec.meshes:
         stem = m.file.replace("\\", "/").rsplit("/", 1)[-1].rsplit(".", 1)[0].lower()
-        if stem.removeprefix("r_").removeprefix("l_") == _DELP_MESH[part]:
+        for side in ("r", "l"):
+            stem = stem.removeprefix(f"{side}_").removesuffix(f"_{side}")
+        if stem == _DELP_MESH[part]:
             return m
     return None
 
