@@ -445,3 +445,26 @@ def test_rajagopal_smoke_conversion(walk, data_root, tmp_path, monkeypatch):
     assert np.isfinite(lumbar).all() and np.abs(lumbar).max() > 1.0
     for name in ("motion_converted.mot", "activations.sto", "grf.mot", "residuals.sto", "history.csv"):
         assert (tmp_path / "run" / name).is_file()
+
+
+def test_loss_on_hamner_running(data_root):
+    """PhysiologicalLoss(Hamner2010) on the shared running IK (the generic model, 60 Hz, 1 s with
+    flight phases): its arms torque-driven by the default unmuscled actuators; the captured run
+    scores below the same with 1° noise, and finitely in flight."""
+    model = torchmsk.load_model(data_root / HAMNER)
+    mot = torchmsk.read_motion(data_root / "opensim-models/Pipelines/Hamner/outputReference/ResultsIK/"
+                                           "subject02_running_ik.mot")
+    fps = 1.0 / float(np.diff(mot.time).mean())
+    q = mot.to_model(model)[120:180][None]
+    loss = PhysiologicalLoss(model, ground_height="auto", ground_velocity="auto")   # a treadmill
+    assert loss.feasibility.actuator_names == [f"unmuscled_{c}" for c in UNMUSCLED_RAJAGOPAL[3:]]
+    a, parts = loss(q, fps, return_parts=True)
+    assert bool((~parts.support).any()) and bool(parts.support.any())      # flight and stance
+    g = torch.Generator().manual_seed(2)
+    free = (~(model.locked | model.dependent)).to(torch.float64)
+    noisy = q + torch.deg2rad(torch.tensor(1.0, dtype=torch.float64)) * torch.randn(
+        q.shape, generator=g, dtype=torch.float64) * free
+    b = loss(noisy, fps)
+    print(f"hamner loss: captured {float(a):.4g}, 1 deg noise {float(b):.4g}, flight frames "
+          f"{int((~parts.support).sum())}/{parts.support.numel()}")
+    assert torch.isfinite(a).all() and float(a) < float(b)
