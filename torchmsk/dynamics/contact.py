@@ -57,7 +57,8 @@ _DELP_FOOT = {
 _DELP_MESH = {"calcn": "foot", "toes": "bofoot"}
 NO_FEET = ("give the contact points explicitly: contact.points=[{body: ..., location: [x, y, z], "
            "foot: right|left}] in torchmsk convert, contact_points=[ContactPoint(...)] for "
-           "PhysiologicalLoss / GroundContact (or ground=False for a model held by its root joint)")
+           "PhysiologicalLoss / GroundContact (or ground=False for a model held by its root joint); "
+           "torchmsk id --external-loads with measured ground reactions needs no contact points")
 
 
 def _delp_mesh(spec, part: str):
