@@ -96,7 +96,7 @@ class ConvertSettings:
 # QP's forces unique — for ε → 0 the least-effort forces among those making the QP's torque A f* —
 # and smooth in the motion (the pure QP's f* is one point of a face of many: its effort jumps with
 # the solver's tie-breaking, and finite differences of it do not converge). J then carries ε Σ (f/F0)²
-# (~2e-3 (N·m)² per second on the walk); τ_ext moves by ~1e-4 N·m.
+# (~2e-3 (N·m)² per second on the captured walk); τ_ext moves by less than 1e-4 N·m there.
 EFFORT_REGULARIZATION = 1e-4
 TORSO_BODIES = ("torso", "thorax", "trunk")   # the trunk body, by name (as torchmsk.metrics.naturalness)
 
