@@ -409,6 +409,7 @@ def test_loss_on_rajagopal_gradcheck_and_captured_below_noisy(walk):
     assert float(a) < float(b), (float(a), float(b))
 
 
+@pytest.mark.slow            # ~50 s: one LM iteration on Rajagopal2016 is ~45 s on one loaded core
 def test_rajagopal_smoke_conversion(walk, data_root, tmp_path, monkeypatch):
     """model=rajagopal2016 on the walk (the scaled model written as .osim, OpenSim's IK as .mot),
     a 0.4 s window, 1 LM iteration: runs end to end, reports its arm and lumbar actuators and
