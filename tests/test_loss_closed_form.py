@@ -93,3 +93,66 @@ def test_half_precision_model_is_refused(tmp_path):
     model, _ = _model(tmp_path, 0.0, 50.0)
     with pytest.raises(ConfigError, match="needs a float32 or float64 model, got torch.float16"):
         torchmsk.PhysiologicalLoss(model.half(), family="degroote2016")
+
+
+# ---- balance: a free box on four contact points ----------------------------------------------------
+BOX_MASS, BOX_HEIGHT = 5.0, 0.8          # kg; m of the body origin (its centre of mass) above ground
+
+
+def _box(tmp_path):
+    xml = f"""<?xml version="1.0" encoding="UTF-8" ?>
+<OpenSimDocument Version="40000"><Model name="box">
+ <gravity>0 -{G} 0</gravity>
+ <BodySet><objects>
+  <Body name="box"><mass>{BOX_MASS}</mass><mass_center>0 0 0</mass_center><inertia>0.1 0.1 0.1 0 0 0</inertia></Body>
+ </objects></BodySet>
+ <JointSet><objects>
+  <FreeJoint name="free"><socket_parent_frame>/ground</socket_parent_frame><socket_child_frame>/bodyset/box</socket_child_frame>
+   <coordinates><Coordinate name="rx"/><Coordinate name="ry"/><Coordinate name="rz"/>
+    <Coordinate name="tx"><range>-5 5</range></Coordinate><Coordinate name="ty"><range>-5 5</range></Coordinate>
+    <Coordinate name="tz"><range>-5 5</range></Coordinate></coordinates></FreeJoint>
+ </objects></JointSet>
+ <ForceSet><objects>
+  <DeGrooteFregly2016Muscle name="tether"><!-- crosses only the root's coordinates: not in the QP -->
+   <GeometryPath name="path"><PathPointSet><objects>
+    <PathPoint name="p1"><socket_parent_frame>/ground</socket_parent_frame><location>0 2 0</location></PathPoint>
+    <PathPoint name="p2"><socket_parent_frame>/bodyset/box</socket_parent_frame><location>0 0.1 0</location></PathPoint>
+   </objects></PathPointSet></GeometryPath>
+   <max_isometric_force>10</max_isometric_force><optimal_fiber_length>0.5</optimal_fiber_length>
+   <tendon_slack_length>0.6</tendon_slack_length>
+  </DeGrooteFregly2016Muscle>
+ </objects></ForceSet>
+</Model></OpenSimDocument>
+"""
+    path = tmp_path / "box.osim"
+    path.write_text(xml)
+    return torchmsk.load_model(path)
+
+
+@pytest.mark.parametrize("offset, accel", [(0.0, 0.0), (0.15, 0.0), (0.0, 2.0), (-0.05, -1.5)])
+def test_balance_violation_of_a_box_by_hand(tmp_path, offset, accel):
+    """A box (centre of mass at height h) on a support square x ∈ [x0, x0 + 0.2] (two 'feet' of two
+    points each), accelerating along x at a: the ZMP lies at x_c − h a / g; beyond the square's
+    edge by d it leaves the balance violation |s| = d m g (the vertical force times the lever to the
+    nearest support point), and the loss's balance part is |s|² / m²."""
+    from torchmsk.dynamics.contact import ContactPoint
+    model = _box(tmp_path)
+    x0 = offset - 0.1                   # the square's back edge relative to the box at t = 0
+    below = -BOX_HEIGHT                 # contact points on the ground, in the box's frame at t = 0
+    points = [ContactPoint("r_back", "box", (x0, below, 0.1), "right"),
+              ContactPoint("r_front", "box", (x0 + 0.2, below, 0.1), "right"),
+              ContactPoint("l_back", "box", (x0, below, -0.1), "left"),
+              ContactPoint("l_front", "box", (x0 + 0.2, below, -0.1), "left")]
+    fps, T = 100.0, 7
+    t = torch.arange(T, dtype=torch.float64) / fps
+    q = torch.zeros(1, T, 6, dtype=torch.float64)
+    q[0, :, model.coordinate_index["tx"]] = 0.5 * accel * t ** 2     # finite differences exact
+    q[0, :, model.coordinate_index["ty"]] = BOX_HEIGHT
+    contact = torch.ones(1, T, 4, dtype=torch.bool)
+    loss = torchmsk.PhysiologicalLoss(model, contact_points=points, ground_height=0.0)
+    _, parts = loss(q, fps=fps, contact=contact, return_parts=True)
+    zmp_rel = -BOX_HEIGHT * accel / G   # ZMP relative to the box's centre of mass, along x
+    d = max(x0 - zmp_rel, zmp_rel - (x0 + 0.2), 0.0)                # the square moves with the box
+    expected = (d * G) ** 2
+    assert torch.allclose(parts.balance[0], torch.full((T,), expected, dtype=torch.float64), rtol=1e-9, atol=1e-12)
+    assert parts.tau_ext.abs().max() == 0          # a free body: its root is the ground's job

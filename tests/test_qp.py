@@ -506,3 +506,15 @@ def test_compiled_interior_point_matches_eager():
     assert torch.allclose(fast.value, eager.value, rtol=1e-9, atol=1e-18 * float((tau ** 2).sum(-1).max()))
     f32 = solve_box_lsq(*(t.float() for t in (A, tau, lower, upper)), compiled=True)
     assert torch.allclose(f32.value.double(), eager.value, rtol=1e-3, atol=1e-5 * float((tau ** 2).sum(-1).max()))
+
+
+def test_problem_without_rows_has_value_zero_at_the_lower_bounds():
+    """n_q = 0 (a model whose coordinates are all the ground's): every x in the box minimises
+    ‖A x − τ‖² = 0; the solve returns x = lower (it crashed on the empty reshape)."""
+    A = torch.zeros(3, 0, 4, dtype=torch.float64)
+    lower = torch.rand(3, 4, dtype=torch.float64, requires_grad=True)
+    res = solve_box_lsq(A, torch.zeros(3, 0, dtype=torch.float64), lower, lower.detach() + 1.0)
+    assert res.value.shape == (3,) and (res.value == 0).all() and res.residual.shape == (3, 0)
+    assert torch.equal(res.x, lower) and res.converged.all()
+    res.x.sum().backward()
+    assert torch.equal(lower.grad, torch.ones_like(lower))

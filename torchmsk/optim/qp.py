@@ -201,6 +201,9 @@ def solve_box_lsq(
             "max_warm_iter ≥ 1"
         )
 
+    if n_q == 0:    # no torque to make (a model whose coordinates are all the ground's): V = 0 anywhere
+        return _no_rows(A, tau, lower, batch)
+
     with torch.no_grad():
         flat = [t.detach().reshape(-1, *t.shape[len(batch):]).to(work_dtype)
                 for t in (A, tau, lower, upper)]
@@ -243,6 +246,21 @@ def solve_box_lsq(
         converged=unflat(converged),
         kkt_violation=unflat(kkt).to(A.dtype),
     )
+
+
+def _no_rows(A: Tensor, tau: Tensor, lower: Tensor, batch) -> BoxLSQResult:
+    """The problem with no rows (n_q = 0): every x in the box is a minimiser with V = 0; x = lower,
+    the tie-break a cold solve makes for muscles whose moment arms are all zero."""
+    x = lower.expand(tuple(batch) + lower.shape[-1:])
+    residual = _matvec(A, x) - tau
+    value = (residual ** 2).sum(-1)
+    true = torch.ones(x.shape, dtype=torch.bool, device=x.device)
+    zero = torch.zeros_like(x)
+    return BoxLSQResult(x=x, residual=residual, value=value, active_lower=true, active_upper=~true,
+                        multiplier_lower=zero, multiplier_upper=zero,
+                        iterations=torch.zeros(tuple(batch), dtype=torch.long, device=x.device),
+                        converged=torch.ones(tuple(batch), dtype=torch.bool, device=x.device),
+                        kkt_violation=torch.zeros(tuple(batch), dtype=A.dtype, device=x.device))
 
 
 def _all_finite(t: Tensor) -> bool:
