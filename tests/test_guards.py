@@ -223,6 +223,24 @@ def test_last_resort_handler_one_line_and_log(monkeypatch, tmp_path, capsys):
     assert "Traceback (most recent call last)" in log and "in broken" in log and "boom in the tool" in log
 
 
+def test_last_resort_handler_covers_convert(monkeypatch, tmp_path, capsys):
+    """A bug inside a conversion: the same one line and log (Hydra's own handler printed its
+    report of the exception instead)."""
+    from torchmsk import pipeline
+
+    def broken(cfg, run_dir):
+        raise ZeroDivisionError("boom in the pipeline")
+    monkeypatch.setattr(pipeline, "run", broken)
+    monkeypatch.setenv("TORCHMSK_LOG_DIR", str(tmp_path))
+    assert main(["convert", f"hydra.run.dir={tmp_path / 'run'}"]) == 1
+    err = [l for l in capsys.readouterr().err.splitlines() if l.strip()]
+    assert len(err) == 1, err
+    m = re.fullmatch(r"torchmsk convert: internal error: ZeroDivisionError: boom in the pipeline "
+                     r"\(full traceback in (.+)\)", err[0])
+    assert m, err
+    assert "in broken" in open(m.group(1)).read()
+
+
 def test_keyboard_interrupt_exits_130_quietly(monkeypatch, capsys):
     from torchmsk.cli import inspect_model
 

@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
+import sys
 
 from ..errors import ConfigError
 
@@ -66,3 +68,28 @@ def float_list(text: str, name: str, n: int | None = None) -> list[float]:
     if n is not None and len(values) != n:
         raise ConfigError(f"{name}: expected {n} comma-separated numbers, got {text!r}")
     return values
+
+
+def write_traceback(tool: str) -> str:
+    """Write the exception being handled to ``$TORCHMSK_LOG_DIR`` (default: the temp folder)."""
+    import tempfile
+    import time
+    import traceback
+    folder = os.environ.get("TORCHMSK_LOG_DIR") or tempfile.gettempdir()
+    path = os.path.join(folder, f"torchmsk-{tool}-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}.log")
+    try:
+        os.makedirs(folder, exist_ok=True)
+        with open(path, "w", encoding="utf-8") as f:
+            f.write(f"torchmsk {' '.join(sys.argv[1:])}\n")
+            traceback.print_exc(file=f)
+    except OSError as e:
+        return f"nowhere: cannot write {path}: {e}"
+    return path
+
+
+def report_internal_error(tool: str, error: BaseException) -> None:
+    """A bug of ours, for the user: one line naming the error and the log holding its traceback
+    (call while the exception is being handled)."""
+    log = write_traceback(tool)
+    print(f"torchmsk {tool}: internal error: {type(error).__name__}: {error} (full traceback in {log})",
+          file=sys.stderr)

@@ -90,6 +90,7 @@ def _job(cfg) -> int:
     from .. import pipeline
     from ..errors import TorchmskError
     from ..sweep import write_job_error
+    from .common import report_internal_error
 
     hc = HydraConfig.get()
     out = hc.runtime.output_dir
@@ -98,8 +99,9 @@ def _job(cfg) -> int:
     except Exception as e:
         if hc.mode == RunMode.MULTIRUN:
             write_job_error(out, e)
-        elif not isinstance(e, TorchmskError):
-            raise
+        elif not isinstance(e, TorchmskError):   # a bug of ours: one line, the traceback in a log
+            report_internal_error("convert", e)
+            return 1
         print(f"torchmsk convert: error: {e}", file=sys.stderr)
         return 1
     keys = ("J_initial", "J_final", "tau_ext_rms", "balance_rms", "zmp_inside_fraction", "wall_s")
