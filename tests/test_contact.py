@@ -131,9 +131,14 @@ def walk(data_root):
 
 
 def test_estimated_ground_reactions_vs_force_plates(walk):
-    """Measured on the subject01 treadmill walk (documented in the README): vertical force RMS
-    error 4.7/5.1 % body weight (zmp split), 13.8/14.1 % (the paper's com split); ZMP vs measured
-    centre of pressure in single support 3.4 cm mean. Bounds leave a small margin."""
+    """Estimated ground reactions against the treadmill's force plates on the subject01 walk.
+    Tolerances from outside the code: each foot's vertical force within the RMS error of the
+    standard kinematics-only split, the smooth transition assumption, in walking — 0.84 N/kg
+    (8.6 % body weight; Park & Lee 2026, J. Sensor Sci. Technol. 35(3):225, against force plates)
+    — and the default zmp split closer to the plates than the paper's com split (the README's
+    claim; measured 4.7/5.1 % against 13.8/14.1 %); in single support the ZMP is the centre of
+    pressure, so the estimate must fall within half a foot's width (5 cm) of the measured one on
+    average, or it would not say which side of the foot carries the load (measured 3.4 cm)."""
     model, prepared, kin, measured = walk
     need = inverse_dynamics(model, prepared.q, prepared.qd, prepared.qdd, full=True)
     BW = model.total_mass * 9.80665
@@ -155,8 +160,8 @@ def test_estimated_ground_reactions_vs_force_plates(walk):
         cop = torch.where((measured.force[:, 0, 1] > 20)[:, None], measured.point[:, 0], measured.point[:, 1])
         dist = (b.zmp - cop)[single][:, [0, 2]].norm(dim=-1).mean()
         assert dist < 0.05
-    assert (results["zmp"] < 0.07).all()
-    assert (results["com"] < 0.20).all()
+    assert (results["zmp"] < 0.84 / 9.80665).all()
+    assert (results["zmp"] < results["com"]).all()
 
 
 def test_closest_point_in_hull_edge_cases():
