@@ -9,7 +9,7 @@ import os
 import pytest
 import torch
 
-from torchmsk.optim.converter import backtracking_line_search, lbfgs_direction
+from torchmsk.optim.optimizers import backtracking_line_search, lbfgs_direction
 
 
 def test_backtracking_backs_off_a_nan_boundary_to_the_closed_form_step():

@@ -46,7 +46,7 @@ from ..muscle.hill import HillMuscles
 from .minnorm import regularized_feasibility
 from .qp import solve_box_lsq
 
-__all__ = ["Feasibility", "FeasibilityTerms", "actuated_coordinates", "PULL_LEVER", "ACTUATOR_CAP",
+__all__ = ["Feasibility", "FeasibilityTerms", "actuated_coordinates", "feasibility_metrics", "PULL_LEVER", "ACTUATOR_CAP",
            "crossed_coordinates", "unmuscled_actuators", "bounded_actuators", "select_actuators"]
 
 PULL_LEVER = 0.1  # m: a pulling / flight force counts like a moment with this lever in J
@@ -314,3 +314,24 @@ class Feasibility(nn.Module):
 
     def _actuator_force(self, x: torch.Tensor, M: int) -> torch.Tensor | None:
         return x[..., M:] if self.actuators else None
+
+
+def feasibility_metrics(terms: FeasibilityTerms, contact: torch.Tensor, times: torch.Tensor,
+                        inside_tolerance: float = 1e-3) -> dict:
+    """The report's numbers: J (eq. 11), τ_ext RMS / max (N·m), balance RMS (N·m), ZMP inside
+    fraction (frames with contact), infeasible (pulling / flight) force RMS (N)."""
+    dt = float((times[-1] - times[0]).detach()) / max(len(times) - 1, 1)
+    f = terms.integrand().detach()
+    J = float(((f.sum() - 0.5 * (f[0] + f[-1])) * dt).detach())
+    b = terms.balance
+    dist = (b.zmp - b.cop).detach().norm(dim=-1)
+    has_contact = contact.any(-1)
+    inside = (dist <= inside_tolerance) & has_contact
+    return {
+        "J": J,
+        "tau_ext_rms": float(terms.tau_ext.detach().pow(2).mean().sqrt()),
+        "tau_ext_max": float(terms.tau_ext.detach().abs().max()),
+        "balance_rms": float(b.s.detach().norm(dim=-1).pow(2).mean().sqrt()),
+        "zmp_inside_fraction": float(inside.sum() / has_contact.sum().clamp(min=1)),
+        "force_residual_rms": float(b.force_residual.detach().norm(dim=-1).pow(2).mean().sqrt()),
+    }
