@@ -19,7 +19,8 @@ SHARED_REFERENCE = "reference/opensim-4.6/gait2392-subject01-walk1"
 
 def _data_root() -> Path | None:
     value = os.environ.get("TORCHMSK_DATA")
-    return Path(value) if value else None
+    # absolute: tests write setup files elsewhere that name data files (CI passes ../shared/data)
+    return Path(value).resolve() if value else None
 
 
 def pytest_configure(config):
