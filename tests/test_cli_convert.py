@@ -125,7 +125,7 @@ def test_failed_jobs_are_rows_with_their_error_and_the_exit_status_is_1(data_roo
 
 # What scripts/paper_experiments.py passed as overrides for each experiment before the experiment
 # group existed (its EXPERIMENTS table at commit af897bb): the experiment configs must compose to
-# the same config.
+# the same config (slope30 has gained the naturalness terms since).
 _LONG = ["optim.effect.lm_steps=120", "+optim.effect.lbfgs_steps=100"]
 _KICK = ["motion=kick_10"]
 SCRIPT_OVERRIDES = {
@@ -133,7 +133,10 @@ SCRIPT_OVERRIDES = {
     "slope30": ["effect=slope", "effect.angle_deg=30", "optim.effect_stages=10", "optim.paths=exact",
                 "optim.effect_contact.double_support_extension=0.1", "optim.effect_contact.extension_points=all",
                 "+optim.effect.friction_coefficient=1.0", "+optim.effect.lean_weight=1000",
-                "+optim.effect.lean_start_steps=100"],
+                "+optim.effect.lean_start_steps=100",
+                # since 2026-12-18: the naturalness terms (trunk against gravity, a lumbar comfort band)
+                "+optim.comfort_bands.lumbar_extension=[-45,15]", "+optim.effect.trunk_weight=3000",
+                "+optim.effect.comfort_weight=10000"],
     "spring_kick": [*_KICK, "effect=spring", "effect.stiffness=100", "optim.effect_stages=4",
                     "optim.paths=polynomial", *_LONG],
     "fatigue_kick": [*_KICK, "effect=fatigue", "effect.repetitions=50", "effect.save=[1,20,50]",

@@ -8,7 +8,8 @@
 # height × tan θ: the lean term (the COM's ground point along gravity where the level walk had it)
 # and, before each stage, a kinematic leaning start. Exact muscle paths: the lean takes the trunk
 # and ankles outside the range the polynomial paths are fitted to (there they report the converted
-# walk feasible, the exact paths then give τ_ext RMS 10.8 N·m at 21°).
+# walk feasible, the exact paths then give τ_ext RMS 10.8 N·m at 21°). Without the trunk and
+# comfort terms the trunk folds (lumbar extension to −90°, the torso 92° from vertical).
 defaults:
   - override /effect: slope
 
@@ -20,7 +21,13 @@ optim:
   effect_contact:
     double_support_extension: 0.1
     extension_points: all
+  comfort_bands:               # deg: lumbar flexion–extension kept within about 50° of motion
+    lumbar_extension: [-45, 15]
   effect:
     friction_coefficient: 1.0
     lean_weight: 1000
     lean_start_steps: 100
+    # naturalness (issue #16): the torso's orientation against gravity kept near the captured
+    # walk's (a 1° tilt costs about as much as 1 N·m of τ_ext on one joint), and the lumbar band above
+    trunk_weight: 3000
+    comfort_weight: 10000
