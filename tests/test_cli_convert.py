@@ -137,7 +137,7 @@ SCRIPT_OVERRIDES = {
                 # since 2026-12-18: the naturalness terms (trunk against gravity, a lumbar comfort band)
                 "+optim.comfort_bands.lumbar_extension=[-45,15]", "+optim.effect.trunk_weight=3000",
                 "+optim.effect.comfort_weight=10000"],
-    "spring_kick": [*_KICK, "effect=spring", "effect.stiffness=100", "optim.effect_stages=4",
+    "spring_kick": [*_KICK, "effect=spring", "effect.stiffness=100", "optim.effect_stages=8",  # 4 until 2026-12-18
                     "optim.paths=polynomial", *_LONG],
     "fatigue_kick": [*_KICK, "effect=fatigue", "effect.repetitions=50", "effect.save=[1,20,50]",
                      "optim.paths=polynomial"],

@@ -11,7 +11,9 @@ defaults:
 effect:
   stiffness: 100
 optim:
-  effect_stages: 4
+  # eight continuation stages: with four, Levenberg–Marquardt and L-BFGS end at a local minimum
+  # (τ_ext RMS 1.33 N·m)
+  effect_stages: 8
   paths: polynomial
   effect:                 # as the limp: longer Levenberg–Marquardt, then L-BFGS
     lm_steps: 120
