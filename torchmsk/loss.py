@@ -33,7 +33,7 @@ from torch import nn
 from .dynamics.contact import GroundContact, GroundPlane
 from .errors import ConfigError, MotionError
 from .model.guards import check_coordinates
-from .muscle.hill import HillMuscles, select_muscles
+from .muscle.hill import HillMuscles, model_family, select_muscles
 from .optim.feasibility import ACTUATOR_CAP, PULL_LEVER, Feasibility, select_actuators
 
 __all__ = ["PhysiologicalLoss", "JointsLoss", "LossParts", "finite_differences", "model_family"]
@@ -46,21 +46,6 @@ DEFAULT_WEIGHTS = {"tau_ext": 1.0, "balance": 1.0, "pull": 1.0, "limits": 100.0,
 
 # the curve family of each OpenSim muscle class; classes without curves of their own
 # (RigidTendonMuscle) take the smooth De Groote family
-MUSCLE_FAMILY = {"Thelen2003Muscle": "thelen2003", "Millard2012EquilibriumMuscle": "millard2012",
-                 "Millard2012AccelerationMuscle": "millard2012", "DeGrooteFregly2016Muscle": "degroote2016",
-                 "RigidTendonMuscle": "degroote2016"}
-
-
-def model_family(model) -> str:
-    """The curve family of the model's own muscle class (:data:`MUSCLE_FAMILY`)."""
-    types = sorted({m.type for m in model.spec.muscles})
-    families = {MUSCLE_FAMILY[t] for t in types}              # the reader admits these classes only
-    if len(families) > 1:
-        raise ConfigError(f"model {model.spec.name!r} mixes muscle classes {types}: pass family= "
-                          f"(degroote2016, thelen2003 or millard2012)")
-    return families.pop() if families else "degroote2016"
-
-
 def finite_differences(q: torch.Tensor, dt: float) -> tuple[torch.Tensor, torch.Tensor]:
     """q̇, q̈ of ``q (..., T, n)`` on a uniform grid: second-order central differences inside,
     second-order one-sided ones at both ends. T >= 3."""

@@ -30,7 +30,7 @@ from torch import Tensor, nn
 from ..errors import ConfigError, ModelError
 from .curves import make_curves
 
-__all__ = ["HillMuscles", "select_muscles"]
+__all__ = ["MUSCLE_FAMILY", "model_family", "HillMuscles", "select_muscles"]
 
 _EPS_COS = 1e-6
 # Tendon strains beyond this are non-physical (tendons rupture near 10%); clamping keeps the
@@ -76,6 +76,21 @@ def _min_activation(m) -> float:
         if isinstance(value, float) and math.isfinite(value):
             return max(0.0, value)
     return _DEFAULT_MIN_ACTIVATION.get(m.type, 0.0)
+
+
+MUSCLE_FAMILY = {"Thelen2003Muscle": "thelen2003", "Millard2012EquilibriumMuscle": "millard2012",
+                 "Millard2012AccelerationMuscle": "millard2012", "DeGrooteFregly2016Muscle": "degroote2016",
+                 "RigidTendonMuscle": "degroote2016"}
+
+
+def model_family(model) -> str:
+    """The curve family of the model's own muscle class (:data:`MUSCLE_FAMILY`)."""
+    types = sorted({m.type for m in model.spec.muscles})
+    families = {MUSCLE_FAMILY[t] for t in types}              # the reader admits these classes only
+    if len(families) > 1:
+        raise ConfigError(f"model {model.spec.name!r} mixes muscle classes {types}: pass family= "
+                          f"(degroote2016, thelen2003 or millard2012)")
+    return families.pop() if families else "degroote2016"
 
 
 class HillMuscles(nn.Module):

@@ -86,12 +86,11 @@ def static_optimization(model, prepared, tau: torch.Tensor, *, muscles=None, act
     """
     from ..dynamics.actuators import check_actuators, default_reserves, from_model, generalized_columns
     from ..dynamics.rnea import fold_generalized
-    from ..muscle.hill import HillMuscles
+    from ..muscle.hill import HillMuscles, model_family
     if criterion not in ("activation-squared", "crowninshield"):
         raise ConfigError(f"criterion must be 'activation-squared' or 'crowninshield', got {criterion!r}")
     if muscles is None:
-        family = {"Thelen2003Muscle": "thelen2003", "Millard2012EquilibriumMuscle": "millard2012",
-                  "DeGrooteFregly2016Muscle": "degroote2016"}.get(model.spec.muscles[0].type, "degroote2016")
+        family = model_family(model)
         paper = criterion == "crowninshield"
         muscles = HillMuscles(model.spec.muscles, family=family, tendon="elastic" if paper else "rigid",
                               passive=paper).to(model.dtype)
