@@ -1,6 +1,9 @@
 # OpenSim's gait2392 (Delp's lower limb + torso, 92 muscles) scaled to subject01
 file: opensim-models/Pipelines/Gait2392_Simbody/OutputReference/subject01_simbody.osim
 skip: []                  # element tags to leave out of the model (torchmsk inspect lists them)
+scaleset: null            # an OpenSim ScaleSet XML (ScaleTool's applied factors) scaling `file`
+markerset: null           # an OpenSim MarkerSet XML replacing / adding the model's markers
+                          #   (a lab's marker set; for a marker motion's IK)
 muscle:
   family: degroote2016    # degroote2016 (smooth, for optimisation) | thelen2003 | millard2012
   tendon: elastic         # elastic | rigid

@@ -2,6 +2,8 @@
 # actuators of their own, driven by bounded ideal torque actuators (model.actuators.unmuscled)
 file: opensim-models/Models/Hamner/FullBodyModel_Hamner2010_v2_0.osim
 skip: []
+scaleset: null
+markerset: null
 muscle:
   family: degroote2016
   tendon: elastic

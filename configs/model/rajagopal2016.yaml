@@ -3,6 +3,8 @@
 # CoordinateActuators (±∞ × 10 N·m, bounded at max_torque in the feasibility QP)
 file: opensim-models/Models/Rajagopal/Rajagopal2016.osim
 skip: []
+scaleset: null
+markerset: null
 muscle:
   family: degroote2016
   tendon: elastic

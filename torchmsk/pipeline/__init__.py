@@ -71,7 +71,7 @@ def run(cfg, run_dir: str | os.PathLike) -> dict:
 
 
 def _run(config: RunConfig, run_dir: Path, ckpt: Checkpoint) -> dict:
-    problem = load_problem(config)
+    problem = load_problem(config, run_dir)
     model, plane = problem.model, problem.contact.plane
     start = model.kinematics(problem.q[:1])
 
@@ -89,7 +89,7 @@ def _run(config: RunConfig, run_dir: Path, ckpt: Checkpoint) -> dict:
     report = {"model": problem.model_key,
               "motion": {"file": motion.file, "bvh": motion.bvh, "start": motion.start, "end": motion.end},
               "frames": len(problem.times), "effects": [{"name": e.name, **dataclasses.asdict(e)} for e in effects],
-              "actuators": actuator_report(problem.actuators),
+              "actuators": actuator_report(problem.actuators), **problem.sources,
               "retarget": stages.report_of(retargeted)}
     final, body, env = retargeted, base.body, base.world
     criterion = "crowninshield"
@@ -117,7 +117,8 @@ def _run(config: RunConfig, run_dir: Path, ckpt: Checkpoint) -> dict:
 
     # outputs: the reference ("original") and the converted motion
     so = stages.static_optimization_of(final, body, criterion, problem.actuators)
-    write_conversion(run_dir, problem, final, so)
+    report["actuators"] = actuator_report(problem.actuators, so)     # with their forces in the result
+    report["ground_reactions"] = write_conversion(run_dir, problem, final, so)   # a floor can give them?
     report["naturalness"] = _naturalness(problem, config, retargeted if effects else None, final, env, so)
     if effects:
         write_motion(run_dir / "motion_original.mot", model, retargeted.times.detach().cpu().numpy(), retargeted.q)

@@ -62,13 +62,24 @@ class ModelConfig:
     skip: tuple[str, ...]
     muscle: MuscleConfig
     actuators: ActuatorConfig
+    # an OpenSim ScaleSet (ScaleTool's applied factors) scaling ``file``, and an OpenSim MarkerSet
+    # replacing / adding its markers (a lab's marker set on a generic model), as ``torchmsk ik
+    # --scale-set/--marker-set``
+    scaleset: str | None
+    markerset: str | None
 
 
 @dataclass(frozen=True)
 class MotionConfig:
+    """``motion``: one source — an OpenSim ``.mot``/``.sto`` (``file``), a BVH brought onto the model
+    by IK (``bvh`` + ``map``), or captured markers brought onto the model by OpenSim-style IK
+    (``markers`` and/or ``ik_setup``; optionally after ``scale_setup`` scales the model)."""
     file: str | None
     bvh: str | None
     map: str | None
+    markers: str | None                      # .trc/.c3d (default: the IK setup's <marker_file>)
+    ik_setup: str | None                     # InverseKinematicsTool setup: its task set and time range
+    scale_setup: str | None                  # ScaleTool setup run on model.file first
     start: float | None                      # s
     end: float | None                        # s
     fps: float | None = field(metadata={"gt": 0.0})
@@ -397,21 +408,40 @@ def parse_config(cfg) -> RunConfig:
     merged = _merge(defaults, cfg)
     effect = _effect_node(effect_given if effect_given is not None else defaults["effect"])
     motion = build(MotionConfig, merged["motion"], "motion")
-    if bool(motion.file) == bool(motion.bvh):
-        raise ConfigError(f"motion.file={_show(motion.file)}, motion.bvh={_show(motion.bvh)}: give exactly "
-                          f"one (an OpenSim .mot/.sto, or a BVH with motion.map)")
-    if motion.bvh and not motion.map:
-        raise ConfigError("motion.map=null: motion.bvh needs a BVH map name (e.g. cmu_poser_to_gait2392)")
-    if motion.start is not None and motion.end is not None and not motion.start < motion.end:
-        raise ConfigError(f"motion.start={motion.start:g}, motion.end={motion.end:g}: start must be before end")
+    model = build(ModelConfig, merged["model"], "model")
+    _check_sources(motion, model)
     top = {f.name: f for f in dataclasses.fields(RunConfig)}
     hints = _hints(RunConfig)
     scalars = {k: _value(hints[k], merged.get(k), k, top[k].metadata) for k in ("dtype", "resume", "threads")}
-    return RunConfig(model=build(ModelConfig, merged["model"], "model"), motion=motion,
+    return RunConfig(model=model, motion=motion,
                      contact=build(ContactConfig, merged["contact"], "contact"),
                      optim=_optim(merged["optim"]), effects=parse_effects(effect), effect=effect,
                      render=dict(merged.get("render") or {}),
                      extra={k: v for k, v in merged.items() if k not in top and k != "hydra"}, **scalars)
+
+
+def _check_sources(motion: MotionConfig, model: ModelConfig) -> None:
+    """Exactly one motion source, and the keys each needs or refuses."""
+    markers = motion.markers or motion.ik_setup
+    given = {k: v for k, v in (("motion.file", motion.file), ("motion.bvh", motion.bvh),
+                               ("motion.markers", motion.markers), ("motion.ik_setup", motion.ik_setup)) if v}
+    if bool(motion.file) + bool(motion.bvh) + bool(markers) != 1:
+        raise ConfigError(f"{', '.join(f'{k}={_show(v)}' for k, v in given.items()) or 'motion.file=null, motion.bvh=null'}"
+                          f": give exactly one motion source (an OpenSim .mot/.sto as motion.file, a BVH "
+                          f"as motion.bvh with motion.map, or markers as motion.markers=FILE.trc|.c3d "
+                          f"and/or motion.ik_setup=IK_SETUP.xml)")
+    if motion.bvh and not motion.map:
+        raise ConfigError("motion.map=null: motion.bvh needs a BVH map name (e.g. cmu_poser_to_gait2392)")
+    if motion.scale_setup and not markers:
+        raise ConfigError(f"motion.scale_setup={_show(motion.scale_setup)}: scaling needs a marker motion "
+                          f"(motion.markers / motion.ik_setup); a .mot or BVH motion was solved on its own model")
+    if motion.scale_setup and (model.scaleset or model.markerset):
+        keys = [k for k, v in (("model.scaleset", model.scaleset), ("model.markerset", model.markerset)) if v]
+        raise ConfigError(f"{', '.join(keys)} with motion.scale_setup={_show(motion.scale_setup)}: the scale "
+                          f"setup scales model.file itself (its <GenericModelMaker><marker_set_file> sets the "
+                          f"markers); give one or the other")
+    if motion.start is not None and motion.end is not None and not motion.start < motion.end:
+        raise ConfigError(f"motion.start={motion.start:g}, motion.end={motion.end:g}: start must be before end")
 
 
 def default_settings(**changes) -> ConvertSettings:

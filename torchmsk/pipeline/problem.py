@@ -1,27 +1,39 @@
 """The problem of a run, built once: model, muscles, the ideal actuators beside them, captured
 motion, its ground contact and (``optim.paths=polynomial``) the muscle-path surrogate used inside
-the optimisation."""
+the optimisation.
+
+A motion given as captured markers (``motion.markers`` and/or ``motion.ik_setup``) goes through
+the library's own tools, as ``torchmsk scale`` and ``torchmsk ik`` run them: an optional ScaleTool
+setup (``motion.scale_setup``, :func:`torchmsk.optim.scale_tool.scale` on ``model.file``; the
+scaled model is the run's), then :func:`torchmsk.optim.ik.run_ik` with the IK setup's marker and
+coordinate tasks over ``motion.start``..``motion.end`` (default: the setup's ``<time_range>``;
+the setup's ``<model_file>`` is not used, ``model.*`` says the model). Every input file, and the
+IK setup's markers against the trial, are checked before any work; against the model once it is
+built. With a run directory the scaled model (``model_scaled.osim``) and the IK result
+(``ik.mot``) are written into it, and ``report.json`` gets their summaries (``scale``, ``ik``)."""
 from __future__ import annotations
 
 import dataclasses
 import logging
 import math
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
 
 from ..dynamics.actuators import Actuator, check_actuators, from_model, read_actuators
 from ..dynamics.contact import ContactPoint, GroundContact
-from ..errors import ConfigError, MotionError
-from ..io.motion import read_motion
+from ..errors import ConfigError, DataNotFoundError, MotionError
+from ..io.motion import read_motion, write_motion
+from ..model.coordinates import motion_coordinates
 from ..model.model import load_model
 from ..muscle.hill import HillMuscles
 from ..optim.feasibility import actuated_coordinates, bounded_actuators, unmuscled_actuators
 from .config import ActuatorConfig, ContactConfig, MotionConfig, RunConfig, parse_config
 
 __all__ = ["Problem", "load_problem", "load_motion", "load_actuators", "contact_points", "ground_velocity",
-           "actuator_report"]
+           "actuator_report", "MarkerMotion", "read_marker_motion", "build_model", "solve_marker_motion"]
 
 log = logging.getLogger("torchmsk.convert")
 
@@ -39,6 +51,8 @@ class Problem:
     paths: object = None         # PolynomialPaths used inside the optimisation (None: exact paths)
     # ideal actuators sharing the QP with the muscles, infinite controls bounded (none on gait2392)
     actuators: list = dataclasses.field(default_factory=list)
+    # what report.json says of the model's scaling and the motion's IK ("scale", "ik"; a marker motion)
+    sources: dict = dataclasses.field(default_factory=dict)
 
 
 def _uniform(times: np.ndarray, q: np.ndarray, fps: float | None) -> tuple[np.ndarray, np.ndarray]:
@@ -54,11 +68,14 @@ def _uniform(times: np.ndarray, q: np.ndarray, fps: float | None) -> tuple[np.nd
     return t, CubicSpline(times, q, axis=0)(t)
 
 
-def load_motion(model, motion: MotionConfig) -> tuple[np.ndarray, torch.Tensor]:
-    """The configured motion on the model: times ``(T,)`` and coordinates ``(T, n_q)``."""
-    if motion.file:
+def load_motion(model, motion: MotionConfig, ik=None) -> tuple[np.ndarray, torch.Tensor]:
+    """The configured motion on the model: times ``(T,)`` and coordinates ``(T, n_q)`` (a marker
+    motion's from its :class:`~torchmsk.optim.ik.IKResult` ``ik``, already on its window)."""
+    if ik is not None:
+        times, q = ik.time, ik.q.detach().cpu().numpy()
+    elif motion.file:
         mot = read_motion(motion.file)
-        times, q = mot.time, mot.to_model(model).cpu().numpy()
+        times, q = mot.time, motion_coordinates(mot, model).cpu().numpy()
     else:  # the captured-motion path: BVH joint centres as virtual markers, inverse kinematics
         from ..io.bvh import read_bvh, read_bvh_map
         from ..optim.ik import run_bvh_ik
@@ -118,13 +135,21 @@ def load_actuators(model, cfg: ActuatorConfig) -> list[Actuator]:
     return acts
 
 
-def actuator_report(actuators: list[Actuator]) -> list[dict]:
-    """What report.json says of each actuator: name, type, what it drives, force bounds."""
+def actuator_report(actuators: list[Actuator], so=None) -> list[dict]:
+    """What report.json says of each actuator: name, type, what it drives, force bounds; with a
+    static optimisation ``so`` of the motion, the RMS and peak magnitude of its force over the
+    frames (N·m for coordinate and torque actuators, N for point actuators; ``forces.sto`` has
+    them per frame)."""
     out = []
+    column = {n: k for k, n in enumerate(so.actuator_names)} if so is not None else {}
     for a in actuators:
         on = {"coordinate": a.coordinate} if a.type == "CoordinateActuator" else {"body": a.body}
-        out.append({"name": a.name, "type": a.type, **on, "min": a.min_control * a.optimal_force,
-                    "max": a.max_control * a.optimal_force})
+        row = {"name": a.name, "type": a.type, **on, "min": a.min_control * a.optimal_force,
+               "max": a.max_control * a.optimal_force}
+        if a.name in column:
+            f = so.actuator_force[..., column[a.name]].detach()
+            row.update(force_rms=float(f.square().mean().sqrt()), force_max_abs=float(f.abs().max()))
+        out.append(row)
     return out
 
 
@@ -141,16 +166,185 @@ def contact_points(model, cfg: ContactConfig) -> list[ContactPoint] | None:
         out.append(ContactPoint(f"{p.body}_{k}", p.body, tuple(p.location), p.foot))
     return out
 
+# ---- a motion given as captured markers: scale, then IK --------------------------------------------
+@dataclass
+class MarkerMotion:
+    """A marker motion's inputs, read and checked against each other before any work: the trial
+    ``data`` (m, Y up), the IK ``setup`` (None: every marker the model and the trial share, weight
+    1), the ``time_range`` IK solves (None: the whole trial), the ``coordinates`` motion of
+    ``from_file`` coordinate tasks and the ``scale_setup`` file (None: no scaling)."""
+    data: object
+    setup: object = None
+    time_range: tuple[float, float] | None = None
+    coordinates: object = None
+    scale_setup: str | None = None
 
-def load_problem(cfg) -> Problem:
+
+def _existing(cfg: RunConfig) -> dict[str, str]:
+    """The input files of the model and motion keys, resolved (paths or data keys); one
+    ConfigError naming every key whose file is missing."""
+    from ..data import resolve
+    keys = {"model.file": cfg.model.file, "model.scaleset": cfg.model.scaleset,
+            "model.markerset": cfg.model.markerset, "motion.file": cfg.motion.file, "motion.bvh": cfg.motion.bvh,
+            "motion.markers": cfg.motion.markers, "motion.ik_setup": cfg.motion.ik_setup,
+            "motion.scale_setup": cfg.motion.scale_setup}
+    files, problems = {}, []
+    for key, value in keys.items():
+        if value is None:
+            continue
+        try:
+            files[key] = str(resolve(value))
+        except DataNotFoundError as e:
+            problems.append(f"{key}={value!r}: {e}")
+    if problems:
+        raise ConfigError("input files not found:\n  - " + "\n  - ".join(problems))
+    return files
+
+
+def _read_markers(path: str):
+    """A .trc (Y up, OpenSim's convention) or .c3d (vertical axis detected) marker file, as
+    ``torchmsk ik`` reads them."""
+    if path.lower().endswith(".c3d"):
+        from ..io.c3d import read_c3d
+        return read_c3d(path)
+    if not path.lower().endswith(".trc"):
+        raise ConfigError(f"motion.markers={path!r}: expected a .trc or .c3d marker file")
+    from ..io.trc import read_trc
+    return read_trc(path)
+
+
+def read_marker_motion(motion: MotionConfig, files: dict[str, str]) -> MarkerMotion:
+    """The marker trial, the IK setup and the time range of a marker motion (``files``: the
+    resolved input files). The IK setup's marker file and time range give way to
+    ``motion.markers`` and ``motion.start``/``motion.end``.
+
+    Raises:
+        ConfigError for a file that is not an IK setup or names no (existing) marker file;
+        MotionError for IK marker tasks the trial lacks, or a window outside the trial.
+    """
+    from ..io.ik_setup import read_ik_setup
+    setup = read_ik_setup(files["motion.ik_setup"]) if "motion.ik_setup" in files else None
+    marker_file = files.get("motion.markers")
+    if marker_file is None:
+        if setup.marker_file is None or not Path(setup.marker_file).is_file():
+            named = "names none" if setup.marker_file is None else f"names {setup.marker_file}, which does not exist"
+            raise ConfigError(f"motion.ik_setup={motion.ik_setup!r}: its <marker_file> {named}; give "
+                              f"motion.markers=FILE.trc|.c3d")
+        marker_file = setup.marker_file
+    data = _read_markers(marker_file)
+    if setup is not None:
+        absent = [n for n, w in setup.marker_weights.items() if w > 0 and n not in data.names]
+        if absent:
+            raise MotionError(f"{setup.file}: IK marker tasks {absent} name markers that {data.file} does not "
+                              f"have; set their <apply> to false or use the trial the setup was written for")
+    lo, hi = setup.time_range if setup is not None else (-math.inf, math.inf)
+    lo = motion.start if motion.start is not None else lo
+    hi = motion.end if motion.end is not None else hi
+    time_range = None
+    if math.isfinite(lo) or math.isfinite(hi):
+        t = data.time
+        if lo > t[-1] + 1e-9 or hi < t[0] - 1e-9:
+            raise MotionError(f"{data.file}: no frames in [{lo:g}, {hi:g}] (motion.start, motion.end or the IK "
+                              f"setup's <time_range>; the trial covers {t[0]:g}..{t[-1]:g} s)")
+        time_range = (lo, hi)
+    coordinates = None
+    if setup is not None and any(c.value_type == "from_file" and c.weight > 0 for c in setup.coordinate_tasks):
+        if setup.coordinate_file is None or not Path(setup.coordinate_file).is_file():
+            raise ConfigError(f"{setup.file}: IK coordinate tasks take values from_file, but its "
+                              f"<coordinate_file> {setup.coordinate_file or 'names none'} does not exist")
+        coordinates = read_motion(setup.coordinate_file)
+    return MarkerMotion(data, setup, time_range, coordinates, files.get("motion.scale_setup"))
+
+
+def build_model(cfg: RunConfig, files: dict[str, str], dtype: torch.dtype, run_dir: Path | None = None):
+    """The run's model: ``model.file``, scaled by ``motion.scale_setup`` (OpenSim's ScaleTool on
+    ``model.file`` as the generic model, with the setup's static trial and mass) or by
+    ``model.scaleset`` / ``model.markerset`` (as ``torchmsk ik --scale-set/--marker-set``).
+    A changed model is written to ``run_dir/model_scaled.osim`` (with a run directory).
+
+    Returns:
+        (model, model_key: the file that holds the run's model, scale report or None)
+    """
+    m = cfg.model
+    out = run_dir / "model_scaled.osim" if run_dir is not None else None
+    if cfg.motion.scale_setup:
+        from ..optim.scale_tool import scale
+        result = scale(files["motion.scale_setup"], model=files["model.file"], skip=list(m.skip), dtype=dtype,
+                       out=out)
+        errors = list(result.marker_errors.values())
+        report = {"setup": files["motion.scale_setup"], "generic_model": result.model_file,
+                  "static_trials": result.static_files, "mass": result.mass, "factors": result.factors,
+                  "static_marker_error_rms": math.sqrt(sum(e * e for e in errors) / len(errors)) if errors else None,
+                  "markers_placed": len(result.moved_markers), "markers_deleted": result.deleted_markers,
+                  "model_file": str(out) if out is not None else None}
+        log.info("scaled %s with %s: %.2f kg%s", result.model_file, files["motion.scale_setup"], result.mass,
+                 f"; static pose marker error RMS {1e3 * report['static_marker_error_rms']:.1f} mm"
+                 if errors else "")
+        return result.model, str(out or files["model.file"]), report
+    model = load_model(m.file, skip=list(m.skip), dtype=dtype)
+    if not (m.scaleset or m.markerset):
+        return model, str(m.file), None
+    from ..io.ik_setup import read_marker_set, read_scale_set
+    from ..optim.scale import scale_model
+    markers = read_marker_set(files["model.markerset"], model.body_names) if m.markerset else None
+    factors = read_scale_set(files["model.scaleset"]) if m.scaleset else {}
+    model = scale_model(model, factors, markers=markers)
+    if out is not None:
+        from ..io.osim_writer import write_scaled_osim
+        write_scaled_osim(model.spec, out, scales=factors, source=files["model.file"])
+    report = {"scaleset": files.get("model.scaleset"), "markerset": files.get("model.markerset"),
+              "generic_model": files["model.file"], "model_file": str(out) if out is not None else None}
+    return model, str(out or m.file), report
+
+
+def solve_marker_motion(model, markers: MarkerMotion):
+    """Inverse kinematics of a marker motion on the run's model, as ``torchmsk ik --setup``
+    solves it (:func:`~torchmsk.optim.ik.run_ik`, its defaults), refusing frames the visible
+    markers cannot determine. Returns the :class:`~torchmsk.optim.ik.IKResult`.
+
+    Raises:
+        ModelError naming the IK setup and the markers / coordinates the model lacks (before the
+        solve).
+    """
+    from ..io.ik_setup import check_against_model
+    from ..optim.ik import run_ik
+    setup = markers.setup
+    if setup is not None:
+        check_against_model(setup, model)
+    result = run_ik(model, markers.data, setup.marker_weights if setup else None,
+                    setup.coordinate_tasks if setup else (), coordinate_data=markers.coordinates,
+                    time_range=markers.time_range, undetermined="error")
+    s = result.summary()
+    log.info("IK of %s: %d frames, marker error RMS %.1f mm mean, max %.1f mm", markers.data.file, s["frames"],
+             1e3 * s["rms_mean"], 1e3 * s["max"])
+    return result
+
+
+def _ik_report(markers: MarkerMotion, result, out: Path | None) -> dict:
+    s = result.summary()
+    return {"markers": markers.data.file, "setup": markers.setup.file if markers.setup else None,
+            "time_range": [float(result.time[0]), float(result.time[-1])], "frames": s["frames"],
+            "marker_names": list(result.marker_names),
+            "marker_error_rms": s["rms_mean"], "marker_error_max": s["max"],   # m, over the solved frames
+            "status": {k: s[k] for k in ("solved", "interpolated", "undetermined", "suspect", "not_converged")},
+            "motion_file": str(out) if out is not None else None}
+
+
+def load_problem(cfg, run_dir: str | Path | None = None) -> Problem:
     """Model, muscles, captured motion and its ground contact, from a run config (a
-    :class:`RunConfig`, or a mapping :func:`parse_config` takes). The effects' names are checked
-    against the model right after it loads (before the motion's inverse kinematics)."""
+    :class:`RunConfig`, or a mapping :func:`parse_config` takes). The input files are checked
+    first (a marker motion's trial against its IK setup too), the effects' names against the model
+    right after it is built (before the motion's inverse kinematics). With ``run_dir`` a scaled
+    model and a marker motion's IK are written there (``model_scaled.osim``, ``ik.mot``)."""
     cfg = cfg if isinstance(cfg, RunConfig) else parse_config(cfg)
     dtype = {"float64": torch.float64, "float32": torch.float32}[cfg.dtype]
     m = cfg.model
-    model = load_model(m.file, skip=list(m.skip), dtype=dtype)
+    run_dir = Path(run_dir) if run_dir is not None else None
+    files = _existing(cfg)
+    markers = read_marker_motion(cfg.motion, files) if (cfg.motion.markers or cfg.motion.ik_setup) else None
+    model, model_key, scaled = build_model(cfg, files, dtype, run_dir)
     cfg.check(model)
+    sources = {"scale": scaled} if scaled is not None else {}
     muscles = HillMuscles(model.spec.muscles, family=m.muscle.family, tendon=m.muscle.tendon,
                           passive=m.muscle.passive).to(dtype)
     actuators = load_actuators(model, m.actuators)
@@ -161,7 +355,14 @@ def load_problem(cfg) -> Problem:
     c = cfg.contact
     contact = GroundContact(model, points=contact_points(model, c), split=c.split, margin=c.margin,
                             height_threshold=c.height_threshold, speed_threshold=c.speed_threshold).to(dtype)
-    times, q = load_motion(model, cfg.motion)
+    ik = None
+    if markers is not None:
+        ik = solve_marker_motion(model, markers)
+        out = run_dir / "ik.mot" if run_dir is not None else None
+        if out is not None:
+            write_motion(out, model, ik.time, ik.q, in_degrees=True, name="ik")
+        sources["ik"] = _ik_report(markers, ik, out)
+    times, q = load_motion(model, cfg.motion, ik)
     x = contact.positions(model.kinematics(q))
     if c.ground_height is None:
         contact.fit_plane_height(x)
@@ -179,7 +380,7 @@ def load_problem(cfg) -> Problem:
         log.info("polynomial muscle paths inside the optimisation (held-out worst RMS: length %.2f mm, "
                  "moment arm %.2f mm); reports use the exact paths", 1e3 * w["length_rms"],
                  1e3 * w["moment_arm_rms"])
-    return Problem(model, muscles, contact, times, q, phases, x.detach(), str(m.file), paths, actuators)
+    return Problem(model, muscles, contact, times, q, phases, x.detach(), model_key, paths, actuators, sources)
 
 
 def ground_velocity(contact: GroundContact) -> list[float]:
