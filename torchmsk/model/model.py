@@ -35,12 +35,23 @@ __all__ = ["Model", "Kinematics", "load_model"]
 
 @dataclass
 class Kinematics:
-    """The result of :meth:`Model.kinematics` (see there for shapes)."""
+    """The result of :meth:`Model.kinematics` (see there for shapes).
+
+    With Jacobians it also carries every joint's motion per unit coordinate speed, unfolded (the
+    partial derivatives with respect to every coordinate, dependent ones included), as a spatial
+    velocity in ground: ``joint_w (..., n_joints, 3, n_q)`` the angular velocity of the joint's
+    child frame relative to its parent frame and ``joint_v (..., n_joints, 3, n_q)`` the linear
+    velocity of the point of that child frame at ground's origin. A body's Jacobians are their
+    sums over the joints above it; moment arms project muscle wrenches on them
+    (:meth:`Model.moment_arms`).
+    """
     q: torch.Tensor
     R: torch.Tensor
     p: torch.Tensor
     Jw: torch.Tensor | None = None
     Jv: torch.Tensor | None = None
+    joint_w: torch.Tensor | None = None
+    joint_v: torch.Tensor | None = None
 
 
 class Model(nn.Module):
@@ -181,7 +192,8 @@ class Model(nn.Module):
             np.array([m.frame.R @ np.asarray(m.location) + m.frame.p for m in spec.markers]).reshape(-1, 3),
             dtype=f64))
 
-        self.paths = MusclePaths(spec, self.body_index, self.coordinate_index)
+        joint_coordinates = [sorted({i for i in inputs[6 * j:6 * j + 6] if i >= 0}) for j in range(nj)]
+        self.paths = MusclePaths(spec, self.body_index, self.coordinate_index, anc, joint_coordinates)
 
     # ---- construction helpers ------------------------------------------------------------------
     def _tree_levels(self, spec: ModelSpec, parent: list[int], child: list[int]) -> list[list[int]]:
@@ -330,7 +342,8 @@ class Model(nn.Module):
             angular ``Jw`` and origin-linear ``Jv`` Jacobians ``(..., n_bodies, 3, n_q)``: body
             velocities are ``Jw @ qdot`` and ``Jv @ qdot``. Columns are derivatives with respect
             to the independent coordinates (coupled ones folded in by the chain rule, their own
-            columns zero).
+            columns zero), and every joint's own motion ``joint_w``, ``joint_v`` (unfolded; see
+            :class:`Kinematics`).
         """
         self.check_q(q)
         if couplers:
@@ -344,11 +357,12 @@ class Model(nn.Module):
         R_WF, o_M = self.joint_frames(R, p, p_FM)
         Wg = R_WF @ self._scatter_axes(w, self._rot_column)                   # (..., nj, 3, n_q)
         Lg = R_WF @ self._scatter_axes(lin, self._lin_column)
+        V0 = skew(o_M) @ Wg + Lg                      # velocity of the point at ground's origin
         Jw = self.along_paths(Wg, 2)
-        Jv = self.along_paths(skew(o_M) @ Wg + Lg, 2) - skew(p) @ Jw
+        Jv = self.along_paths(V0, 2) - skew(p) @ Jw
         if fold:
             Jw, Jv = self.fold_couplers(q, Jw), self.fold_couplers(q, Jv)
-        return Kinematics(q, R, p, Jw, Jv)
+        return Kinematics(q, R, p, Jw, Jv, Wg, V0)
 
     def compose_tree(self, R_FM: torch.Tensor, p_FM: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Body poses in ground from every joint's transform F -> M ``(..., nj, 3, 3)``,
@@ -489,23 +503,34 @@ class Model(nn.Module):
         kin = self.kinematics(q)
         return self.paths.lengths(kin.q, kin.R, kin.p)
 
-    def moment_arms(self, q: torch.Tensor, *, create_graph: bool = False
+    def moment_arms(self, q: torch.Tensor, *, kin: "Kinematics | None" = None, create_graph: bool = False
                     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Musculotendon lengths and moment arms r = -dl_MT/dq (OpenSim's ``computeMomentArm``).
 
         Exact derivatives of the path lengths, for all muscles and coordinates at once: the
-        gradient of each length with respect to its path points (one reverse pass) contracted
-        with the bodies' kinematic Jacobians, plus the moving points' own motion. Coupled
-        coordinates are folded in by the chain rule (their own columns are 0), as in OpenSim.
+        gradient of each length with respect to its path points and wrap-object frames (closed
+        form for straight paths, one reverse pass over the wrapping muscles) is the wrench that
+        muscle's unit tension puts on the bodies, projected on the motion of every joint it
+        crosses (see :meth:`MusclePaths.length_gradients`), plus the moving points' own motion.
+        Coupled coordinates are folded in by the chain rule (their own columns are 0), as in
+        OpenSim.
 
         Args:
             q: ``(..., n_q)``.
+            kin: the :meth:`kinematics` of ``q`` with ``jacobians=True`` (folded or not), if the
+                caller has it: forward kinematics is then not computed again.
             create_graph: keep the result differentiable with respect to ``q`` (for optimisation
-                through moment arms).
+                through moment arms). Straight paths are differentiable in any case; this only
+                decides whether the wrapping muscles' reverse pass keeps its graph.
         Returns:
             l_MT ``(..., n_muscles)`` and r ``(..., n_muscles, n_q)`` (metres).
         """
-        kin = self.kinematics(q, jacobians=True, fold=False)
+        if kin is None:
+            kin = self.kinematics(q, jacobians=True, fold=False)
+        elif kin.joint_w is None:
+            raise ModelError("moment_arms: kin has no Jacobians; pass model.kinematics(q, jacobians=True)")
+        elif kin.q.shape != q.shape:
+            raise ModelError(f"moment_arms: kin is of coordinates {tuple(kin.q.shape)}, q is {tuple(q.shape)}")
         l, dl = self.paths.length_gradients(kin, create_graph=create_graph)
         return l, -self.fold_couplers(kin.q, dl)
 
