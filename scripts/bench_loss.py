@@ -88,7 +88,8 @@ def main() -> None:
     device, dtype = torch.device(args.device), getattr(torch, args.dtype)
 
     model = torchmsk.load_model(PIPE + "OutputReference/subject01_simbody.osim").to(device, dtype)
-    q = torchmsk.read_motion(PIPE + "subject01_walk1_ik.mot").resample(60.0).lowpass(6.0).to_model(model)
+    motion = torchmsk.read_motion(PIPE + "subject01_walk1_ik.mot")
+    q = torchmsk.motion_coordinates(torchmsk.lowpass_motion(torchmsk.resample_motion(motion, 60.0), 6.0), model)
     starts = [(7 * i) % (q.shape[0] - args.frames) for i in range(args.batch)]
     batch = torch.stack([q[s:s + args.frames] for s in starts])
     loss = torchmsk.PhysiologicalLoss(model, tendon=args.tendon, ground_height="auto",

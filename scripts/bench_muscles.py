@@ -59,7 +59,7 @@ def torchmsk_timing(model_path: str, motion_path: str, repeats: int) -> dict:
 
     import torchmsk
     model = torchmsk.load_model(model_path)
-    q = torchmsk.read_motion(motion_path).to_model(model)
+    q = torchmsk.motion_coordinates(torchmsk.read_motion(motion_path), model)
     with torch.no_grad():
         model.moment_arms(q)                          # warm-up
         walls = []

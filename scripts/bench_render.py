@@ -43,7 +43,7 @@ MOTION = "opensim-models/Pipelines/Gait2392_Simbody/subject01_walk1_ik.mot"
 def workload(frames: int):
     model = torchmsk.load_model(MODEL)
     motion = torchmsk.read_motion(MOTION).window(0.5, None)
-    q = motion.to_model(model)[:frames]
+    q = torchmsk.motion_coordinates(motion, model)[:frames]
     with torch.no_grad():
         kin = model.kinematics(q)
         pts, active = model.paths.points(kin.q, kin.R, kin.p)

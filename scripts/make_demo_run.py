@@ -119,7 +119,7 @@ def main(out: Path) -> None:
     out.mkdir(parents=True, exist_ok=True)
     model = torchmsk.load_model(MODEL)
     motion = torchmsk.read_motion(MOTION).window(START, END)
-    q = motion.to_model(model)
+    q = torchmsk.motion_coordinates(motion, model)
     time = motion.time
     slow_time = time[0] + (time - time[0]) * SLOW
     torchmsk.write_motion(out / "motion_original.mot", model, time, q)

@@ -115,6 +115,7 @@ def natural(run_dir: Path, name: str) -> dict:
     from torchmsk.io.motion import read_motion
     from torchmsk.io.storage import read_storage
     from torchmsk.metrics.naturalness import EXPERIMENT_KIND, check_bands, naturalness
+    from torchmsk.model.coordinates import motion_coordinates
     from torchmsk.model.model import load_model
     from torchmsk.io.rundir import read_run_dir
 
@@ -127,7 +128,7 @@ def natural(run_dir: Path, name: str) -> dict:
 
     def motion(path):
         m = read_motion(path)
-        return m.time, m.to_model(model)
+        return m.time, motion_coordinates(m, model)
 
     t_cap, q_cap = motion(run_dir / "motion_captured.mot")
     c = GroundContact(model, height_threshold=float(cfg.contact.height_threshold),

@@ -73,8 +73,8 @@ def load_trial(model, kind: str, key: str, cache: Path) -> torch.Tensor:
         motion = torchmsk.read_motion(dest)
     else:
         motion = torchmsk.read_motion(key)
-    motion = motion.resample(FPS).lowpass(CUTOFF)
-    return motion.to_model(model, unknown="ignore", missing="default")
+    motion = torchmsk.lowpass_motion(torchmsk.resample_motion(motion, FPS), CUTOFF)
+    return torchmsk.motion_coordinates(motion, model, unknown="ignore", missing="default")
 
 
 class ConvAutoEncoder(nn.Module):

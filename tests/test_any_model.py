@@ -206,7 +206,8 @@ def test_coordinates_no_muscle_crosses(data_root):
 def _gait_frames(data_root, n=8):
     model = torchmsk.load_model(data_root / GAIT)
     mot = torchmsk.read_motion(data_root / "opensim-models/Pipelines/Gait2392_Simbody/subject01_walk1_ik.mot")
-    return model, mot.to_model(model)[100:100 + n][None], 1.0 / float(np.diff(mot.time).mean())
+    return (model, torchmsk.motion_coordinates(mot, model)[100:100 + n][None],
+            1.0 / float(np.diff(mot.time).mean()))
 
 
 def test_gait2392_loss_unchanged_by_the_default_actuators(data_root):
@@ -226,7 +227,7 @@ def test_rajagopal_frames_arms_and_lumbar_by_their_actuators(walk, data_root):
     (zero at the default bound, the torque beyond it at a small one); without actuators those rows
     keep their whole torque."""
     model, motion, _ = walk
-    q = model.enforce_couplers(motion.to_model(model)[60:66])
+    q = model.enforce_couplers(torchmsk.motion_coordinates(motion, model)[60:66])
     qd, qdd = finite_differences(q, 0.01)
     muscles = HillMuscles(model.spec.muscles, family="degroote2016", tendon="rigid").to(torch.float64)
     contact = GroundContact(model)
@@ -387,7 +388,7 @@ def test_loss_on_rajagopal_gradcheck_and_captured_below_noisy(walk):
     directional gradcheck (float64, 4 frames, regularization 1e-4) along three random directions
     of q; on 40 real walk frames (100 Hz) the captured motion scores below the same with 1° noise."""
     model, motion, _ = walk
-    q_walk = model.enforce_couplers(motion.to_model(model))
+    q_walk = model.enforce_couplers(torchmsk.motion_coordinates(motion, model))
     loss = PhysiologicalLoss(model, regularization=1e-4, ground_height="auto")
     q0 = q_walk[60:64][None].detach()
     g = torch.Generator().manual_seed(0)
@@ -425,7 +426,7 @@ def test_rajagopal_smoke_conversion(walk, data_root, tmp_path, monkeypatch):
     osim = tmp_path / "rajagopal_walk.osim"
     write_scaled_osim(model.spec, osim, scales=factors, source=str(data_root / RAJAGOPAL))
     mot = tmp_path / "walk_ik.mot"
-    write_motion(mot, model, motion.time, motion.to_model(model))
+    write_motion(mot, model, motion.time, torchmsk.motion_coordinates(motion, model))
     cfg = {"model": {**_load_yaml(config_dir() / "model" / "rajagopal2016.yaml"), "file": str(osim)},
            "motion": {"file": str(mot), "start": 0.8, "end": 1.2, "lowpass": 6.0},
            "optim": {"lm_steps": 1, "progress": False, "checkpoint_every": 0}, "threads": 1}
@@ -456,7 +457,7 @@ def test_loss_on_hamner_running(data_root):
     mot = torchmsk.read_motion(data_root / "opensim-models/Pipelines/Hamner/outputReference/ResultsIK/"
                                            "subject02_running_ik.mot")
     fps = 1.0 / float(np.diff(mot.time).mean())
-    q = mot.to_model(model)[120:180][None]
+    q = torchmsk.motion_coordinates(mot, model)[120:180][None]
     loss = PhysiologicalLoss(model, ground_height="auto", ground_velocity="auto")   # a treadmill
     assert loss.feasibility.actuator_names == [f"unmuscled_{c}" for c in UNMUSCLED_RAJAGOPAL[3:]]
     a, parts = loss(q, fps, return_parts=True)

@@ -50,7 +50,7 @@ def test_outputs_are_complete_and_readable(short_run, data_root):
         assert key in report
     assert report["J_final"] < report["J_initial"]
     model = torchmsk.load_model(data_root / report["model"])
-    q = torchmsk.read_motion(out / "motion_converted.mot").to_model(model)
+    q = torchmsk.motion_coordinates(torchmsk.read_motion(out / "motion_converted.mot"), model)
     assert q.shape == (31, model.n_q) and torch.isfinite(q).all()
     act = read_storage(out / "activations.sto")
     assert act.labels[:92] == model.muscle_names
@@ -287,7 +287,7 @@ def test_converted_motion_scores_near_zero_on_the_loss(short_run, data_root):
     assert ground["contact_points"] == loss.contact.names
     contact = torch.tensor(ground["contact"], dtype=torch.bool)[None]
     motion = torchmsk.read_motion(short_run / "motion_converted.mot")
-    q = motion.to_model(model)[None]
+    q = torchmsk.motion_coordinates(motion, model)[None]
     with torch.no_grad():
         value, parts = loss(q, fps=motion.fps, contact=contact, return_parts=True)
         noisy = loss(q + 0.005 * torch.randn(q.shape, generator=torch.Generator().manual_seed(1),

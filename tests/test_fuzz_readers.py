@@ -177,11 +177,11 @@ def test_fuzz_mot_to_model(sources, folder, subject01, data):
     """Past the reader: the columns mapped onto the model, the guards, a window and a resample."""
     def read(path):
         motion = torchmsk.read_motion(path)
-        q = motion.to_model(subject01, missing="default", unknown="ignore")
+        q = torchmsk.motion_coordinates(motion, subject01, missing="default", unknown="ignore")
         assert q.shape == (motion.n_frames, subject01.n_q)
         motion.window(0.5, 0.6)
         motion.nearest_frames([0.55])
-        motion.resample(120.0)
+        torchmsk.resample_motion(motion, 120.0)
     _only_documented_errors(read, folder / "walk_model.mot", data.draw(mutated(sources["mot"], table=True)))
 
 

@@ -57,7 +57,7 @@ def degrees_as_radians(data_root, tmp_path):
 def test_degrees_declared_radians_is_refused_with_the_flag(model, degrees_as_radians):
     path, labels, rows = degrees_as_radians
     with pytest.raises(MotionError) as e:
-        torchmsk.read_motion(path).to_model(model)
+        torchmsk.motion_coordinates(torchmsk.read_motion(path), model)
     msg = str(e.value)
     # the first frame where a coordinate is implausible, found here from the file and the .osim ranges
     spec = {c.name: c for c in model.spec.coordinates}
@@ -104,15 +104,15 @@ def test_out_of_range_warns_with_counts(model, data_root, tmp_path):
         r[j] = hi_deg + math.degrees(0.3)
     path = _write(tmp_path / "overbent.mot", header, labels, rows)
     with pytest.warns(UserWarning) as record:
-        q = torchmsk.read_motion(path).to_model(model)
+        q = torchmsk.motion_coordinates(torchmsk.read_motion(path), model)
     assert len(record) == 1
     msg = str(record[0].message)
     assert "overbent.mot" in msg and re.search(r"knee_angle_r 7 frames \(up to 0\.3 rad\)", msg)
     assert q.shape == (30, model.n_q)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        torchmsk.read_motion(data_root / WALK).to_model(model)
-        torchmsk.read_motion(path).to_model(model, check=False)
+        torchmsk.motion_coordinates(torchmsk.read_motion(data_root / WALK), model)
+        torchmsk.motion_coordinates(torchmsk.read_motion(path), model, check=False)
 
 
 def test_tensor_guard_names_sample_and_frame(model):

@@ -25,7 +25,8 @@ def walk_joints(data_root):
     """(T, 22, 3) joints of the subject01 walk at 20 fps: the model's joint centres, spine/neck/head/
     arms rigidly on the torso."""
     model = torchmsk.load_model(data_root / PIPE / "OutputReference/subject01_simbody.osim")
-    q = torchmsk.read_motion(data_root / PIPE / "subject01_walk1_ik.mot").resample(FPS).to_model(model)
+    motion = torchmsk.read_motion(data_root / PIPE / "subject01_walk1_ik.mot")
+    q = torchmsk.motion_coordinates(torchmsk.resample_motion(motion, FPS), model)
     return model_joints(model, q)
 
 

@@ -144,7 +144,7 @@ def test_subject01_versus_shipped_file(s01, s01_ik, data_root):
     defaults), OpenSim 4.6 itself differs from it by the same amount (within 0.1 deg)."""
     shipped = torchmsk.read_motion(data_root / S01 / "subject01_walk1_ik.mot")
     idx = shipped.nearest_frames(s01_ik.time)
-    qs = shipped.to_model(s01).numpy()[idx]
+    qs = torchmsk.motion_coordinates(shipped, s01).numpy()[idx]
     qo = _osim_q(s01, _csv("subject01_walk1_ik_osim46.csv"))
     q = s01_ik.q.numpy()
     for side in "rl":
@@ -218,7 +218,7 @@ def test_hamner_run_from_the_shared_ik_reconstruction(data_root):
     pipe = data_root / "opensim-models/Pipelines/Hamner"
     m = torchmsk.load_model(data_root / "opensim-models/Models/Hamner/FullBodyModel_Hamner2010_v2_0.osim")
     shipped = torchmsk.read_motion(pipe / "outputReference/ResultsIK/subject02_running_ik.mot")
-    q = shipped.to_model(m, missing="default", unknown="ignore")[100:400:10]
+    q = torchmsk.motion_coordinates(shipped, m, missing="default", unknown="ignore")[100:400:10]
     setup = read_ik_setup(pipe / "Setup_IK.xml")
     names = [n for n in setup.marker_weights if n in m.marker_names]
     body, local = model_marker_points(m, names)
@@ -241,7 +241,7 @@ def test_bvh_round_trip(tmp_path, data_root):
     (functions of its angle) put the tibia's BVH joint up to ~4 mm off; the noiseless BVH round
     trip (arm26, 0.01 deg) is in test_ik_honesty.py."""
     m = torchmsk.load_model(data_root / "opensim-models/Models/Gait2392_Simbody/gait2392_thelen2003muscle.osim")
-    q = torchmsk.read_motion(data_root / S01 / "subject01_walk1_ik.mot").to_model(m)[::15]
+    q = torchmsk.motion_coordinates(torchmsk.read_motion(data_root / S01 / "subject01_walk1_ik.mot"), m)[::15]
     bvh, bvh_map = model_to_bvh(m, q, 0.25, order="YXZ", unit=0.01)
     write_bvh(tmp_path / "walk.bvh", bvh)
     res = run_bvh_ik(m, read_bvh(tmp_path / "walk.bvh"), bvh_map)
@@ -256,7 +256,7 @@ def test_bvh_map_coordinate_tasks_set_what_no_marker_sees(tmp_path, data_root):
     coordinate of the model is an error naming it."""
     from torchmsk.io.bvh import read_bvh_map
     m = torchmsk.load_model(data_root / "opensim-models/Models/Gait2392_Simbody/gait2392_thelen2003muscle.osim")
-    q = torchmsk.read_motion(data_root / S01 / "subject01_walk1_ik.mot").to_model(m)[::30]
+    q = torchmsk.motion_coordinates(torchmsk.read_motion(data_root / S01 / "subject01_walk1_ik.mot"), m)[::30]
     bvh, bvh_map = model_to_bvh(m, q, 0.5, order="YXZ", unit=0.01)
     bvh_map.entries = [e for e in bvh_map.entries if not e.body.startswith("toes")]
     bvh_map.segments = [s for s in bvh_map.segments if not any(j.startswith("toes") for j in s)]
@@ -285,7 +285,7 @@ def test_scale_to_bvh_recovers_known_segment_lengths(tmp_path, data_root):
     m = torchmsk.load_model(data_root / "opensim-models/Models/Gait2392_Simbody/gait2392_thelen2003muscle.osim")
     truth = {"femur_r": 0.9, "femur_l": 0.9, "tibia_r": 1.1, "tibia_l": 1.1, "pelvis": 1.05}
     subject = scale_model(m, {b: (f, f, f) for b, f in truth.items()})
-    q = torchmsk.read_motion(data_root / S01 / "subject01_walk1_ik.mot").to_model(m)[::15]
+    q = torchmsk.motion_coordinates(torchmsk.read_motion(data_root / S01 / "subject01_walk1_ik.mot"), m)[::15]
     bvh, bvh_map = model_to_bvh(subject, q, 0.25, order="YXZ", unit=0.01)
     write_bvh(tmp_path / "walk.bvh", bvh)
     bvh_map.scale = {"femur_r": ("femur_r", "tibia_r"), "femur_l": ("femur_l", "tibia_l"),
@@ -321,7 +321,7 @@ def test_cli_markers_and_bvh(tmp_path, data_root, s01, s01_ik):
     assert rows[0].split("\t") == ["time", "status", "markers_seen", "marker_error_RMS",
                                     "marker_error_max"]
     assert len(rows) == 1 + 13 and all(r.split("\t")[1:3] == ["solved", "31"] for r in rows[1:])
-    q = torchmsk.read_motion(out).to_model(s01)
+    q = torchmsk.motion_coordinates(torchmsk.read_motion(out), s01)
     setup = read_ik_setup(data_root / S01 / "subject01_Setup_IK.xml")
     lib = run_ik(s01, read_trc(setup.marker_file), setup.marker_weights, setup.coordinate_tasks,
                  time_range=(0.5, 0.7))
@@ -336,7 +336,7 @@ def test_cli_markers_and_bvh(tmp_path, data_root, s01, s01_ik):
               map="cmu_poser_to_gait2392", out=str(tmp_path / "k.mot"), time_range=None,
               errors=None)
     assert cli.run(argparse.Namespace(**ns)) == 0
-    assert torchmsk.read_motion(tmp_path / "k.mot").to_model(m).shape == (3, m.n_q)
+    assert torchmsk.motion_coordinates(torchmsk.read_motion(tmp_path / "k.mot"), m).shape == (3, m.n_q)
 
 
 def test_kick_foot_speed_matches_the_bvh(data_root):

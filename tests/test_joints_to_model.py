@@ -20,7 +20,8 @@ PIPE = "opensim-models/Pipelines/Gait2392_Simbody/"
 @pytest.fixture(scope="module")
 def walk(data_root):
     model = torchmsk.load_model(data_root / PIPE / "OutputReference/subject01_simbody.osim")
-    q = torchmsk.read_motion(data_root / PIPE / "subject01_walk1_ik.mot").resample(20).to_model(model)
+    motion = torchmsk.read_motion(data_root / PIPE / "subject01_walk1_ik.mot")
+    q = torchmsk.motion_coordinates(torchmsk.resample_motion(motion, 20), model)
     return model, q, model_joints(model, q)
 
 

@@ -5,14 +5,18 @@
 ``io`` reads and writes files into plain records and imports no torch; the numeric layers import
 no ``cli``, ``pipeline`` or ``render``. Every module of ``torchmsk`` is parsed with ``ast`` (imports
 inside functions count: they are arrows too), each import resolved to the module it names.
-Known exceptions are listed in ``ALLOWED`` with the reason; remove an entry once its arrow is gone.
+There are no exceptions.
 """
 from __future__ import annotations
 
 import ast
+import re
 import subprocess
 import sys
 from pathlib import Path
+
+import numpy as np
+import pytest
 
 import torchmsk
 
@@ -30,16 +34,6 @@ LAYERS = {
     "cli": 7, "__main__": 7, "__init__": 7,
 }
 NO_TORCH = {"errors", "data", "atomic", "io"}
-
-# (importing module, imported module): why the arrow is there for now
-ALLOWED = {
-    ("torchmsk.io.motion", "torchmsk.model.coordinates"):
-        "Motion.to_model (README API) delegates, importing inside the method",
-    ("torchmsk.io.motion", "torchmsk.dynamics.filtering"):
-        "Motion.resample / lowpass (README API) delegate to OpenSim's filters, importing inside",
-    ("torchmsk.io.ik_setup", "torchmsk.model.spec"):
-        "read_marker_set returns model.spec.MarkerSpec records (plain dataclasses, no torch)",
-}
 
 
 def _modules() -> dict[str, Path]:
@@ -91,7 +85,7 @@ def _violations() -> list[str]:
             if target.split(".")[0] != "torchmsk" or target not in modules:
                 continue                     # third-party, or a name imported from a module
             dst = _layer(target)
-            if LAYERS.get(dst, -1) > LAYERS[src] and (name, target) not in ALLOWED:
+            if LAYERS.get(dst, -1) > LAYERS[src]:
                 out.append(f"{path}:{line}: {name} ({src}, layer {LAYERS[src]}) imports {target} "
                            f"({dst}, layer {LAYERS[dst]}): an arrow up the layers")
     return out
@@ -100,14 +94,6 @@ def _violations() -> list[str]:
 def test_no_import_points_up_the_layers():
     bad = _violations()
     assert not bad, "\n".join(bad)
-
-
-def test_allowed_exceptions_still_exist():
-    """An ALLOWED entry whose import is gone must be deleted (the list only shrinks)."""
-    modules = _modules()
-    present = {(name, target) for name, path in modules.items() for target, _ in _imports(name, path)}
-    stale = [k for k in ALLOWED if k not in present]
-    assert not stale, f"remove from ALLOWED: {stale}"
 
 
 def test_the_checker_sees_an_upward_import(tmp_path, monkeypatch):
@@ -145,19 +131,39 @@ def test_the_shim_really_blocks_torch():
 
 
 def test_readers_read_without_torch(tmp_path):
-    """Reading a motion and its loads works without torch (only converting to tensors needs it)."""
+    """Reading a motion, its loads and a marker set works without torch (only converting to tensors
+    needs it)."""
     mot = tmp_path / "m.mot"
     mot.write_text("m\nendheader\ntime\tf_vx\tf_vy\tf_vz\n" + "".join(f"{t}\t1\t2\t3\n" for t in range(5)))
     xml = tmp_path / "loads.xml"
     xml.write_text("<OpenSimDocument><ExternalLoads><objects><ExternalForce name='f'>"
                    "<applied_to_body>calcn_r</applied_to_body><force_identifier>f_v</force_identifier>"
                    "</ExternalForce></objects><datafile>m.mot</datafile></ExternalLoads></OpenSimDocument>")
+    markers = tmp_path / "markers.xml"
+    markers.write_text("<OpenSimDocument><MarkerSet><objects><Marker name='RASI'><socket_parent_frame>"
+                       "/bodyset/pelvis</socket_parent_frame><location>0.01 0.02 0.13</location>"
+                       "</Marker></objects></MarkerSet></OpenSimDocument>")
     code = ("import sys; sys.modules['torch'] = None\n"
             f"from torchmsk.io.motion import read_motion\nfrom torchmsk.io.external_loads import read_external_loads\n"
+            f"from torchmsk.io.ik_setup import MarkerRecord, read_marker_set\n"
             f"m = read_motion({str(mot)!r}); assert m.values.shape == (5, 3)\n"
-            f"l = read_external_loads({str(xml)!r}); assert l.sample(l.forces[0].force_columns, [1.5]).tolist() == [[1, 2, 3]]\n")
+            f"l = read_external_loads({str(xml)!r}); assert l.sample(l.forces[0].force_columns, [1.5]).tolist() == [[1, 2, 3]]\n"
+            f"assert read_marker_set({str(markers)!r}, ['ground', 'pelvis']) == "
+            f"[MarkerRecord('RASI', 'pelvis', (0.01, 0.02, 0.13), False)]\n")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
+
+
+def test_a_motion_is_a_plain_record():
+    """The numeric work left the record (issue #14): its old methods name the calls that replace them."""
+    from torchmsk.io.motion import Motion
+    m = Motion(np.arange(3.0), ["a"], np.zeros((3, 1)), False)
+    for old, new in (("to_model", "torchmsk.motion_coordinates"), ("resample", "torchmsk.resample_motion"),
+                     ("lowpass", "torchmsk.lowpass_motion")):
+        with pytest.raises(AttributeError, match=re.escape(new)):
+            getattr(m, old)
+    with pytest.raises(AttributeError, match="no attribute 'velocity'"):
+        m.velocity
 
 
 def test_data_tests_are_marked(request):

@@ -22,7 +22,7 @@ PIPE = "opensim-models/Pipelines/Gait2392_Simbody/"
 def gait(data_root):
     model = torchmsk.load_model(data_root / PIPE / "OutputReference/subject01_simbody.osim")
     mot = torchmsk.read_motion(data_root / PIPE / "subject01_walk1_ik.mot")
-    q = torch.as_tensor(lowpass_opensim(mot.time, mot.to_model(model).numpy(), 6.0))
+    q = torch.as_tensor(lowpass_opensim(mot.time, torchmsk.motion_coordinates(mot, model).numpy(), 6.0))
     return model, q
 
 
@@ -134,12 +134,12 @@ def test_windows_resample_and_fps(data_root, gait):
     assert abs(mot.fps - 60.0) < 0.5
     t = np.linspace(0.0, 1.0, 101)
     quad = torchmsk.Motion(t, ["a"], (3 * t ** 2 - t)[:, None], in_degrees=False)
-    r = quad.resample(60.0)
+    r = torchmsk.resample_motion(quad, 60.0)
     assert abs(r.fps - 60.0) < 1e-9 and r.time[-1] <= 1.0 + 1e-12
     np.testing.assert_allclose(r.values[:, 0], 3 * r.time ** 2 - r.time, atol=1e-9)
     with pytest.raises(MotionError, match="uniform"):
         torchmsk.Motion(np.array([0.0, 0.1, 0.3]), ["a"], np.zeros((3, 1)), False).fps
-    q = mot.resample(60.0).lowpass(6.0).to_model(model)
+    q = torchmsk.motion_coordinates(torchmsk.lowpass_motion(torchmsk.resample_motion(mot, 60.0), 6.0), model)
     batch = torchmsk.windows(q, 60, 30)
     assert batch.shape == ((q.shape[0] - 60) // 30 + 1, 60, model.n_q)
     assert torch.equal(batch[2], q[60:120])

@@ -169,10 +169,11 @@ def test_captured_walk_speed_is_step_length_times_cadence(model, data_root):
     the measures obey speed = step length × step frequency, which no single one of them enforces."""
     from torchmsk.dynamics.contact import GroundContact
     from torchmsk.io.motion import read_motion
+    from torchmsk.model.coordinates import motion_coordinates
     mot = read_motion(data_root / "opensim-models/Pipelines/Gait2392_Simbody/subject01_walk1_ik.mot")
     keep = (mot.time >= 0.5) & (mot.time <= 3.5)
     t = mot.time[keep]
-    q = mot.to_model(model)[torch.as_tensor(keep)]
+    q = motion_coordinates(mot, model)[torch.as_tensor(keep)]
     c = GroundContact(model)
     x = c.positions(model.kinematics(q))
     c.fit_plane_height(x)

@@ -147,7 +147,8 @@ def test_bad_input():
 @pytest.fixture(scope="module")
 def walk(data_root):
     model = torchmsk.load_model(data_root / PIPE / "OutputReference/subject01_simbody.osim")
-    q = torchmsk.read_motion(data_root / PIPE / "subject01_walk1_ik.mot").resample(60).lowpass(6).to_model(model)
+    motion = torchmsk.read_motion(data_root / PIPE / "subject01_walk1_ik.mot")
+    q = torchmsk.motion_coordinates(torchmsk.lowpass_motion(torchmsk.resample_motion(motion, 60), 6), model)
     return model, q
 
 

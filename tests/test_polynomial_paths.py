@@ -19,7 +19,8 @@ PIPE = "opensim-models/Pipelines/Gait2392_Simbody/"
 @pytest.fixture(scope="module")
 def fitted(data_root):
     model = torchmsk.load_model(data_root / PIPE / "OutputReference/subject01_simbody.osim")
-    walk = torchmsk.read_motion(data_root / PIPE / "subject01_walk1_ik.mot").to_model(model)
+    walk = torchmsk.motion_coordinates(torchmsk.read_motion(data_root / PIPE / "subject01_walk1_ik.mot"),
+                                       model)
     return model, walk, PolynomialPaths.fit(model, around=walk)
 
 

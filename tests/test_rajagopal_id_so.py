@@ -82,7 +82,8 @@ def test_force_per_activation_matches_opensim(walk):
         rows = list(csv.reader(f))
     names = [r[0] for r in rows[1:]]
     ref = {key: np.array([float(r[j]) for r in rows[1:]]) for j, key in enumerate(rows[0]) if j}
-    q = model.enforce_couplers(motion.to_model(model)[np.argmin(np.abs(motion.time - 0.9))])[None]
+    q = model.enforce_couplers(
+        torchmsk.motion_coordinates(motion, model)[np.argmin(np.abs(motion.time - 0.9))])[None]
     l_mt = model.muscle_lengths(q)
     # OpenSim's own post-scale F0, l0, l_TS (torchmsk's scaling rescales them by its consistent
     # path lengths, up to 3 % apart on wrapping muscles; that is tests/test_ik.py's business)

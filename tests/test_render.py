@@ -63,7 +63,7 @@ def run_dir(model, tmp_path_factory):
     from torchmsk.io.rundir import GroundFrame, write_ground_json, write_run_json
     out = tmp_path_factory.mktemp("run")
     motion = torchmsk.read_motion(MOTION).window(0.5, 0.9)
-    q = motion.to_model(model)
+    q = torchmsk.motion_coordinates(motion, model)
     torchmsk.write_motion(out / "motion_original.mot", model, motion.time, q)
     slow = motion.time[0] + 1.2 * (motion.time - motion.time[0])
     torchmsk.write_motion(out / "motion_converted.mot", model, slow, _converted(model, q))
@@ -395,7 +395,7 @@ def test_bodies_are_drawn_where_forward_kinematics_puts_them(model, meshes):
     import torchmsk
     from torchmsk.render.camera import Camera, look_at
     from torchmsk.render.scene import ModelScene
-    q = torchmsk.read_motion(MOTION).to_model(model)[40]
+    q = torchmsk.motion_coordinates(torchmsk.read_motion(MOTION), model)[40]
     R, p = (x.numpy() for x in model.body_poses(q))
     pelvis = p[model.body_index["pelvis"]]
     pose = look_at(pelvis + [1.0, 0.2, 3.4], pelvis - [0.0, 0.1, 0.0], [0.0, 1.0, 0.0])

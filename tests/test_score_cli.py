@@ -22,7 +22,8 @@ PIPE = "opensim-models/Pipelines/Gait2392_Simbody/"
 def motions(data_root, tmp_path_factory):
     d = tmp_path_factory.mktemp("motions")
     m = torchmsk.load_model(data_root / PIPE / "OutputReference/subject01_simbody.osim")
-    q = torchmsk.read_motion(data_root / PIPE / "subject01_walk1_ik.mot").resample(20).to_model(m)
+    motion = torchmsk.read_motion(data_root / PIPE / "subject01_walk1_ik.mot")
+    q = torchmsk.motion_coordinates(torchmsk.resample_motion(motion, 20), m)
     j = model_joints(m, q)
     t = torch.arange(len(j), dtype=j.dtype) / 20
     j = j - (t[:, None] * j.new_tensor([-1.15, 0.0, 0.0]))[:, None, :]       # the belt's frame

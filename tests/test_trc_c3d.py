@@ -163,7 +163,7 @@ def test_scale_files(data_root):
               "calcn_l", "toes_r", "toes_l", "humerus_r", "humerus_l", "radius_r", "radius_l",
               "ulna_r", "ulna_l", "hand_r", "hand_l", "talus_r", "talus_l", "patella_r", "patella_l"]
     ms = read_marker_set(pipe / "Rajagopal/Scale/subject_scaled_walk_markerset.xml", bodies)
-    assert len(ms) == 41 and ms[0].name == "R.Shoulder" and ms[0].frame.body == "torso"
+    assert len(ms) == 41 and ms[0].name == "R.Shoulder" and ms[0].body == "torso"
     with pytest.raises(ModelError, match="R.Shoulder"):
         read_marker_set(pipe / "Rajagopal/Scale/subject_scaled_walk_markerset.xml", ["pelvis"])
     meas = {m.name: m for m in read_measurements(pipe / "Gait2392_Simbody/subject01_Setup_Scale.xml")}

@@ -14,7 +14,9 @@ from .io import Motion, read_motion, windows, write_motion
 # The numeric names load on first use (PEP 562), so that ``import torchmsk.io`` — file formats,
 # no torch — works where torch is not installed (tests/test_layering.py checks it).
 _LAZY = {"PhysiologicalLoss": ".loss", "Model": ".model", "load_model": ".model",
-         "PolynomialPaths": ".model.polynomial_paths", "scale": ".optim.scale_tool"}
+         "PolynomialPaths": ".model.polynomial_paths", "scale": ".optim.scale_tool",
+         "motion_coordinates": ".model.coordinates", "resample_motion": ".dynamics.filtering",
+         "lowpass_motion": ".dynamics.filtering"}
 _SUBPACKAGES = {"model", "muscle", "dynamics", "optim", "loss", "effects", "compiling"}
 
 
@@ -28,5 +30,6 @@ def __getattr__(name: str):
 __version__ = "0.1.0"
 
 __all__ = ["load_model", "Model", "scale", "read_motion", "write_motion", "Motion", "windows",
+           "motion_coordinates", "resample_motion", "lowpass_motion",
            "PhysiologicalLoss", "PolynomialPaths", "resolve", "TorchmskError", "ModelError", "MotionError",
            "DataNotFoundError", "ConfigError", "__version__"]

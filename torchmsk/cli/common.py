@@ -39,8 +39,9 @@ def load(args, motion: bool = True):
 
 
 def motion_to_q(args, model, mot):
-    return mot.to_model(model, missing="default" if args.missing_default else "error",
-                        unknown="ignore" if args.ignore_unknown_columns else "error")
+    from ..model.coordinates import motion_coordinates
+    return motion_coordinates(mot, model, missing="default" if args.missing_default else "error",
+                              unknown="ignore" if args.ignore_unknown_columns else "error")
 
 
 def time_range(text: str | None, motion, name: str = "--time-range") -> tuple[float, float] | None:

@@ -120,8 +120,10 @@ def read_one(path: Path, fmt: str, fps: float, up: str, model):
         j = bvh_joints(bvh, layout, units)
         return "bvh", torch.as_tensor(_resample(j, 1.0 / bvh.frame_time, fps)), None
     if fmt == "mot":
+        from ..dynamics.filtering import resample_motion
         from ..io.motion import read_motion
-        q = read_motion(path).resample(fps).to_model(model)
+        from ..model.coordinates import motion_coordinates
+        q = motion_coordinates(resample_motion(read_motion(path), fps), model)
         return "mot", None, q
     raise ConfigError(f"unknown format {fmt!r}; one of {FORMATS}")
 

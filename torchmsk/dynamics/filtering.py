@@ -38,8 +38,11 @@ from scipy.interpolate import BSpline, make_interp_spline
 from scipy.signal import butter, lfilter, sosfiltfilt
 
 from ..errors import ConfigError, MotionError
+from ..io.motion import Motion
 
 __all__ = [
+    "resample_motion",
+    "lowpass_motion",
     "lowpass_opensim",
     "opensim_lowpass_storage",
     "opensim_storage_grid",
@@ -442,3 +445,29 @@ def butterworth_filtfilt(times, values, cutoff_hz: float, order: int = 3, padlen
     sos = butter(int(order), cutoff, btype="low", fs=1.0 / step, output="sos")
     filtered = sosfiltfilt(sos, cols, axis=0, padtype="odd" if pad else None, padlen=pad)
     return _like(_restore(filtered, layout), values)
+
+
+# ---------------------------------------------------------------------------------------------
+# a Motion record (io/) in, a Motion record out
+# ---------------------------------------------------------------------------------------------
+def resample_motion(motion: Motion, fps: float) -> Motion:
+    """``motion`` on a uniform grid from its first frame at ``fps``, evaluated on OpenSim's GCV
+    quintic spline of the samples (what InverseDynamicsTool interpolates): :func:`spline_derivatives`.
+
+    Values ``(T, n)`` become ``(T', n)`` with ``T' = floor((t_last - t_first) * fps) + 1``, in the
+    file's units (as read).
+    """
+    if not fps > 0:
+        raise MotionError(f"fps must be positive, got {fps}")
+    n = int(np.floor((motion.time[-1] - motion.time[0]) * fps + 1e-9)) + 1
+    grid = motion.time[0] + np.arange(n) / fps
+    (values,) = spline_derivatives(motion.time, motion.values.astype(float), orders=(0,), at=grid)
+    return Motion(grid, motion.labels, values, motion.in_degrees, motion.name, motion.file)
+
+
+def lowpass_motion(motion: Motion, cutoff_hz: float) -> Motion:
+    """``motion`` low-pass filtered as OpenSim's tools do (zero-lag Butterworth,
+    :func:`lowpass_opensim`), at its own times; values ``(T, n)`` in the file's units."""
+    return Motion(motion.time, motion.labels,
+                  lowpass_opensim(motion.time, motion.values.astype(float), cutoff_hz),
+                  motion.in_degrees, motion.name, motion.file)

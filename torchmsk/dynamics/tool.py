@@ -11,6 +11,7 @@ import numpy as np
 import torch
 
 from ..errors import ConfigError, MotionError
+from ..model.coordinates import motion_coordinates
 from .filtering import opensim_storage_grid, prepare_coordinates
 from .rnea import BodyLoads
 
@@ -67,7 +68,7 @@ def prepare_motion(model, motion, *, lowpass_hz: float | None = None, time_range
     Independent coordinates are filtered and differentiated (natural quintic spline); coupled
     ones follow by the chain rule inside the dynamics.
     """
-    q_all = motion.to_model(model, missing=missing, unknown=unknown)
+    q_all = motion_coordinates(motion, model, missing=missing, unknown=unknown)
     times = np.asarray(motion.time, float)
     if len(times) < 6:
         raise MotionError(f"{motion.file}: {len(times)} frames; the quintic spline needs at least 6")

@@ -23,7 +23,7 @@ from ..errors import ConfigError, ModelError
 from .xmltree import Node, parse_xml
 
 __all__ = ["IKSetup", "CoordinateTask", "read_ik_setup", "read_ik_tasks", "check_against_model",
-           "read_marker_set", "read_scale_set", "read_measurements", "Measurement"]
+           "MarkerRecord", "read_marker_set", "read_scale_set", "read_measurements", "Measurement"]
 
 _VALUE_TYPES = ("default_value", "manual_value", "from_file")
 
@@ -190,15 +190,25 @@ def check_against_model(setup: IKSetup, model) -> None:
 
 
 # ---- ScaleTool companions: marker sets, scale sets, measurement sets ---------------------------------
-def read_marker_set(path: str | os.PathLike, body_names) -> list:
+@dataclass
+class MarkerRecord:
+    """A ``Marker`` of a ``MarkerSet`` file: fixed on ``body`` (``ground`` for ``/ground``) at
+    ``location`` (3 floats, metres, in the body's frame); ``fixed`` is OpenSim's flag that the
+    MarkerPlacer leaves it where it is."""
+    name: str
+    body: str
+    location: tuple[float, float, float]
+    fixed: bool = False
+
+
+def read_marker_set(path: str | os.PathLike, body_names) -> list[MarkerRecord]:
     """Markers of an OpenSim ``MarkerSet`` file (4.x ``socket_parent_frame`` ``/bodyset/NAME`` or
-    3.x ``<body>``) as :class:`~torchmsk.model.spec.MarkerSpec` on bodies of ``body_names``.
+    3.x ``<body>``) on bodies of ``body_names``, as :class:`MarkerRecord` (put them on a model
+    with :func:`torchmsk.optim.scale.replace_markers`).
 
     Raises:
         ModelError naming the marker and line when its frame is not a body of the model.
     """
-    import numpy as np
-    from ..model.spec import FrameRef, MarkerSpec
     root = parse_xml(path)
     node = root if root.tag == "MarkerSet" else next(iter(_all(root, "MarkerSet")), None)
     if node is None:
@@ -214,8 +224,7 @@ def read_marker_set(path: str | os.PathLike, body_names) -> list:
         if body not in bodies:
             raise m.error(f"marker {m.name!r} is on frame {frame!r}, which is not a body of the "
                           f"model (bodies: {sorted(bodies)})")
-        out.append(MarkerSpec(m.name or "", FrameRef(body, np.eye(3), np.zeros(3)),
-                              tuple(m.floats("location", 3)), m.bool("fixed", False)))
+        out.append(MarkerRecord(m.name or "", body, tuple(m.floats("location", 3)), m.bool("fixed", False)))
     return out
 
 

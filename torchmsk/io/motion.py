@@ -1,13 +1,15 @@
-"""Motions: coordinate trajectories from OpenSim ``.mot``/``.sto`` files, mapped onto a model.
+"""Motions: coordinate trajectories from OpenSim ``.mot``/``.sto`` files, as plain numpy records.
 
-This module reads and writes plain numpy records and imports no torch (tests/test_layering.py);
-the tensor conversion is :func:`torchmsk.model.coordinates.motion_coordinates`.
+This module reads and writes plain records and imports no torch (tests/test_layering.py); the
+numeric work on a :class:`Motion` lives in the layers above it:
 
 >>> motion = torchmsk.read_motion("subject01_walk1_ik.mot")
->>> q = motion.to_model(model)            # (T, n_q) tensor, model order, radians / metres
+>>> q = torchmsk.motion_coordinates(motion, model)   # (T, n_q) tensor, model order, radians / metres
 
-For learning: ``motion.resample(60).lowpass(6).to_model(model)`` gives coordinates on a uniform
-grid, and :func:`windows` cuts them into a training batch ``(B, length, n_q)``.
+(:func:`torchmsk.model.coordinates.motion_coordinates`). For learning,
+``torchmsk.lowpass_motion(torchmsk.resample_motion(motion, 60), 6)``
+(:mod:`torchmsk.dynamics.filtering`) gives the motion on a uniform grid, filtered as OpenSim does,
+and :func:`windows` cuts its coordinates into a training batch ``(B, length, n_q)``.
 """
 from __future__ import annotations
 
@@ -55,15 +57,6 @@ class Motion:
             return None
         return label
 
-    def to_model(self, model, *, missing: str = "error", unknown: str = "error", dtype=None, device=None,
-                 check: bool = True):
-        """Coordinates ``(T, n_q)`` tensor in the model's order, radians and metres: see
-        :func:`torchmsk.model.coordinates.motion_coordinates` (arguments, checks, errors)."""
-        # imported here, not at the top: io/ reads files into plain records and imports no torch
-        from ..model.coordinates import motion_coordinates
-        return motion_coordinates(self, model, missing=missing, unknown=unknown, dtype=dtype,
-                                  device=device, check=check)
-
     def window(self, start: float | None = None, end: float | None = None) -> "Motion":
         """The frames with start <= time <= end (small tolerance for float time stamps)."""
         lo = -np.inf if start is None else start - 1e-9
@@ -83,26 +76,9 @@ class Motion:
         dt = np.diff(self.time)
         if dt.min() <= 0 or dt.max() - dt.min() > 1e-6 * max(dt.mean(), 1e-12) + 1e-9:
             raise MotionError(f"{self.where}: frames are not uniformly spaced (steps "
-                              f"{dt.min():.6g}..{dt.max():.6g} s); resample(fps) first")
+                              f"{dt.min():.6g}..{dt.max():.6g} s); "
+                              f"torchmsk.resample_motion(motion, fps) first")
         return float(1.0 / dt.mean())
-
-    def resample(self, fps: float) -> "Motion":
-        """The motion on a uniform grid from its first frame at ``fps``, evaluated on OpenSim's
-        GCV quintic spline of the samples (what InverseDynamicsTool interpolates)."""
-        from ..dynamics.filtering import spline_derivatives
-        if not fps > 0:
-            raise MotionError(f"fps must be positive, got {fps}")
-        n = int(np.floor((self.time[-1] - self.time[0]) * fps + 1e-9)) + 1
-        grid = self.time[0] + np.arange(n) / fps
-        (values,) = spline_derivatives(self.time, self.values.astype(float), orders=(0,), at=grid)
-        return Motion(grid, self.labels, values, self.in_degrees, self.name, self.file)
-
-    def lowpass(self, cutoff_hz: float) -> "Motion":
-        """The motion low-pass filtered as OpenSim's tools do (zero-lag Butterworth, see
-        :func:`torchmsk.dynamics.filtering.lowpass_opensim`)."""
-        from ..dynamics.filtering import lowpass_opensim
-        return Motion(self.time, self.labels, lowpass_opensim(self.time, self.values.astype(float), cutoff_hz),
-                      self.in_degrees, self.name, self.file)
 
     def nearest_frames(self, times) -> np.ndarray:
         """Indices of the frames nearest to ``times``.
@@ -119,6 +95,17 @@ class Motion:
             raise MotionError(f"{self.where}: times {off[:8]} are outside the motion, which covers "
                               f"{self.time[0]:g}..{self.time[-1]:g} s")
         return np.abs(self.time[None, :] - times[:, None]).argmin(axis=1)
+
+    def __getattr__(self, name: str):
+        if name in _MOVED:
+            raise AttributeError(f"Motion.{name} is gone: io/ holds plain records; use {_MOVED[name]}")
+        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
+
+
+# methods a Motion had before its numeric work moved up the layers (issue #14), and their calls now
+_MOVED = {"to_model": "torchmsk.motion_coordinates(motion, model, ...)",
+          "resample": "torchmsk.resample_motion(motion, fps)",
+          "lowpass": "torchmsk.lowpass_motion(motion, cutoff_hz)"}
 
 
 def windows(q, length: int, stride: int | None = None):

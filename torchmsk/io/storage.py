@@ -44,7 +44,7 @@ def read_storage(path: str | os.PathLike) -> Storage:
 
     Raises MotionError naming the file and line for a missing ``endheader``, a row with the wrong
     number of values, non-numeric values or a non-increasing time column. NaN values are kept
-    (callers decide; :meth:`torchmsk.Motion.to_model` rejects them). A header ``nRows`` that
+    (callers decide; :func:`torchmsk.motion_coordinates` rejects them). A header ``nRows`` that
     disagrees with the data (a known defect of some shipped files) is a warning.
     """
     path = os.fspath(path)

@@ -1,6 +1,6 @@
 """A motion's columns as a model's coordinates: the tensor ``(T, n_q)`` in model order, radians and
 metres. Lives in ``model/`` (not in the reader) because ``io/`` reads files into plain records and
-imports no torch; :meth:`torchmsk.Motion.to_model` delegates here."""
+imports no torch. Public as ``torchmsk.motion_coordinates(motion, model)``."""
 from __future__ import annotations
 
 import numpy as np

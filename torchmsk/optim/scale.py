@@ -39,9 +39,10 @@ import numpy as np
 import torch
 
 from ..errors import ConfigError, ModelError, MotionError
-from ..model.spec import FrameRef, Linear, ModelSpec, Multiplier
+from ..io.ik_setup import MarkerRecord
+from ..model.spec import FrameRef, Linear, MarkerSpec, ModelSpec, Multiplier
 
-__all__ = ["scale_spec", "scale_model", "replace_markers", "measurement_scale_factors",
+__all__ = ["scale_spec", "scale_model", "replace_markers", "marker_spec", "measurement_scale_factors",
            "scale_inertia", "frame_range"]
 
 
@@ -194,12 +195,29 @@ def _scale_wrap(w, s):
                    dimensions=tuple(np.asarray(w.dimensions, float) * axes))
 
 
+def marker_spec(marker: MarkerRecord | MarkerSpec) -> MarkerSpec:
+    """A marker as the model holds it: a :class:`~torchmsk.io.ik_setup.MarkerRecord` (as read from
+    a MarkerSet file) on its body's frame; a :class:`~torchmsk.model.spec.MarkerSpec` unchanged.
+
+    Raises:
+        ModelError: anything else, naming its type.
+    """
+    if isinstance(marker, MarkerSpec):
+        return marker
+    if isinstance(marker, MarkerRecord):
+        return MarkerSpec(marker.name, FrameRef.identity(marker.body), tuple(marker.location), marker.fixed)
+    raise ModelError(f"a marker must be a MarkerRecord (read_marker_set) or a MarkerSpec, got "
+                     f"{type(marker).__name__}: {marker!r}")
+
+
 def replace_markers(spec: ModelSpec, markers, *, keep_others: bool = True) -> ModelSpec:
-    """A copy of ``spec`` with ``markers`` (e.g. a placed marker set from ScaleTool's MarkerPlacer,
-    :func:`torchmsk.io.ik_setup.read_marker_set`): same-named markers are replaced and new ones
-    added, as OpenSim's ``Model::updateMarkerSet``; ``keep_others=False`` drops the model's other
-    markers."""
+    """A copy of ``spec`` with ``markers`` (:class:`~torchmsk.io.ik_setup.MarkerRecord` from
+    :func:`torchmsk.io.ik_setup.read_marker_set`, or :class:`~torchmsk.model.spec.MarkerSpec`, e.g.
+    a placed marker set from ScaleTool's MarkerPlacer; see :func:`marker_spec`): same-named markers
+    are replaced and new ones added, as OpenSim's ``Model::updateMarkerSet``; ``keep_others=False``
+    drops the model's other markers."""
     out = copy.copy(spec)
+    markers = [marker_spec(m) for m in markers]
     new = {m.name: m for m in markers}
     kept = [new.pop(m.name, m) for m in spec.markers] if keep_others else []
     if not keep_others:

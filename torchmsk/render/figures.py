@@ -24,6 +24,7 @@ from ..atomic import atomic_path
 from ..errors import ConfigError
 from ..io.rundir import GroundTrack, RunDir, read_run_dir
 from ..io.storage import Storage
+from ..model.coordinates import motion_coordinates
 
 __all__ = ["plot_coordinates", "plot_activations", "plot_residuals", "plot_objective",
            "plot_fatigue", "plot_zmp", "make_figures", "inside_polygon"]
@@ -50,8 +51,8 @@ def plot_coordinates(model, original, converted, out: str | os.PathLike, *,
                      labels: tuple[str, str] = ("original", "converted")) -> Path:
     """Every unlocked coordinate, original vs converted, on their own time axes (degrees for
     rotational coordinates, metres otherwise). ``original``/``converted``: :class:`Motion`."""
-    q_o = original.to_model(model).detach().cpu().numpy()
-    q_c = converted.to_model(model).detach().cpu().numpy()
+    q_o = motion_coordinates(original, model).detach().cpu().numpy()
+    q_c = motion_coordinates(converted, model).detach().cpu().numpy()
     coords = [i for i, c in enumerate(model.spec.coordinates) if not c.locked]
     n = len(coords)
     cols = 4

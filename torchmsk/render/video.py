@@ -32,6 +32,7 @@ from ..errors import ConfigError
 from ..io.motion import Motion
 from ..io.rundir import GroundTrack, RunDir, check_activations, read_run_dir
 from ..io.storage import Storage
+from ..model.coordinates import motion_coordinates
 from .camera import Camera, follow
 from .geometry import SceneStyle, activation_colors
 from .gl import check_gl
@@ -249,7 +250,7 @@ class ComparisonRenderer:
         self.root = _root_body(model)
         self.posed = []
         for t, local in zip(self.tracks, self.local_times):
-            q_src = t.motion.to_model(model).detach().cpu().numpy()
+            q_src = motion_coordinates(t.motion, model).detach().cpu().numpy()
             q = torch.as_tensor(_interp_columns(t.motion.time, q_src, local), dtype=model.dtype)
             with torch.no_grad():
                 q = model.enforce_couplers(q)

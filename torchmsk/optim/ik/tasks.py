@@ -6,6 +6,7 @@ import numpy as np
 import torch
 
 from ...errors import ConfigError, ModelError, MotionError
+from ...model.coordinates import motion_coordinates
 from .core import CoordinateTargets, IKResult, model_marker_points
 from .solver import solve_ik
 
@@ -97,7 +98,7 @@ def coordinate_targets(model, tasks, time: np.ndarray, coordinate_data=None
                 raise ConfigError(f"IK coordinate task {t.name!r} takes its value from_file but no "
                                   f"coordinate file was given")
             if file_q is None:
-                file_q = coordinate_data.to_model(model, missing="default", unknown="ignore")
+                file_q = motion_coordinates(coordinate_data, model, missing="default", unknown="ignore")
                 file_q = file_q.detach().cpu().numpy()
             values[:, k] = np.interp(time, coordinate_data.time, file_q[:, model.coordinate_index[t.name]])
     dtype, device = model.dtype, model.device
