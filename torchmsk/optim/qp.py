@@ -491,10 +491,12 @@ def _interior_point(A, tau, dead, *, tol, max_iter, compiled=False):
     """
     n_batch, n_q, n_m = A.shape
     xi = torch.full((n_batch, n_m), 0.5, dtype=A.dtype, device=A.device)
-    grad = _rmatvec(A, _matvec(A, xi) - tau)
+    r = _matvec(A, xi) - tau
+    grad = _rmatvec(A, r)
     zeta = grad.abs().mean(-1, keepdim=True).clamp_min(1e-2)
     z = grad.clamp_min(0.0) + zeta
     w = (-grad).clamp_min(0.0) + zeta
+    gap = (xi * z + (1 - xi) * w).sum(-1)
     out_xi, out_z, out_w = xi.clone(), z.clone(), w.clone()
     iterations = torch.zeros(n_batch, dtype=torch.long, device=A.device)
     exact = torch.zeros(n_batch, dtype=torch.bool, device=A.device)
@@ -507,17 +509,20 @@ def _interior_point(A, tau, dead, *, tol, max_iter, compiled=False):
     for it in range(max_iter):
         if work.numel() == 0:
             break
-        xi, z, w, stalled, gap, objective = step(A_w, tau_w, xi, z, w, eye)
+        xi, z, w, r, stalled, gap = step(A_w, tau_w, xi, z, w, r, gap, eye)
+        objective = (r * r).sum(-1)
         zero = objective <= exact_tol
         done = (gap <= tol * objective.clamp_min(tol)) | stalled | zero
         if it == max_iter - 1:
             done = torch.ones_like(done)
         if bool(done.any()):     # frames leaving the working batch keep their last iterate
-            out = work[done]
-            out_xi[out], out_z[out], out_w[out] = xi[done], z[done], w[done]
-            exact[out], iterations[out] = zero[done], it + 1
-            keep = ~done
-            work, xi, z, w, A_w, tau_w = (t[keep] for t in (work, xi, z, w, A_w, tau_w))
+            left = done.nonzero().squeeze(-1)
+            out = work[left]
+            out_xi[out], out_z[out], out_w[out] = xi[left], z[left], w[left]
+            exact[out], iterations[out] = zero[left], it + 1
+            keep = (~done).nonzero().squeeze(-1)
+            work, xi, z, w, r, gap, A_w, tau_w = (t.index_select(0, keep)
+                                                 for t in (work, xi, z, w, r, gap, A_w, tau_w))
 
     near = math.sqrt(tol) / 2
     at_lo = ((out_z > out_xi) | (out_xi <= near)) & (out_xi < 0.5) & ~dead & ~exact[:, None]
@@ -538,59 +543,67 @@ def _compiled_ipm_step():
     return _COMPILED_STEP[0]
 
 
-def _ipm_step(A, tau, xi, z, w, eye):
-    """One predictor–corrector step; returns ξ, z, w, which frames stalled (kept unchanged), and
-    at the new iterate the duality gap ``ξᵀz + (1−ξ)ᵀw`` and the objective ``‖A ξ − τ‖²``.
+def _ipm_step(A, tau, xi, z, w, r, gap, eye):
+    """One predictor–corrector step from ``ξ, z, w`` with ``r = A ξ − τ`` and the duality gap
+    ``ξᵀz + (1−ξ)ᵀw`` (shape ``(b,)``); returns ξ, z, w, r and the gap at the new iterate, and
+    which frames stalled (kept unchanged).
 
-    The Newton system ``(AᵀA + D) dξ = rhs`` goes through Woodbury and an n_q × n_q Cholesky
-    factorisation of ``I + A D⁻¹ Aᵀ``. ``D`` is floored at ``100 ε`` (a proximal term on the
-    free muscles, whose ``D → 0``): it keeps that matrix numerically positive definite in
-    float32 and costs only accuracy that the active-set polish restores. Frames that cannot
-    progress (failed factorisation, tiny step, non-finite values) stay where they were.
+    Newton system: ``(AᵀA + D) dξ = −Aᵀr + t`` with ``D = diag(z/ξ + w/(1−ξ))`` and ``t = 0``
+    (predictor) or the shifted complementarity terms ``t = c_l/ξ − c_u/(1−ξ)`` (corrector,
+    Mehrotra's second-order term in ``c``); the duals follow as ``dz = c_l/ξ − z − (z/ξ) dξ``,
+    ``dw = c_u/(1−ξ) − w + (w/(1−ξ)) dξ``. Through Woodbury, with ``Â = A D⁻¹`` and the n_q × n_q
+    Cholesky factor of ``M = I + Â Aᵀ``: ``dξ = D⁻¹ t − Âᵀ M⁻¹ (r + Â t)`` — one ``Â`` and one
+    factorisation per step, ``Aᵀr`` is never formed, and no large terms cancel (the textbook
+    ``D⁻¹ rhs − D⁻¹Aᵀ M⁻¹ A D⁻¹ rhs`` subtracts two of size ``‖D⁻¹‖`` on the free muscles). ``D`` is floored at ``100 ε`` (a proximal term on the free muscles, whose ``D → 0``):
+    it keeps ``M`` numerically positive definite in float32 and costs only accuracy that the
+    active-set polish restores. Frames that cannot progress (failed factorisation, tiny step,
+    non-finite values) stay where they were.
     """
-    s_lo, s_up = xi, 1 - xi
     n = 2 * xi.shape[-1]
-    dual_res = _rmatvec(A, _matvec(A, xi) - tau) - z + w
-    d_inv = 1.0 / (z / s_lo + w / s_up + 100 * torch.finfo(xi.dtype).eps)
-    chol, info = torch.linalg.cholesky_ex(eye + (A * d_inv.unsqueeze(-2)) @ A.mT)
+    inv_lo, inv_up = xi.reciprocal(), (1 - xi).reciprocal()
+    z_lo, w_up = z * inv_lo, w * inv_up
+    d_inv = (z_lo + w_up + 100 * torch.finfo(xi.dtype).eps).reciprocal()
+    A_d = A * d_inv.unsqueeze(-2)
+    chol, info = torch.linalg.cholesky_ex(torch.baddbmm(eye, A_d, A.mT))
 
-    def newton(rhs):
-        v = d_inv * rhs
-        y = torch.cholesky_solve(_matvec(A, v).unsqueeze(-1), chol).squeeze(-1)
-        return v - d_inv * _rmatvec(A, y)
+    def newton(u):             # dξ − D⁻¹ t = −Âᵀ M⁻¹ u for u = r + Â t
+        return -_rmatvec(A_d, torch.cholesky_solve(u.unsqueeze(-1), chol).squeeze(-1))
 
-    mu = (s_lo * z + s_up * w).sum(-1, keepdim=True) / n
+    mu = (gap / n).unsqueeze(-1)
     # predictor (affine scaling)
-    dx = newton(-dual_res - z + w)
-    dz = -z - z * dx / s_lo
-    dw = -w + w * dx / s_up
-    alpha = _step_to_boundary(s_lo, s_up, z, w, dx, dz, dw).clamp_max(1.0)
-    mu_aff = ((s_lo + alpha * dx) * (z + alpha * dz)
-              + (s_up - alpha * dx) * (w + alpha * dw)).sum(-1, keepdim=True) / n
+    dx = newton(r)
+    dz = -torch.addcmul(z, z_lo, dx)
+    dw = torch.addcmul(-w, w_up, dx)
+    alpha = _step_to_boundary(inv_lo, inv_up, z, w, dx, dz, dw).clamp_max(1.0)
+    # μ after the affine step: (1 − α) gap + α² Σ dξ (dz − dw), from the linearised complementarity
+    mu_aff = ((1 - alpha) * gap.unsqueeze(-1) + alpha * alpha * (dx * (dz - dw)).sum(-1, keepdim=True)) / n
     sigma = (mu_aff / mu).clamp(0.0, 1.0) ** 3
     # corrector with Mehrotra's second-order term
-    r_lo = sigma * mu - s_lo * z - dx * dz
-    r_up = sigma * mu - s_up * w + dx * dw
-    dx = newton(-dual_res + r_lo / s_lo - r_up / s_up)
-    dz = (r_lo - z * dx) / s_lo
-    dw = (r_up + w * dx) / s_up
-    alpha = (0.99 * _step_to_boundary(s_lo, s_up, z, w, dx, dz, dw)).clamp_max(1.0)
-    new = (xi + alpha * dx, z + alpha * dz, w + alpha * dw)
-    ok = (info == 0) & (alpha.squeeze(-1) > 1e-8)
-    ok = ok & torch.isfinite(new[0].sum(-1) + new[1].sum(-1) + new[2].sum(-1))
-    ok = ok & (new[0] > 0).all(dim=-1) & (new[0] < 1).all(dim=-1)
+    t_lo = (sigma * mu - dx * dz) * inv_lo
+    t_up = (sigma * mu + dx * dw) * inv_up
+    t = t_lo - t_up
+    dx = torch.addcmul(newton(r + _matvec(A_d, t)), d_inv, t)
+    dz = torch.addcmul(t_lo - z, z_lo, dx, value=-1)
+    dw = torch.addcmul(t_up - w, w_up, dx)
+    alpha = (0.99 * _step_to_boundary(inv_lo, inv_up, z, w, dx, dz, dw)).clamp_max(1.0)
+    new = (torch.addcmul(xi, alpha, dx), torch.addcmul(z, alpha, dz), torch.addcmul(w, alpha, dw))
+    lo, hi = torch.aminmax(new[0], dim=-1)          # NaN propagates: fails both tests
+    ok = (info == 0) & (alpha.squeeze(-1) > 1e-8) & (lo > 0) & (hi < 1)
+    ok = ok & torch.isfinite(new[1].sum(-1) + new[2].sum(-1))
     keep = ok.unsqueeze(-1)
     xi, z, w = (torch.where(keep, a, b) for a, b in zip(new, (xi, z, w)))
-    gap = (xi * z + (1 - xi) * w).sum(-1)
-    return xi, z, w, ~ok, gap, _objective(A, tau, xi)
+    r = torch.where(keep, _matvec(A, xi) - tau, r)
+    gap = torch.addcmul(w, xi, z - w).sum(-1)
+    return xi, z, w, r, ~ok, gap
 
 
-def _step_to_boundary(s_lo, s_up, z, w, dx, dz, dw):
-    """Largest α (per frame, shape ``(b, 1)``) keeping ξ+αdξ ∈ [0,1] and z+αdz, w+αdw ≥ 0."""
-    inf = torch.tensor(torch.inf, dtype=dx.dtype, device=dx.device)
-    primal = torch.where(dx < 0, -s_lo / dx, torch.where(dx > 0, s_up / dx, inf))
-    dual = torch.minimum(torch.where(dz < 0, -z / dz, inf), torch.where(dw < 0, -w / dw, inf))
-    return torch.minimum(primal, dual).amin(dim=-1, keepdim=True)
+def _step_to_boundary(inv_lo, inv_up, z, w, dx, dz, dw):
+    """Largest α (per frame, shape ``(b, 1)``) keeping ξ+αdξ ∈ [0,1] and z+αdz, w+αdw ≥ 0, from
+    the slacks' reciprocals ``1/ξ``, ``1/(1−ξ)``: ``1 / max(0, max_j dξ_j/(1−ξ_j), max_j −dξ_j/ξ_j,
+    max_j −dz_j/z_j, max_j −dw_j/w_j)`` (``inf`` where nothing blocks)."""
+    rate = torch.stack([(dx * inv_up).amax(-1), -(dx * inv_lo).amin(-1),
+                        -(dz / z).amin(-1), -(dw / w).amin(-1)], -1).amax(-1, keepdim=True)
+    return rate.clamp_min(0.0).reciprocal()
 
 
 # --------------------------------------------------------------------------------------------
