@@ -118,7 +118,7 @@ def _run(config: RunConfig, run_dir: Path, ckpt: Checkpoint) -> dict:
     # outputs: the reference ("original") and the converted motion
     so = stages.static_optimization_of(final, body, criterion, problem.actuators)
     report["actuators"] = actuator_report(problem.actuators, so)     # with their forces in the result
-    report["ground_reactions"] = write_conversion(run_dir, problem, final, so)   # a floor can give them?
+    report["ground_reactions"] = write_conversion(run_dir, problem, final, so)
     report["naturalness"] = _naturalness(problem, config, retargeted if effects else None, final, env, so)
     if effects:
         write_motion(run_dir / "motion_original.mot", model, retargeted.times.detach().cpu().numpy(), retargeted.q)

@@ -12,11 +12,12 @@ from ..io.grf import write_ground_reactions
 from ..io.motion import write_motion
 from ..io.rundir import GroundFrame, write_ground_json
 from ..io.storage import atomic_write_text, write_storage
+from ..metrics.grf import grf_realizability
 from ..optim.converter import Conversion
 from ..optim.feasibility import actuated_coordinates
 from .problem import Problem
 
-__all__ = ["write_conversion", "write_repetitions"]
+__all__ = ["write_conversion", "write_repetitions", "ground_reactions_report"]
 
 
 def _ground_frames(problem: Problem, conv: Conversion) -> list[GroundFrame]:
@@ -42,9 +43,20 @@ def _ground_frames(problem: Problem, conv: Conversion) -> list[GroundFrame]:
     return frames
 
 
-def write_conversion(folder: Path, problem: Problem, conv: Conversion, so, *, name: str = "converted") -> None:
+def ground_reactions_report(problem: Problem, conv: Conversion) -> dict:
+    """:func:`~torchmsk.metrics.grf.grf_realizability` of the ground reactions a conversion
+    writes (``grf.mot``), each foot against its own points in contact."""
+    b = conv.terms.balance
+    feet = torch.unique(problem.contact.foot)          # the loads' order (right, left)
+    support = b.contact[:, None, :] & (problem.contact.foot[None, None, :] == feet[None, :, None])
+    return grf_realizability(b.loads, problem.contact.plane, b.points, support,
+                             names=[("right", "left")[int(f)] for f in feet])
+
+
+def write_conversion(folder: Path, problem: Problem, conv: Conversion, so, *, name: str = "converted") -> dict:
     """The converted motion and what it needs: motion, activations/forces (``so``, its static
-    optimisation), ground reactions, ground.json, torques, residuals, history."""
+    optimisation), ground reactions, ground.json, torques, residuals, history. Returns
+    :func:`ground_reactions_report` of the ground reactions written (for ``report.json``)."""
     model = problem.model
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
@@ -70,6 +82,7 @@ def write_conversion(folder: Path, problem: Problem, conv: Conversion, so, *, na
     lines = ["iteration,stage," + ",".join(keys)]
     lines += [f"{h['iteration']},{h['stage']}," + ",".join(f"{h[k]:.6g}" for k in keys) for h in conv.history]
     atomic_write_text(folder / "history.csv", "\n".join(lines) + "\n")
+    return ground_reactions_report(problem, conv)
 
 
 def write_repetitions(folder: Path, muscle_names: list[str], rows: list[dict]) -> None:
