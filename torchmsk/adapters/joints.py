@@ -152,16 +152,83 @@ PRIOR = 1e-6
 ROOT = ("pelvis_tilt", "pelvis_list", "pelvis_rotation", "pelvis_tx", "pelvis_ty", "pelvis_tz")
 
 
+def _fit_points(jmap: JointMap) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The points the IK evaluates, ``body (P,)`` and ``local (P, 3)``, and the affine map
+    ``C (J, P)`` from them to the joints. A point's position and Jacobian are affine in its
+    body-frame location, so the joints of a body with more than four (gait2392's torso carries 13)
+    are combinations of four points there — their centroid and 0.1 m along each body axis — with
+    the same energy, gradient and Gauss–Newton matrix (``C``'s rows sum to 1)."""
+    body, local, entries = [], [], []                     # entries: (joint, point, coefficient)
+    groups: dict[int, list[int]] = {}
+    for j, b in enumerate(jmap.body.tolist()):
+        groups.setdefault(b, []).append(j)
+    eye = torch.eye(3, dtype=jmap.local.dtype, device=jmap.local.device)
+    for b, joints in groups.items():
+        if len(joints) <= 4:
+            for j in joints:
+                entries.append((j, len(body), 1.0))
+                body.append(b)
+                local.append(jmap.local[j])
+            continue
+        o, first = jmap.local[joints].mean(0), len(body)
+        for a in range(4):
+            body.append(b)
+            local.append(o if a == 0 else o + 0.1 * eye[a - 1])
+        for j in joints:
+            c = ((jmap.local[j] - o) / 0.1).tolist()
+            entries += [(j, first, 1.0 - sum(c))] + [(j, first + 1 + a, c[a]) for a in range(3)]
+    C = torch.zeros(len(jmap.body), len(body), dtype=jmap.local.dtype, device=jmap.local.device)
+    for j, k, c in entries:
+        C[j, k] = c
+    return torch.tensor(body, device=jmap.body.device), torch.stack(local), C
+
+
+def _pcg(apply_A, b: torch.Tensor, L: torch.Tensor, u: torch.Tensor, rtol: float, iterations: int):
+    """Preconditioned conjugate gradients, batched: ``A u = b`` for ``b (N, n)`` with ``apply_A``
+    the products ``(N, n) → (N, n)`` of a symmetric positive definite ``A`` per row, the
+    preconditioner's Cholesky factor ``L (N, n, n)`` and the start ``u``. Returns ``u`` and a mask
+    ``(N,)`` of the rows that met ``‖r‖ ≤ rtol ‖b‖`` (a row whose curvature ``pᵀAp`` is not
+    positive — A indefinite there — stops and is not met)."""
+    r = b - apply_A(u)
+    scale = b.norm(dim=-1).clamp_min(torch.finfo(b.dtype).tiny)
+    met = r.norm(dim=-1) <= rtol * scale
+    z = torch.cholesky_solve(r[..., None], L)[..., 0]
+    p, rz = z, (r * z).sum(-1)
+    alive = ~met
+    for _ in range(iterations):
+        if not bool(alive.any()):
+            break
+        Ap = apply_A(p)
+        pAp = (p * Ap).sum(-1)
+        alive = alive & (pAp > 0)
+        alpha = torch.where(alive, rz / torch.where(alive, pAp, torch.ones_like(pAp)), torch.zeros_like(pAp))
+        u = u + alpha[:, None] * p
+        r = r - alpha[:, None] * Ap
+        met = met | (alive & (r.norm(dim=-1) <= rtol * scale))
+        alive = alive & ~met
+        z = torch.cholesky_solve(r[..., None], L)[..., 0]
+        rz_new = (r * z).sum(-1)
+        p = z + (rz_new / torch.where(rz != 0, rz, torch.ones_like(rz)))[:, None] * p
+        rz = rz_new
+    return u, met
+
+
 class _ImplicitIK(torch.autograd.Function):
     """q*(x) = argmin_q E(q, x), E = ½ Σ_m w_m ‖f_m(q) − x_m‖² + ½ Σ_k λ_k (q_k − q0_k)², with
     the gradient of the implicit function theorem: at the solution ∇_q E = 0, so
-    dq*/dx = H⁻¹ Jᵀ W (H = ∇²_q E, the exact Hessian, by automatic differentiation of ∇_q E;
-    coordinates at a range limit, locked or coupled are held: their rows are dropped)."""
+    dq*/dx = H⁻¹ Jᵀ W (H = ∇²_q E; coordinates at a range limit, locked or coupled are held:
+    their rows are dropped). ``x (N, J, 3)`` holds motions of ``T`` frames each.
+
+    With ``hessian="exact"`` H⁻¹ v is solved by conjugate gradients on exact Hessian–vector
+    products (one backward pass through ∇_q E each, by automatic differentiation), preconditioned
+    by the Gauss–Newton matrix JᵀWJ + Λ: a few products instead of the n_q a dense H costs (the
+    curvature the Gauss–Newton matrix leaves out, the residuals', spans few directions). Rows
+    where H is not positive definite (not at a minimum) get the dense H instead."""
 
     @staticmethod
-    def forward(ctx, x, ik):
+    def forward(ctx, x, ik, T):
         with torch.no_grad():
-            q, held = ik._solve(x)
+            q, held = ik._solve(x, T)
         ctx.ik = ik
         ctx.save_for_backward(x, q, held)
         return q
@@ -171,39 +238,53 @@ class _ImplicitIK(torch.autograd.Function):
         x, q, held = ctx.saved_tensors
         ik = ctx.ik
         n = q.shape[-1]
+        eye = torch.eye(n, dtype=q.dtype, device=q.device)
+        free = ~held
+        pair = free[:, :, None] & free[:, None, :]
+        b = torch.where(free, grad_q, torch.zeros_like(grad_q))
+        with torch.no_grad():
+            _, xb, Jb = ik.model.point_kinematics(q, ik._body, ik._local)
+            Hgn = torch.where(pair, ik._normal(q, xb, Jb, x)[2], eye.expand(len(q), n, n))
+            L = torch.linalg.cholesky(Hgn)
+            u = torch.cholesky_solve(b[..., None], L)[..., 0]
         if ik.hessian == "exact":
             with torch.enable_grad():
                 qv = q.detach().requires_grad_()
                 g = ik._gradient(qv, x.detach())                               # (N, n_q)
-                H = torch.stack([torch.autograd.grad(g[:, i].sum(), qv, retain_graph=i < n - 1)[0]
-                                 for i in range(n)], -2)                        # (N, n_q, n_q)
-        else:                   # Gauss–Newton: JᵀWJ + Λ, exact where the joints are fitted exactly
-            with torch.no_grad():
-                _, _, J = ik.model.point_kinematics(q, ik.jmap.body, ik.jmap.local)
-                H = torch.einsum("nmci,nmck->nik", J * ik.w[:, None, None], J) + torch.diag(ik.lam)
-        free = ~held
-        eye = torch.eye(n, dtype=q.dtype, device=q.device)
-        pair = free[:, :, None] & free[:, None, :]
-        H = torch.where(pair, H, eye.expand_as(H))
-        u = torch.linalg.solve(H, torch.where(free, grad_q, torch.zeros_like(grad_q)))
+
+                def apply_H(v):
+                    v = torch.where(free, v, torch.zeros_like(v))
+                    Hv, = torch.autograd.grad(g, qv, v, retain_graph=True)
+                    return torch.where(free, Hv, v)
+                rtol = torch.finfo(q.dtype).eps ** 0.75
+                u, met = _pcg(apply_H, b, L, u, rtol, 2 * n)
+            if not bool(met.all()):
+                bad = (~met).nonzero().squeeze(-1)
+                H = torch.where(pair[bad], ik._hessian(q[bad], x[bad]), eye.expand(len(bad), n, n))
+                u = u.index_copy(0, bad, torch.linalg.solve(H, b[bad]))
         with torch.no_grad():
-            _, _, J = ik.model.point_kinematics(q, ik.jmap.body, ik.jmap.local)  # (N, M, 3, n_q)
-            grad_x = ik.w[:, None] * torch.einsum("nmci,ni->nmc", J, u)
-        return grad_x, None
+            Ju = torch.einsum("npci,ni->npc", Jb, u)
+            grad_x = ik.w[:, None] * torch.einsum("jp,npc->njc", ik._C, Ju)
+        return grad_x, None, None
 
 
 class JointsToModel(nn.Module):
     """Joint positions ``(..., T, J, 3)`` → model coordinates ``(..., T, n_q)`` (radians / metres,
     the model's order, couplers enforced), by batched inverse kinematics on virtual markers.
 
-    Every frame is fitted independently (all frames of all motions in one batch): Levenberg–
-    Marquardt on E(q) = ½ Σ_m w_m ‖f_m(q) − x_m‖² + ½ Σ_k λ_k (q_k − q0_k)² — f_m the model's joint
-    points of :func:`joint_map` (weights normalised to sum 1), q0 the default pose, λ
+    All frames of all motions are fitted in one batch: Levenberg–Marquardt on
+    E(q) = ½ Σ_m w_m ‖f_m(q) − x_m‖² + ½ Σ_k λ_k (q_k − q0_k)² — f_m the model's joint points of
+    :func:`joint_map` (weights normalised to sum 1), q0 the default pose, λ
     :data:`PRIOR_UNOBSERVED` for the coordinates the joints do not observe (:data:`UNOBSERVED`) and
     :data:`PRIOR` for the others (none for the pelvis) — projected onto the coordinate ranges
-    (every coordinate's, whether the file clamps it or not; the pelvis is free), from the default pose placed and turned onto each
-    frame's pelvis and hips. The range limits fix the knee's sign (flexion only). Gradients flow to
-    the joints by the implicit function theorem (:class:`_ImplicitIK`), not through the iterations.
+    (every coordinate's, whether the file clamps it or not; the pelvis is free). Every
+    ``stride``-th frame of each motion (and its last) starts from the default pose placed and
+    turned onto the frame's pelvis and hips; the other frames start from those solutions
+    interpolated (cubic Hermite; the pelvis angles unwrapped along the motion, so a body turning
+    past ±180° keeps a continuous heading) and need a few iterations instead of a dozen. Each frame
+    iterates until its own step is below ``tol``. The range limits fix the knee's sign (flexion
+    only). Gradients flow to the joints by the implicit function theorem (:class:`_ImplicitIK`),
+    not through the iterations.
 
     Args:
         model: a Delp-family :class:`torchmsk.Model` (gait2392, Rajagopal2016), the body the
@@ -214,14 +295,17 @@ class JointsToModel(nn.Module):
         fps: the joints' frame rate (kept for the losses built on it).
         iterations: at most this many Levenberg–Marquardt steps; tol: a frame stops when its step
             is below it (rad or m; default 1e-10 in float64, 1e-5 in float32).
-        hessian: the backward's ∇²E: ``"exact"`` (default; n_q extra backward passes through the
-            kinematics) or ``"gauss-newton"`` (JᵀWJ + Λ, no extra passes: the gradient of the
-            usual GN formula, exact only where the joints are fitted with zero residual: 3 % off
-            on the model's own FK joints, 88 % off on joints 2 cm away from any pose of the body).
+        stride: frames between the ones solved from the default pose (1: every frame from it).
+        hessian: the backward's ∇²E: ``"exact"`` (default; conjugate gradients on exact
+            Hessian–vector products, :class:`_ImplicitIK`) or ``"gauss-newton"`` (JᵀWJ + Λ, no extra passes: the
+            gradient of the usual GN formula, exact only where the joints are fitted with zero
+            residual: 3 % off on the model's own FK joints, 88 % off on joints 2 cm away from any
+            pose of the body).
     """
 
     def __init__(self, model, skeleton: str = "smpl22", up: str = "y", fps: float = 20.0, *,
-                 iterations: int = 60, tol: float | None = None, hessian: str = "exact"):
+                 iterations: int = 60, tol: float | None = None, stride: int = 4,
+                 hessian: str = "exact"):
         super().__init__()
         self.skeleton = get_skeleton(skeleton) if isinstance(skeleton, str) else skeleton
         to_y_up(torch.zeros(3), up)                         # validates up
@@ -230,11 +314,14 @@ class JointsToModel(nn.Module):
         self.model, self.up, self.fps = model, up, float(fps)
         if hessian not in ("exact", "gauss-newton"):
             raise ConfigError(f"hessian must be 'exact' or 'gauss-newton', got {hessian!r}")
-        self.hessian = hessian
+        if not (isinstance(stride, int) and stride >= 1):
+            raise ConfigError(f"stride must be a positive integer (frames), got {stride!r}")
+        self.hessian, self.stride = hessian, stride
         if tol is None:         # what the dtype resolves
             tol = 1e-10 if model.dtype == torch.float64 else 1e-5
         self.iterations, self.tol = int(iterations), float(tol)
         self.jmap = joint_map(model, self.skeleton)
+        self._body, self._local, self._C = _fit_points(self.jmap)
         names = list(model.coordinate_names)
         missing = [c for c in ROOT if c not in names]
         if missing:
@@ -243,6 +330,8 @@ class JointsToModel(nn.Module):
         self._root = [names.index(c) for c in ROOT]
         dt, dev = model.dtype, model.device
         self.w = self.jmap.weight / self.jmap.weight.sum()
+        self._Cw = self._C * self.w[:, None]                        # W C   (J, P)
+        self._M = self._C.T @ self._Cw                              # Cᵀ W C (P, P)
         lam = torch.tensor([0.0 if c in ROOT else PRIOR_UNOBSERVED if c.startswith(UNOBSERVED)
                             else PRIOR_WEAK if c.startswith(WEAK) else PRIOR
                             for c in names], dtype=dt, device=dev)
@@ -271,44 +360,56 @@ class JointsToModel(nn.Module):
         q[:, [tx, ty, tz]] = x[:, pelvis] - p[:, pelvis]
         return q
 
-    def _energy(self, q, p, x):
-        r = p - x
-        return 0.5 * ((r * r).sum(-1) * self.w).sum(-1) + 0.5 * (self.lam * (q - self.q0) ** 2).sum(-1)
+    def _normal(self, q, xb, Jb, x):
+        """E ``(N,)``, ∇E ``(N, n_q)`` and the Gauss–Newton matrix JᵀWJ + Λ ``(N, n_q, n_q)`` from
+        the fit points ``xb (N, P, 3)`` and their Jacobians ``Jb (N, P, 3, n_q)``."""
+        r = torch.einsum("jp,npc->njc", self._C, xb) - x                       # (N, J, 3)
+        dq = q - self.q0
+        E = 0.5 * ((r * r).sum(-1) * self.w).sum(-1) + 0.5 * (self.lam * dq * dq).sum(-1)
+        g = torch.einsum("npci,npc->ni", Jb, torch.einsum("jp,njc->npc", self._Cw, r)) + self.lam * dq
+        H = torch.einsum("npci,npck->nik", Jb, torch.einsum("pd,ndck->npck", self._M, Jb)) \
+            + torch.diag(self.lam)
+        return E, g, H
 
     def _gradient(self, q: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
         """∇_q E ``(N, n_q)`` (differentiable in q: the backward's Hessian)."""
-        _, p, J = self.model.point_kinematics(q, self.jmap.body, self.jmap.local)
-        return torch.einsum("nmci,nmc->ni", J, self.w[:, None] * (p - x)) + self.lam * (q - self.q0)
+        _, xb, Jb = self.model.point_kinematics(q, self._body, self._local)
+        r = torch.einsum("jp,npc->njc", self._C, xb) - x
+        return torch.einsum("npci,npc->ni", Jb, torch.einsum("jp,njc->npc", self._Cw, r)) \
+            + self.lam * (q - self.q0)
 
-    def _solve(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Minimisers ``(N, n_q)`` for joints ``x (N, J, 3)`` and the held mask ``(N, n_q)``.
-        Frames iterate until their own step is below ``tol`` (the others stop being computed)."""
-        m, body, local = self.model, self.jmap.body, self.jmap.local
-        q = self._initial(x)
+    def _hessian(self, q: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """The exact ∇²_q E ``(N, n_q, n_q)``, one backward pass per column."""
+        n = q.shape[-1]
+        with torch.enable_grad():
+            qv = q.detach().requires_grad_()
+            g = self._gradient(qv, x.detach())
+            return torch.stack([torch.autograd.grad(g[:, i].sum(), qv, retain_graph=i < n - 1)[0]
+                                for i in range(n)], -2)
+
+    def _lm(self, q: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """Levenberg–Marquardt from ``q (N, n_q)`` on joints ``x (N, J, 3)``; frames iterate until
+        their own step is below ``tol`` (the others stop being computed): ``(N, n_q)``."""
+        pk, body, local = self.model.point_kinematics, self._body, self._local
         n = q.shape[-1]
         eye = torch.eye(n, dtype=q.dtype, device=q.device)
         free = ~self.fixed
         idx = torch.arange(len(q), device=q.device)                      # frames still moving
         qa, xa = q, x
         mu = torch.full((len(q),), 1e-3, dtype=q.dtype, device=q.device)
-        _, p, J = m.point_kinematics(qa, body, local)
-        E = self._energy(qa, p, xa)
+        E, g, H = self._normal(qa, *pk(qa, body, local)[1:], xa)
         for _ in range(self.iterations):
-            Jw = J * self.w[:, None, None]
-            H = torch.einsum("nmci,nmck->nik", Jw, J) + torch.diag(self.lam)
-            g = torch.einsum("nmci,nmc->ni", Jw, p - xa) + self.lam * (qa - self.q0)
             at_lo, at_hi = (qa <= self.lo) & (g > 0), (qa >= self.hi) & (g < 0)
             act = free[None] & ~at_lo & ~at_hi
             pair = act[:, :, None] & act[:, None, :]
             A = torch.where(pair, H + mu[:, None, None] * (H * eye + 1e-9 * eye), eye.expand_as(H))
             step = -torch.linalg.solve(A, torch.where(act, g, torch.zeros_like(g)))
             q_new = torch.maximum(torch.minimum(qa + step, self.hi), self.lo)
-            _, p_new, J_new = m.point_kinematics(q_new, body, local)
-            E_new = self._energy(q_new, p_new, xa)
+            E_new, g_new, H_new = self._normal(q_new, *pk(q_new, body, local)[1:], xa)
             ok = E_new <= E * (1 + 1e-12)          # round-off: E stops resolving steps below ~1e-8
             qa = torch.where(ok[:, None], q_new, qa)
-            p = torch.where(ok[:, None, None], p_new, p)
-            J = torch.where(ok[:, None, None, None], J_new, J)
+            g = torch.where(ok[:, None], g_new, g)
+            H = torch.where(ok[:, None, None], H_new, H)
             E = torch.where(ok, E_new, E)
             mu = torch.where(ok, mu * 0.3, mu * 10.0).clamp(1e-12, 1e12)
             q = q.index_copy(0, idx, qa)
@@ -317,7 +418,35 @@ class JointsToModel(nn.Module):
                 break
             if not bool(moving.all()):
                 keep = moving.nonzero().squeeze(-1)
-                idx, qa, xa, p, J, E, mu = (t.index_select(0, keep) for t in (idx, qa, xa, p, J, E, mu))
+                idx, qa, xa, g, H, E, mu = (t.index_select(0, keep) for t in (idx, qa, xa, g, H, E, mu))
+        return q
+
+    def _solve(self, x: torch.Tensor, T: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Minimisers ``(N, n_q)`` for joints ``x (N, J, 3)`` (motions of ``T`` frames each, in
+        order) and the held mask ``(N, n_q)``: the coarse frames, then the others (class doc)."""
+        from ..optim.ik.starts import _interpolate_frames
+        N, J = x.shape[:2]
+        xm = x.reshape(N // T, T, J, 3)
+        rows = torch.unique(torch.cat([torch.arange(0, T, self.stride, device=x.device),
+                                       torch.tensor([T - 1], device=x.device)]))
+        xc = xm[:, rows].reshape(-1, J, 3)
+        qc = self._lm(self._initial(xc), xc).unflatten(0, (N // T, len(rows)))    # (M, R, n_q)
+        rot = self._root[:3]                                       # the free pelvis angles: unwrap
+        turns = torch.round(torch.diff(qc[..., rot], dim=1) / (2 * torch.pi)).cumsum(1)
+        qc[:, 1:, rot] -= 2 * torch.pi * turns
+        q = qc
+        if len(rows) < T:
+            M, R, n = qc.shape
+            qi = _interpolate_frames(qc.transpose(0, 1).reshape(R, M * n), rows, T)
+            qi = qi.reshape(T, M, n).transpose(0, 1)
+            rest = torch.ones(T, dtype=torch.bool, device=x.device)
+            rest[rows] = False
+            xr = xm[:, rest].reshape(-1, J, 3)
+            start = torch.maximum(torch.minimum(qi[:, rest].reshape(-1, n), self.hi), self.lo)
+            q = torch.empty_like(qi)
+            q[:, rows] = qc
+            q[:, rest] = self._lm(start, xr).reshape(M, T - R, n)
+        q = q.reshape(N, -1)
         g = self._gradient(q, x)
         held = self.fixed[None] | ((q <= self.lo) & (g >= 0)) | ((q >= self.hi) & (g <= 0))
         return q, held
@@ -327,6 +456,6 @@ class JointsToModel(nn.Module):
         check_joints(joints, self.skeleton.n_joints)
         x = to_y_up(joints.to(self.model.dtype), self.up)
         check_up(x.detach(), self.skeleton, self.up)
-        lead = x.shape[:-2]
-        q = _ImplicitIK.apply(x.reshape(-1, self.skeleton.n_joints, 3), self)
+        lead, T = x.shape[:-2], x.shape[-3]
+        q = _ImplicitIK.apply(x.reshape(-1, self.skeleton.n_joints, 3), self, T)
         return self.model.enforce_couplers(q).reshape(lead + (q.shape[-1],))
