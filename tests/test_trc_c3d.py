@@ -168,3 +168,16 @@ def test_scale_files(data_root):
         read_marker_set(pipe / "Rajagopal/Scale/subject_scaled_walk_markerset.xml", ["pelvis"])
     meas = {m.name: m for m in read_measurements(pipe / "Gait2392_Simbody/subject01_Setup_Scale.xml")}
     assert meas["pelvis"].pairs == [("R.ASIS", "L.ASIS")] and "pelvis" in meas["pelvis"].bodies
+
+
+def test_a_marker_record_becomes_a_marker_spec():
+    """io's MarkerRecord goes onto the model's frame of its body (identity rotation, zero origin);
+    a MarkerSpec passes unchanged; anything else is a ModelError naming its type."""
+    from torchmsk.io.ik_setup import MarkerRecord
+    from torchmsk.optim.scale import marker_spec
+    s = marker_spec(MarkerRecord("RASI", "pelvis", (0.01, 0.02, 0.13), True))
+    assert (s.name, s.frame.body, s.location, s.fixed) == ("RASI", "pelvis", (0.01, 0.02, 0.13), True)
+    assert np.array_equal(s.frame.R, np.eye(3)) and np.array_equal(s.frame.p, np.zeros(3))
+    assert marker_spec(s) is s
+    with pytest.raises(ModelError, match="tuple"):
+        marker_spec(("RASI", "pelvis"))
