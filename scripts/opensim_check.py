@@ -15,7 +15,17 @@ For a run directory of ``torchmsk convert``:
    as the ID setup) with the force plates' measured ground reactions, over the same time window,
    for the same (injured) body — what the motion needed before the conversion;
 4. torchmsk's ``id`` replays the converted motion with the run's ground reactions and compares with
-   the run's own ``torques.sto``.
+   the run's own ``torques.sto``;
+5. OpenSim 4.6's own InverseDynamicsTool replays the converted motion with the run's ``grf.xml``
+   (no filter, muscles excluded): its joint torques against ``torques.sto`` and its pelvis
+   residuals (the six pelvis generalized forces: ~0 when the written ground reactions explain
+   the motion);
+6. whether a floor can give the written ground reactions (``grf.mot`` against each foot's
+   contact points in ``ground.json``, :func:`torchmsk.metrics.grf_realizability`): per foot the
+   largest and RMS free moment about a horizontal axis over its loaded frames (> 20 N), its
+   point's distance outside the foot, its least normal force.
+
+Steps 5 and 6 alone (no static optimisation): ``--id-only``.
 
 Reported (RMS over the frames 0.1 s inside each end, where OpenSim's splines of the coordinates
 are not end-affected): pelvis residual forces (N) and moments (N·m), coordinate reserves (N·m),
@@ -104,6 +114,111 @@ def opensim_static_optimization(model: str, coordinates: str, external_loads: st
             "storage_columns": len(labels), "frames": int(keep.sum()), "rms": rms}
 
 
+def opensim_inverse_dynamics(model: str, coordinates: str, external_loads: str, t0: float, t1: float,
+                              out: str, gravity: list | None = None) -> dict:
+    """OpenSim side: InverseDynamicsTool (coordinates unfiltered, muscles excluded) with the
+    external loads; its generalized forces as ``{"time": [...], "labels": [...], "data": [[...]]}``."""
+    import opensim as osim
+    osim.Logger.setLevelString("warn")
+    os.makedirs(out, exist_ok=True)
+    m = osim.Model(model)
+    if gravity:
+        m.setGravity(osim.Vec3(*gravity))
+    tool = osim.InverseDynamicsTool()
+    tool.setModel(m)
+    tool.setCoordinatesFileName(coordinates)
+    tool.setExternalLoadsFileName(external_loads)
+    tool.setLowpassCutoffFrequency(-1.0)
+    tool.setStartTime(t0)
+    tool.setEndTime(t1)
+    tool.setResultsDir(out)
+    tool.setOutputGenForceFileName("id.sto")
+    ex = osim.ArrayStr()
+    ex.append("muscles")
+    tool.setExcludedForces(ex)
+    ok = tool.run()
+    table = osim.TimeSeriesTable(os.path.join(out, "id.sto"))
+    labels = list(table.getColumnLabels())
+    data = [[table.getDependentColumn(n)[i] for n in labels] for i in range(table.getNumRows())]
+    return {"opensim": osim.GetVersion(), "ok": bool(ok), "time": list(table.getIndependentColumn()),
+            "labels": labels, "data": data}
+
+
+def compare_torques(time, labels, data, run: Path) -> dict:
+    """Generalized forces ``data (T, n)`` over ``time`` against the run's ``torques.sto``: RMS
+    difference per coordinate over the frames 0.1 s inside each end, % of its peak where the peak
+    exceeds 5 N·m or N (absolute for the others); the pelvis's six (residual) forces."""
+    from torchmsk.io.storage import read_storage
+    own = read_storage(run / "torques.sto")
+    time, b = np.asarray(time, float), np.asarray(data, float)
+    cols = [c for c in own.labels if c in labels]
+    a = np.array([np.interp(time, own.time, own.data[:, own.labels.index(c)]) for c in cols]).T
+    b = b[:, [labels.index(c) for c in cols]]
+    keep = (time >= time[0] + 0.1) & (time <= time[-1] - 0.1)
+    peak = np.abs(a[keep]).max(0)
+    rms = np.sqrt(((a[keep] - b[keep]) ** 2).mean(0))
+    pelvis = [k for k, c in enumerate(cols) if c.startswith("pelvis_")]
+    joints = [k for k in range(len(cols)) if k not in pelvis]
+    loaded = [k for k in joints if peak[k] > 5.0]
+    rel = rms[loaded] / peak[loaded]
+    res = np.abs(b[keep][:, pelvis])
+    force = [k for k in pelvis if cols[k].endswith("_force")]
+    moment = [k for k in pelvis if k not in force]
+    return {"median_rms_percent_of_peak": float(100 * np.median(rel)),
+            "max_rms_percent_of_peak": float(100 * rel.max()),
+            "worst": cols[loaded[int(rel.argmax())]],
+            "coordinates_loaded": len(loaded),
+            "pelvis_residual_force_max_N": float(np.abs(b[keep][:, force]).max()) if force else None,
+            "pelvis_residual_moment_max_Nm": float(np.abs(b[keep][:, moment]).max()) if moment else None,
+            "pelvis_residual_force_rms_N": float(np.sqrt((b[keep][:, force] ** 2).mean())) if force else None,
+            "pelvis_residual_moment_rms_Nm": float(np.sqrt((b[keep][:, moment] ** 2).mean())) if moment else None,
+            "pelvis_residual_max": {cols[k]: float(res[:, j].max()) for j, k in enumerate(pelvis)},
+            "frames": int(keep.sum())}
+
+
+def ground_reactions_check(run: Path, model_key: str) -> dict:
+    """:func:`torchmsk.metrics.grf_realizability` of the run's written ``grf.mot``: each load's
+    foot (its ``grf.xml`` body's side) against that foot's contact points in ``ground.json``
+    (contact point names from the model's default sole points, else their ``_r``/``_l`` suffix)."""
+    import re
+    import torch
+    import torchmsk
+    from torchmsk.dynamics.contact import GroundPlane, default_contact_points
+    from torchmsk.dynamics.rnea import BodyLoads
+    from torchmsk.io.storage import read_storage
+    from torchmsk.metrics import grf_realizability
+    grf = read_storage(run / "grf.mot")
+    xml = (run / "grf.xml").read_text()
+    names = re.findall(r'<ExternalForce name="([^"]+)">', xml)
+    cols = lambda n, kind: [grf.labels.index(f"{n}_{kind}{a}") for a in "xyz"]
+    F, P, M = (torch.tensor(np.stack([grf.data[:, cols(n, k)] for n in names], 1))
+               for k in ("force_v", "force_p", "torque_"))
+    doc = json.loads((run / "ground.json").read_text())
+    labels = doc["contact_points"]
+    contact = np.asarray(doc["contact"], bool)
+    model = torchmsk.load_model(model_key)
+    try:
+        side = {c.name: c.foot for c in default_contact_points(model)}
+    except Exception:
+        side = {}
+    foot = [side.get(n) or ("right" if n.endswith("_r") else "left" if n.endswith("_l") else None) for n in labels]
+    if None in foot:
+        raise SystemExit(f"{run / 'ground.json'}: cannot tell the foot of contact points "
+                         f"{[n for n, f in zip(labels, foot) if f is None]}")
+    T, K = contact.shape
+    points = np.zeros((T, K, 3))
+    for t, frame in enumerate(doc["frames"]):          # the points in contact, in label order
+        points[t, contact[t]] = np.asarray(frame["contacts"], float).reshape(-1, 3)
+    info = json.loads((run / "run.json").read_text())
+    g = -np.asarray(info.get("gravity_original") or model.gravity.tolist(), float)
+    plane = GroundPlane(tuple(g / np.linalg.norm(g)), tuple(g / np.linalg.norm(g) * info.get("ground_height", 0.0)))
+    plane = plane.double()
+    load_side = ["right" if n.startswith("right") else "left" for n in names]
+    support = torch.tensor(np.stack([contact & (np.array(foot) == s)[None] for s in load_side], 1))
+    loads = BodyLoads(torch.arange(len(names)), F, P, M)
+    return grf_realizability(loads, plane, torch.tensor(points), support, names=names)
+
+
 def summarize(res: dict) -> dict:
     rms = res["rms"]
     forces = [rms[k] for k in ("FX", "FY", "FZ") if k in rms]
@@ -166,6 +281,8 @@ def effect_body(info: dict) -> tuple[dict, list | None]:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--run", help="a torchmsk convert run directory")
+    ap.add_argument("--id-only", action="store_true",
+                    help="only OpenSim's inverse dynamics replay and the ground-reaction check (no SO)")
     ap.add_argument("--reserve-optimal-force", type=float, default=0.1,
                     help="N·m per unit control of the coordinate reserves (smaller: costlier reserves)")
     benchlib.add_peer_args(ap)
@@ -188,6 +305,19 @@ def main() -> int:
     if strength:
         results["strength_changed_muscles"] = len(strength)
     with tempfile.TemporaryDirectory() as tmp:
+        got = benchlib.run_peer(__file__, args, "opensim_inverse_dynamics", model=model,
+                                coordinates=str(run / "motion_converted.mot"),
+                                external_loads=str(run / "grf.xml"), t0=t0, t1=t1,
+                                out=os.path.join(tmp, "id"), gravity=gravity)
+        if got is None:
+            print("OpenSim not available: pass --opensim-python (a Python with opensim==4.6)")
+            return 2
+        results["opensim_id_replay"] = {"opensim": got["opensim"], "ok": got["ok"],
+                                        **compare_torques(got["time"], got["labels"], got["data"], run)}
+    results["ground_reactions"] = ground_reactions_check(run, info["model"])
+    if args.id_only:
+        return _write(run, results)
+    with tempfile.TemporaryDirectory() as tmp:
         got = benchlib.run_peer(__file__, args, "opensim_static_optimization", model=model,
                                 coordinates=str(run / "motion_converted.mot"),
                                 external_loads=str(run / "grf.xml"), residuals=residuals,
@@ -209,6 +339,10 @@ def main() -> int:
                                      reserve_optimal_force=args.reserve_optimal_force)
             results["captured_with_force_plates"] = summarize(base)
     results["id_replay"] = id_replay(run, info["model"])
+    return _write(run, results)
+
+
+def _write(run: Path, results: dict) -> int:
     from torchmsk.io.storage import atomic_write_text
     atomic_write_text(run / "opensim_check.json", json.dumps(results, indent=2) + "\n")
     print(json.dumps(results, indent=2))
