@@ -68,9 +68,11 @@ def _uniform(times: np.ndarray, q: np.ndarray, fps: float | None) -> tuple[np.nd
     return t, CubicSpline(times, q, axis=0)(t)
 
 
-def load_motion(model, motion: MotionConfig, ik=None) -> tuple[np.ndarray, torch.Tensor]:
-    """The configured motion on the model: times ``(T,)`` and coordinates ``(T, n_q)`` (a marker
-    motion's from its :class:`~torchmsk.optim.ik.IKResult` ``ik``, already on its window)."""
+def load_motion(model, motion: MotionConfig, ik=None, window: tuple[float | None, float | None] | None = None
+                ) -> tuple[np.ndarray, torch.Tensor]:
+    """The configured motion on the model: times ``(T,)`` and coordinates ``(T, n_q)``. A marker
+    motion's come from its :class:`~torchmsk.optim.ik.IKResult` ``ik`` (solved on a margin around
+    ``window``, the (start, end) s it is cut to after the low-pass filter, as a ``.mot`` is)."""
     if ik is not None:
         times, q = ik.time, ik.q.detach().cpu().numpy()
     elif motion.file:
@@ -99,13 +101,16 @@ def load_motion(model, motion: MotionConfig, ik=None) -> tuple[np.ndarray, torch
     if motion.lowpass:  # captured coordinates are noisy: OpenSim's zero-lag filter,
         from ..dynamics.filtering import lowpass_opensim  # on the whole take, before windowing
         q = lowpass_opensim(times, q, motion.lowpass)
-    if motion.file and (motion.start is not None or motion.end is not None):
-        lo = -np.inf if motion.start is None else motion.start - 1e-9
-        hi = np.inf if motion.end is None else motion.end + 1e-9
+    if ik is None:
+        window = (motion.start, motion.end) if motion.file else None
+    start, end = window or (None, None)
+    if start is not None or end is not None:
+        lo = -np.inf if start is None else start - 1e-9
+        hi = np.inf if end is None else end + 1e-9
         keep = (times >= lo) & (times <= hi)
         if not keep.any():
-            raise MotionError(f"{motion.file}: no frames in [{motion.start}, {motion.end}] (motion.start, "
-                              f"motion.end; the motion covers {times[0]:g}..{times[-1]:g} s)")
+            raise MotionError(f"{motion.file or motion.markers or motion.ik_setup}: no frames in [{start}, {end}] "
+                              f"(motion.start, motion.end; the motion covers {times[0]:g}..{times[-1]:g} s)")
         times, q = times[keep], q[keep]
     return times, model.enforce_couplers(torch.as_tensor(q, dtype=model.dtype, device=model.device))
 
@@ -171,10 +176,12 @@ def contact_points(model, cfg: ContactConfig) -> list[ContactPoint] | None:
 class MarkerMotion:
     """A marker motion's inputs, read and checked against each other before any work: the trial
     ``data`` (m, Y up), the IK ``setup`` (None: every marker the model and the trial share, weight
-    1), the ``time_range`` IK solves (None: the whole trial), the ``coordinates`` motion of
-    ``from_file`` coordinate tasks and the ``scale_setup`` file (None: no scaling)."""
+    1), the ``window`` (start, end) s of the motion (None: not cut), the ``time_range`` IK solves
+    (the window and a margin, None: the whole trial), the ``coordinates`` motion of ``from_file``
+    coordinate tasks and the ``scale_setup`` file (None: no scaling)."""
     data: object
     setup: object = None
+    window: tuple[float | None, float | None] | None = None
     time_range: tuple[float, float] | None = None
     coordinates: object = None
     scale_setup: str | None = None
@@ -240,20 +247,26 @@ def read_marker_motion(motion: MotionConfig, files: dict[str, str]) -> MarkerMot
     lo, hi = setup.time_range if setup is not None else (-math.inf, math.inf)
     lo = motion.start if motion.start is not None else lo
     hi = motion.end if motion.end is not None else hi
-    time_range = None
+    window = time_range = None
     if math.isfinite(lo) or math.isfinite(hi):
         t = data.time
         if lo > t[-1] + 1e-9 or hi < t[0] - 1e-9:
             raise MotionError(f"{data.file}: no frames in [{lo:g}, {hi:g}] (motion.start, motion.end or the IK "
                               f"setup's <time_range>; the trial covers {t[0]:g}..{t[-1]:g} s)")
-        time_range = (lo, hi)
+        window = (lo if math.isfinite(lo) else None, hi if math.isfinite(hi) else None)
+        # IK solves a margin of one period of the low-pass cutoff on either side of the window (inside
+        # the trial), so that the filter's ends fall outside it, as a .mot's filtered whole take does
+        # (Rajagopal walk 0.8-1.2 s, captured: J 3406 filtered on the window alone, 281.8 with the margin,
+        # 282.3 with the whole trial)
+        margin = 1.0 / motion.lowpass if motion.lowpass else 0.0
+        time_range = (max(lo - margin, float(t[0])), min(hi + margin, float(t[-1])))
     coordinates = None
     if setup is not None and any(c.value_type == "from_file" and c.weight > 0 for c in setup.coordinate_tasks):
         if setup.coordinate_file is None or not Path(setup.coordinate_file).is_file():
             raise ConfigError(f"{setup.file}: IK coordinate tasks take values from_file, but its "
                               f"<coordinate_file> {setup.coordinate_file or 'names none'} does not exist")
         coordinates = read_motion(setup.coordinate_file)
-    return MarkerMotion(data, setup, time_range, coordinates, files.get("motion.scale_setup"))
+    return MarkerMotion(data, setup, window, time_range, coordinates, files.get("motion.scale_setup"))
 
 
 def build_model(cfg: RunConfig, files: dict[str, str], dtype: torch.dtype, run_dir: Path | None = None):
@@ -362,7 +375,7 @@ def load_problem(cfg, run_dir: str | Path | None = None) -> Problem:
         if out is not None:
             write_motion(out, model, ik.time, ik.q, in_degrees=True, name="ik")
         sources["ik"] = _ik_report(markers, ik, out)
-    times, q = load_motion(model, cfg.motion, ik)
+    times, q = load_motion(model, cfg.motion, ik, markers.window if markers is not None else None)
     x = contact.positions(model.kinematics(q))
     if c.ground_height is None:
         contact.fit_plane_height(x)
