@@ -254,8 +254,8 @@ def _outside(c: torch.Tensor, normals: torch.Tensor, valid: torch.Tensor, h: tor
     """How far the points ``c (..., C, 2)`` lie outside the polygon of support ``h (..., N)``:
     max over the defined directions of ν·c − h(ν), ``(..., C)`` (≤ 0 inside, > 0 outside: the
     distance where the nearest feature is an edge, less near a vertex)."""
-    gap = c @ normals.transpose(-1, -2) - h[..., None, :]                  # (..., C, N)
-    return torch.where(valid[..., None, :], gap, torch.full_like(gap, -torch.inf)).amax(-1)
+    h = torch.where(valid, h, torch.full_like(h, torch.inf))               # undefined: never binds
+    return (c @ normals.transpose(-1, -2) - h[..., None, :]).amax(-1)       # (..., C, N) → (..., C)
 
 
 def split_support(p: torch.Tensor, uv: torch.Tensor, contact: torch.Tensor, foot: torch.Tensor,
@@ -339,7 +339,7 @@ def split_support(p: torch.Tensor, uv: torch.Tensor, contact: torch.Tensor, foot
     t = (((target[:, None] - a) * ab).sum(-1) / torch.where(L2 > 0, L2, torch.ones_like(L2))).clamp(0.0, 1.0)
     on_edges = a + t[..., None] * ab
     # intersections of a right-foot segment with a left-foot one (one of P_b, one of R)
-    s0, s1 = (foot[i] == 0).nonzero()[:, 0], (foot[i] == 1).nonzero()[:, 0]
+    s0, s1 = ((foot[i] == 0) & (i != j)).nonzero()[:, 0], ((foot[i] == 1) & (i != j)).nonzero()[:, 0]
     A, R_, B, S_ = a[:, s0, None], ab[:, s0, None], a[:, None, s1], ab[:, None, s1]   # (n, S0, S1, 2)
 
     def cross2(u, v):
