@@ -1,7 +1,10 @@
 # Hamner's treadmill run (subject02, 60 Hz markers) from its captured markers through the shipped
-# IK setup (its marker weights; its <model_file>, subject01_registered.osim, is not shipped: the
-# generic Hamner2010 model carries the same markers), one stride with its flight phases:
+# IK setup (its marker weights), one stride with its flight phases:
 #   torchmsk convert model=hamner2010 motion=hamner_run
+# The setup's <model_file>, the subject's subject01_registered.osim, is not shipped, nor a static
+# trial to scale one: the generic Hamner2010 model carries the same markers but not the subject's
+# sizes (IK marker error RMS 85 mm on this window; the shipped IK coordinates on it: 91 mm).
+# Scale it first for real use (motion.scale_setup=..., or model.scaleset=...).
 file: null
 bvh: null
 map: null
