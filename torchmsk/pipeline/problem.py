@@ -188,11 +188,11 @@ class MarkerMotion:
 
 
 def _existing(cfg: RunConfig) -> dict[str, str]:
-    """The input files of the model and motion keys, resolved (paths or data keys); one
-    ConfigError naming every key whose file is missing."""
+    """The input files of the scaling and marker-motion keys, resolved (paths or data keys); one
+    ConfigError naming every key whose file is missing (``model.file`` and a ``.mot`` / BVH motion
+    are read, and refused, where they are loaded)."""
     from ..data import resolve
-    keys = {"model.file": cfg.model.file, "model.scaleset": cfg.model.scaleset,
-            "model.markerset": cfg.model.markerset, "motion.file": cfg.motion.file, "motion.bvh": cfg.motion.bvh,
+    keys = {"model.scaleset": cfg.model.scaleset, "model.markerset": cfg.model.markerset,
             "motion.markers": cfg.motion.markers, "motion.ik_setup": cfg.motion.ik_setup,
             "motion.scale_setup": cfg.motion.scale_setup}
     files, problems = {}, []
@@ -282,8 +282,7 @@ def build_model(cfg: RunConfig, files: dict[str, str], dtype: torch.dtype, run_d
     out = run_dir / "model_scaled.osim" if run_dir is not None else None
     if cfg.motion.scale_setup:
         from ..optim.scale_tool import scale
-        result = scale(files["motion.scale_setup"], model=files["model.file"], skip=list(m.skip), dtype=dtype,
-                       out=out)
+        result = scale(files["motion.scale_setup"], model=m.file, skip=list(m.skip), dtype=dtype, out=out)
         errors = list(result.marker_errors.values())
         report = {"setup": files["motion.scale_setup"], "generic_model": result.model_file,
                   "static_trials": result.static_files, "mass": result.mass, "factors": result.factors,
@@ -293,7 +292,7 @@ def build_model(cfg: RunConfig, files: dict[str, str], dtype: torch.dtype, run_d
         log.info("scaled %s with %s: %.2f kg%s", result.model_file, files["motion.scale_setup"], result.mass,
                  f"; static pose marker error RMS {1e3 * report['static_marker_error_rms']:.1f} mm"
                  if errors else "")
-        return result.model, str(out or files["model.file"]), report
+        return result.model, str(out or m.file), report
     model = load_model(m.file, skip=list(m.skip), dtype=dtype)
     if not (m.scaleset or m.markerset):
         return model, str(m.file), None
@@ -304,9 +303,9 @@ def build_model(cfg: RunConfig, files: dict[str, str], dtype: torch.dtype, run_d
     model = scale_model(model, factors, markers=markers)
     if out is not None:
         from ..io.osim_writer import write_scaled_osim
-        write_scaled_osim(model.spec, out, scales=factors, source=files["model.file"])
+        write_scaled_osim(model.spec, out, scales=factors, source=model.spec.file)
     report = {"scaleset": files.get("model.scaleset"), "markerset": files.get("model.markerset"),
-              "generic_model": files["model.file"], "model_file": str(out) if out is not None else None}
+              "generic_model": model.spec.file, "model_file": str(out) if out is not None else None}
     return model, str(out or m.file), report
 
 
