@@ -195,3 +195,37 @@ def test_gauss_newton_hessian_close_at_small_residual(walk):
     clean = gap(x0)
     noisy = gap(x0 + 0.02 * torch.randn(x0.shape, generator=torch.Generator().manual_seed(4), dtype=j.dtype))
     assert clean < 0.05 and noisy > 3 * clean, (clean, noisy)
+
+
+def test_fit_mixed_lengths_equals_forward(walk):
+    """JointsToModel.fit on motions of different lengths (3, 17, 40 frames: all their frames in one
+    IK batch) gives each motion's coordinates from forward on it alone."""
+    model, q, j = walk
+    motions = [j[5:8], j[20:37], j[40:80]]
+    ik = JointsToModel(model)
+    for m, qf in zip(motions, ik.fit(motions)):
+        assert qf.shape == (len(m), model.n_q)
+        assert (qf - ik(m)).abs().max() < 1e-12
+
+
+def test_warm_start_reaches_the_cold_minimum(walk):
+    """Frames warm-started from their interpolated neighbours (stride 8) end at the minimum each
+    frame reaches from the default pose (stride 1), on joints with 1 cm noise."""
+    model, q, j = walk
+    x = j[:60] + 0.01 * torch.randn(j[:60].shape, generator=torch.Generator().manual_seed(5), dtype=j.dtype)
+    warm = JointsToModel(model, iterations=200, tol=1e-12, stride=8)(x)
+    cold = JointsToModel(model, iterations=200, tol=1e-12, stride=1)(x)
+    assert (warm - cold).abs().max() < 1e-8
+
+
+def test_heading_stays_continuous_past_180(walk):
+    """A body turning through 180° (pelvis_rotation 150° → 250° over the frames): the recovered
+    heading is continuous (no 360° jump, so the loss's finite differences stay sane) and equals
+    the coordinates the joints were made from."""
+    model, q, j = walk
+    k = model.coordinate_names.index("pelvis_rotation")
+    qt = q[:40].clone()
+    qt[:, k] = torch.linspace(math.radians(150), math.radians(250), 40, dtype=q.dtype)
+    qr = JointsToModel(model)(model_joints(model, qt))
+    assert torch.diff(qr[:, k]).abs().max() < math.radians(5)
+    assert (qr[:, k] - qt[:, k]).abs().max() < math.radians(0.5)

@@ -217,7 +217,7 @@ class _ImplicitIK(torch.autograd.Function):
     """q*(x) = argmin_q E(q, x), E = ½ Σ_m w_m ‖f_m(q) − x_m‖² + ½ Σ_k λ_k (q_k − q0_k)², with
     the gradient of the implicit function theorem: at the solution ∇_q E = 0, so
     dq*/dx = H⁻¹ Jᵀ W (H = ∇²_q E; coordinates at a range limit, locked or coupled are held:
-    their rows are dropped). ``x (N, J, 3)`` holds motions of ``T`` frames each.
+    their rows are dropped). ``x (N, J, 3)`` holds motions of ``lengths`` frames one after the other.
 
     With ``hessian="exact"`` H⁻¹ v is solved by conjugate gradients on exact Hessian–vector
     products (one backward pass through ∇_q E each, by automatic differentiation), preconditioned
@@ -226,9 +226,9 @@ class _ImplicitIK(torch.autograd.Function):
     where H is not positive definite (not at a minimum) get the dense H instead."""
 
     @staticmethod
-    def forward(ctx, x, ik, T):
+    def forward(ctx, x, ik, lengths):
         with torch.no_grad():
-            q, held = ik._solve(x, T)
+            q, held = ik._solve(x, lengths)
         ctx.ik = ik
         ctx.save_for_backward(x, q, held)
         return q
@@ -304,7 +304,7 @@ class JointsToModel(nn.Module):
     """
 
     def __init__(self, model, skeleton: str = "smpl22", up: str = "y", fps: float = 20.0, *,
-                 iterations: int = 60, tol: float | None = None, stride: int = 4,
+                 iterations: int = 60, tol: float | None = None, stride: int = 8,
                  hessian: str = "exact"):
         super().__init__()
         self.skeleton = get_skeleton(skeleton) if isinstance(skeleton, str) else skeleton
@@ -397,6 +397,7 @@ class JointsToModel(nn.Module):
         idx = torch.arange(len(q), device=q.device)                      # frames still moving
         qa, xa = q, x
         mu = torch.full((len(q),), 1e-3, dtype=q.dtype, device=q.device)
+        prev = torch.zeros_like(q)                                       # the last accepted GN step
         E, g, H = self._normal(qa, *pk(qa, body, local)[1:], xa)
         for _ in range(self.iterations):
             at_lo, at_hi = (qa <= self.lo) & (g > 0), (qa >= self.hi) & (g < 0)
@@ -404,9 +405,15 @@ class JointsToModel(nn.Module):
             pair = act[:, :, None] & act[:, None, :]
             A = torch.where(pair, H + mu[:, None, None] * (H * eye + 1e-9 * eye), eye.expand_as(H))
             step = -torch.linalg.solve(A, torch.where(act, g, torch.zeros_like(g)))
-            q_new = torch.maximum(torch.minimum(qa + step, self.hi), self.lo)
+            # Gauss–Newton converges linearly where the residuals curve E (bone lengths other than
+            # the model's): successive steps shrink by a steady ratio ρ along one direction, and
+            # step / (1 − ρ) jumps to their sum (Aitken); a rejected step resets it
+            rho = (step * prev).sum(-1) / (prev * prev).sum(-1).clamp_min(torch.finfo(q.dtype).tiny)
+            rho = torch.where((rho > 0) & (rho < 0.9), rho, torch.zeros_like(rho))
+            q_new = torch.maximum(torch.minimum(qa + step / (1 - rho[:, None]), self.hi), self.lo)
             E_new, g_new, H_new = self._normal(q_new, *pk(q_new, body, local)[1:], xa)
             ok = E_new <= E * (1 + 1e-12)          # round-off: E stops resolving steps below ~1e-8
+            prev = torch.where(ok[:, None], step, torch.zeros_like(step))
             qa = torch.where(ok[:, None], q_new, qa)
             g = torch.where(ok[:, None], g_new, g)
             H = torch.where(ok[:, None, None], H_new, H)
@@ -418,38 +425,67 @@ class JointsToModel(nn.Module):
                 break
             if not bool(moving.all()):
                 keep = moving.nonzero().squeeze(-1)
-                idx, qa, xa, g, H, E, mu = (t.index_select(0, keep) for t in (idx, qa, xa, g, H, E, mu))
+                idx, qa, xa, g, H, E, mu, prev = (t.index_select(0, keep) for t in (idx, qa, xa, g, H, E, mu, prev))
         return q
 
-    def _solve(self, x: torch.Tensor, T: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """Minimisers ``(N, n_q)`` for joints ``x (N, J, 3)`` (motions of ``T`` frames each, in
-        order) and the held mask ``(N, n_q)``: the coarse frames, then the others (class doc)."""
+    def _solve(self, x: torch.Tensor, lengths: tuple[int, ...]) -> tuple[torch.Tensor, torch.Tensor]:
+        """Minimisers ``(N, n_q)`` for joints ``x (N, J, 3)`` — motions of ``lengths`` frames one
+        after the other — and the held mask ``(N, n_q)``: every ``stride``-th frame of each motion
+        (and its last) from the default pose, then the frames at half that spacing from those
+        solutions interpolated, and so on down to every frame; each stage one batch of all the
+        motions' frames (class doc)."""
         from ..optim.ik.starts import _interpolate_frames
-        N, J = x.shape[:2]
-        xm = x.reshape(N // T, T, J, 3)
-        rows = torch.unique(torch.cat([torch.arange(0, T, self.stride, device=x.device),
-                                       torch.tensor([T - 1], device=x.device)]))
-        xc = xm[:, rows].reshape(-1, J, 3)
-        qc = self._lm(self._initial(xc), xc).unflatten(0, (N // T, len(rows)))    # (M, R, n_q)
+        dev, n = x.device, self.q0.shape[-1]
+        starts = torch.tensor((0,) + tuple(lengths), device=dev).cumsum(0)[:-1].tolist()
+        frames = [torch.arange(T, device=dev) for T in lengths]
+        rows = [torch.unique(torch.cat([f[::self.stride], f[-1:]])) for f in frames]   # per motion
+        glob = torch.cat([o + r for o, r in zip(starts, rows)])
+        qc = self._lm(self._initial(x[glob]), x[glob])
         rot = self._root[:3]                                       # the free pelvis angles: unwrap
-        turns = torch.round(torch.diff(qc[..., rot], dim=1) / (2 * torch.pi)).cumsum(1)
-        qc[:, 1:, rot] -= 2 * torch.pi * turns
-        q = qc
-        if len(rows) < T:
-            M, R, n = qc.shape
-            qi = _interpolate_frames(qc.transpose(0, 1).reshape(R, M * n), rows, T)
-            qi = qi.reshape(T, M, n).transpose(0, 1)
-            rest = torch.ones(T, dtype=torch.bool, device=x.device)
-            rest[rows] = False
-            xr = xm[:, rest].reshape(-1, J, 3)
-            start = torch.maximum(torch.minimum(qi[:, rest].reshape(-1, n), self.hi), self.lo)
-            q = torch.empty_like(qi)
-            q[:, rows] = qc
-            q[:, rest] = self._lm(start, xr).reshape(M, T - R, n)
-        q = q.reshape(N, -1)
+        known = list(qc.split([len(r) for r in rows]))
+        for k, qk in enumerate(known):
+            turns = torch.round(torch.diff(qk[:, rot], dim=0) / (2 * torch.pi)).cumsum(0)
+            qk[1:, rot] -= 2 * torch.pi * turns
+        stride = self.stride
+        while any(len(r) < T for r, T in zip(rows, lengths)):
+            stride = max(stride // 2, 1)
+            new, guess = [], []
+            for r, qk, f in zip(rows, known, frames):
+                pick = torch.ones(len(f), dtype=torch.bool, device=dev)
+                pick[r] = False
+                pick &= f % stride == 0
+                new.append(pick.nonzero().squeeze(-1))
+                guess.append(_interpolate_frames(qk, r, len(f))[pick])
+            glob = torch.cat([o + r for o, r in zip(starts, new)])
+            if not len(glob):
+                continue
+            start = torch.maximum(torch.minimum(torch.cat(guess), self.hi), self.lo)
+            solved = self._lm(start, x[glob]).split([len(r) for r in new])
+            for k, (r, s) in enumerate(zip(new, solved)):
+                merged = torch.cat([rows[k], r])
+                order = torch.argsort(merged)
+                rows[k], known[k] = merged[order], torch.cat([known[k], s])[order]
+        q = torch.cat(known)
         g = self._gradient(q, x)
         held = self.fixed[None] | ((q <= self.lo) & (g >= 0)) | ((q >= self.hi) & (g <= 0))
         return q, held
+
+    def fit(self, motions: list[torch.Tensor]) -> list[torch.Tensor]:
+        """Coordinates ``[(T_i, n_q)]`` of motions of different lengths ``[(T_i, J, 3)]`` (metres,
+        ``up`` as declared), all fitted in one batch (no gradient: for scoring)."""
+        if not motions:
+            return []
+        for i, j in enumerate(motions):
+            check_joints(j, self.skeleton.n_joints, what=f"motion {i}")
+            if j.dim() != 3:
+                raise MotionError(f"motion {i}: fit takes single motions (T, J, 3), got {tuple(j.shape)}")
+        x = torch.cat([to_y_up(j.to(self.model.device, self.model.dtype), self.up) for j in motions])
+        lengths = tuple(len(j) for j in motions)
+        for i, xi in enumerate(x.split(lengths)):
+            check_up(xi, self.skeleton, self.up)
+        with torch.no_grad():
+            q, _ = self._solve(x, lengths)
+            return list(self.model.enforce_couplers(q).split(lengths))
 
     def forward(self, joints: torch.Tensor) -> torch.Tensor:
         """Coordinates ``(..., T, n_q)`` of joints ``(..., T, J, 3)`` (metres, ``up`` as declared)."""
@@ -457,5 +493,6 @@ class JointsToModel(nn.Module):
         x = to_y_up(joints.to(self.model.dtype), self.up)
         check_up(x.detach(), self.skeleton, self.up)
         lead, T = x.shape[:-2], x.shape[-3]
-        q = _ImplicitIK.apply(x.reshape(-1, self.skeleton.n_joints, 3), self, T)
+        x = x.reshape(-1, self.skeleton.n_joints, 3)
+        q = _ImplicitIK.apply(x, self, (T,) * (len(x) // T))
         return self.model.enforce_couplers(q).reshape(lead + (q.shape[-1],))

@@ -44,7 +44,8 @@ def add_parser(sub) -> None:
     p.add_argument("--up", choices=["y", "z"], default="y", help="up axis of joints .npy files")
     p.add_argument("--model", default=DEFAULT_MODEL, help=f".osim model (default: {DEFAULT_MODEL})")
     p.add_argument("--device", default="cpu", help="cpu or cuda")
-    p.add_argument("--batch", type=int, default=16, help="motions of one length scored together")
+    p.add_argument("--batch", type=int, default=64, help="motions scored together (their IK in one "
+                   "batch whatever their lengths; the loss per length)")
     p.add_argument("--no-plots", action="store_true", help="skip the histogram PNGs")
     p.set_defaults(run=run)
 
@@ -129,24 +130,35 @@ def read_one(path: Path, fmt: str, fps: float, up: str, model):
 
 
 def score(items, model, fps: float, batch: int, progress=None) -> list[dict]:
-    """Metrics of ``items`` [(name, kind, joints | None, q | None)] → one dict per motion, in order."""
+    """Metrics of ``items`` [(name, kind, joints | None, q | None)] → one dict per motion, in order.
+
+    Motions go in chunks of ``batch``, shortest first: a chunk's joint motions, whatever their
+    lengths, are fitted by one :meth:`~torchmsk.adapters.joints.JointsToModel.fit` (all frames in
+    one IK batch); the metrics and the loss take the chunk's motions of one length together."""
     from ..adapters.joints import JointsToModel, model_joints
     from ..loss import PhysiologicalLoss
     from ..metrics.plausibility import joint_metrics, model_metrics
     # metrics need no more than 1e-4 rad (0.006°; the loss's gradients want JointsToModel's default)
     ik = JointsToModel(model, fps=fps, iterations=30, tol=1e-4)
     loss = PhysiologicalLoss(model, ground_height="auto", ground_velocity="auto")
-    rows = [None] * len(items)
-    groups: dict[tuple, list[int]] = {}
-    for i, (_, kind, j, q) in enumerate(items):
+    length = []
+    for name, kind, j, q in items:
         T = len(j) if j is not None else len(q)
         if T < 3:
-            raise MotionError(f"{items[i][0]}: {T} frames at {fps:g} fps; at least 3 are needed")
-        groups.setdefault((T, kind == "mot", kind == "humanml3d"), []).append(i)
+            raise MotionError(f"{name}: {T} frames at {fps:g} fps; at least 3 are needed")
+        length.append(T)
+    rows = [None] * len(items)
+    order = sorted(range(len(items)), key=lambda i: length[i])
     dev = model.device
-    for (T, is_mot, is_h3d), idx in groups.items():
-        for k in range(0, len(idx), batch):
-            part = idx[k:k + batch]
+    for k in range(0, len(order), batch):
+        chunk = order[k:k + batch]
+        fitted = [i for i in chunk if items[i][1] != "mot"]
+        with torch.no_grad():
+            qs = dict(zip(fitted, ik.fit([items[i][2] for i in fitted])))
+        groups: dict[tuple, list[int]] = {}
+        for i in chunk:
+            groups.setdefault((length[i], items[i][1] == "mot", items[i][1] == "humanml3d"), []).append(i)
+        for (T, is_mot, is_h3d), part in groups.items():
             with torch.no_grad():
                 if is_mot:
                     q = torch.stack([items[i][3] for i in part]).to(dev, model.dtype)
@@ -154,7 +166,7 @@ def score(items, model, fps: float, batch: int, progress=None) -> list[dict]:
                     fit = torch.full((len(part),), float("nan"))
                 else:
                     j = torch.stack([items[i][2] for i in part]).to(dev, model.dtype)
-                    q = ik(j)
+                    q = torch.stack([qs[i] for i in part])
                     fit = (model_joints(model, q) - j)[..., list(_FITTED), :].norm(dim=-1).pow(2).mean((-2, -1)).sqrt()
                 jm = joint_metrics(j, fps, ground=0.0 if is_h3d else "auto")
                 _, parts = loss(q, fps, return_parts=True)
@@ -164,8 +176,8 @@ def score(items, model, fps: float, batch: int, progress=None) -> list[dict]:
                        "ik_fit_mm": 1000 * float(fit[b])}
                 row.update({key: float(v[b]) for key, v in {**jm, **mm}.items()})
                 rows[i] = row
-            if progress is not None:
-                progress.update(len(part))
+        if progress is not None:
+            progress.update(len(chunk))
     return rows
 
 
