@@ -321,9 +321,9 @@ def split_support(p: torch.Tensor, uv: torch.Tensor, contact: torch.Tensor, foot
 
     def rows(x, tail):
         return x.expand(lead + tail).reshape((-1,) + tail).index_select(0, bad)
-    p_b, uv_b, on_b, W_b, c_b = rows(p, (2,)), rows(uv, (K, 2)), rows(contact, (K,)), rows(W, (2,)), rows(cops, (2, 2))
-    centres_b, normals_b, valid_b = rows(centres, (2, 2)), rows(normals, normals.shape[-2:]), rows(valid, valid.shape[-1:])
-    h_b = rows(h, h.shape[-2:])
+    p_b, uv_b, on_b = rows(p, (2,)), rows(uv, (K, 2)), rows(contact, (K,))
+    W_b, c_b, centres_b = rows(W, (2,)), rows(cops, (2, 2)), rows(centres, (2, 2))
+    normals_b, valid_b, h_b = rows(normals, normals.shape[-2:]), rows(valid, valid.shape[-1:]), rows(h, h.shape[-2:])
     big = (W_b[:, 1] > W_b[:, 0]).long()                                     # (n,)
     w_big = W_b.gather(1, big[:, None])                                      # (n, 1)
     w_small = 1.0 - w_big
