@@ -94,16 +94,17 @@ class PolynomialPaths(nn.Module):
         for g, grp in enumerate(groups):
             for key in _GROUP_KEYS:
                 self.register_buffer(f"g{g}_{key}", grp[key])
+        device = groups[0]["muscles"].device if groups else None     # the index buffers go where the groups are
         order = torch.cat([grp["muscles"].cpu() for grp in groups]) if groups else torch.zeros(0, dtype=torch.long)
-        self.register_buffer("order", torch.argsort(order))
+        self.register_buffer("order", torch.argsort(order).to(device))
         # each flattened ∂l/∂q entry (group by group, coordinate-major): its muscle and coordinate;
         # the moment arms go into the (M, n_q) matrix by one scatter for all groups (per-group zero
         # blocks, a concatenation and a reordering cost several times the polynomials themselves)
         muscle = [grp["muscles"].cpu()[None, :].expand(len(grp["coordinates"]), -1).flatten() for grp in groups]
         coord = [grp["coordinates"].cpu()[:, None].expand(-1, len(grp["muscles"])).flatten() for grp in groups]
         none = torch.zeros(0, dtype=torch.long)
-        self.register_buffer("_entry_muscle", torch.cat(muscle) if groups else none)
-        self.register_buffer("_entry_coordinate", torch.cat(coord) if groups else none)
+        self.register_buffer("_entry_muscle", (torch.cat(muscle) if groups else none).to(device))
+        self.register_buffer("_entry_coordinate", (torch.cat(coord) if groups else none).to(device))
         self.register_buffer("moment_arm_slot", self._entry_muscle * self.n_q + self._entry_coordinate)
         self.n_muscles = len(self.names)
         self._row_cache: dict = {}
@@ -219,8 +220,8 @@ class PolynomialPaths(nn.Module):
             seed: of the sampling.
         """
         dtype, device = model.dtype, model.device
-        free = ~model.dependent
-        lo, hi = model.range_lo.to(torch.float64).clone(), model.range_hi.to(torch.float64).clone()
+        free = (~model.dependent).cpu()      # the samples are drawn and fitted on the CPU, float64
+        lo, hi = model.range_lo.to(torch.float64).cpu().clone(), model.range_hi.to(torch.float64).cpu().clone()
         gen = torch.Generator().manual_seed(seed)
         ref = None
         if around is not None:

@@ -1,0 +1,162 @@
+"""scripts/bench_gpu.py in its CI size on a CPU (every row present, finite, positive, the
+device named, the IK workload giving the walk's known marker error), a CUDA request without CUDA
+refused with a clear message, and the benchlib helpers it is built of (tiling against numpy's
+``resize``, the device audit against a module whose bad lines are known)."""
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+SCRIPTS = Path(__file__).parent.parent / "scripts"
+SCRIPT = SCRIPTS / "bench_gpu.py"
+sys.path.insert(0, str(SCRIPTS))
+import benchlib  # noqa: E402
+
+QUICK_ROWS = {"loss defaults B=2", "loss defaults B=4", "loss fastest B=2", "loss fastest B=4",
+              "inverse_dynamics", "inverse_kinematics", "static_optimization", "convert",
+              "memory B=2", "memory B=8", "memory linearity"}
+
+
+def _run(*args, data_root=None, timeout=900):
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    if data_root is not None:
+        env["TORCHMSK_DATA"] = str(data_root)
+    return subprocess.run([sys.executable, str(SCRIPT), *args], capture_output=True, text=True,
+                          env=env, timeout=timeout)
+
+
+def _numbers(row: dict):
+    return {k: v for k, v in row.items() if isinstance(v, (int, float)) and not isinstance(v, bool)}
+
+
+def test_quick_cpu_run_gives_every_row(tmp_path, data_root):
+    out = tmp_path / "tmp.json"
+    p = _run("--device", "cpu", "--quick", "--threads", "1", "--repeats", "2", "--out", str(out),
+             data_root=data_root)
+    assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
+    result = json.loads(out.read_text())
+    dev = result["device"]
+    assert dev["device"] == "cpu" and dev["name"] and dev["torch"] == torch.__version__
+    rows = {r["row"]: r for r in result["rows"]}
+    assert set(rows) == QUICK_ROWS
+    for name, r in rows.items():
+        assert "error" not in r, (name, r.get("error"))
+        nums = _numbers(r)
+        assert nums, name
+        for k, v in nums.items():
+            if k in ("J_initial", "J_final", "tau_ext_rms"):
+                assert math.isfinite(v) and v >= 0, (name, k, v)
+            else:
+                assert math.isfinite(v) and v > 0, (name, k, v)
+    for name in QUICK_ROWS - {"convert", "memory B=2", "memory B=8", "memory linearity"}:
+        r = rows[name]
+        assert r["best_s"] <= r["median_s"] and r["repeats"] >= 1
+    for B in (2, 4):
+        for setting in ("defaults", "fastest"):
+            r = rows[f"loss {setting} B={B}"]
+            assert (r["B"], r["T"]) == (B, 20)
+            assert r["windows_per_s"] == pytest.approx(B / r["best_s"])
+    # the IK rows solve the walk's real markers: OpenSim's IK tool leaves 22.1 mm RMS on these
+    # frames (BENCHMARKS.md, scripts/bench_ik.py); a wrong or empty workload would not
+    assert 15.0 < rows["inverse_kinematics"]["marker_rms_mm"] < 30.0
+    assert rows["static_optimization"]["converged_fraction"] == 1.0
+    assert rows["convert"]["iterations"] >= 1 and rows["convert"]["J_final"] <= rows["convert"]["J_initial"]
+    for B in (2, 8):
+        m = rows[f"memory B={B}"]
+        assert m["rss_bytes_per_frame"] == pytest.approx(m["rss_peak_bytes"] / (B * 20))
+    lin = rows["memory linearity"]
+    assert lin["rss_bytes_per_frame_ratio"] == pytest.approx(
+        rows["memory B=8"]["rss_bytes_per_frame"] / rows["memory B=2"]["rss_bytes_per_frame"])
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA")
+def test_cuda_request_without_cuda_is_refused(tmp_path):
+    out = tmp_path / "never.json"
+    p = _run("--device", "cuda", "--quick", "--out", str(out), timeout=120)
+    assert p.returncode != 0
+    assert "no CUDA device" in p.stderr and "torch.cuda.is_available() is False" in p.stderr
+    assert not out.exists()
+
+
+def test_unknown_device_is_refused():
+    p = _run("--device", "tpu", "--quick", timeout=120)
+    assert p.returncode != 0 and "--device" in p.stderr
+
+
+def test_tile_frames_matches_numpy_resize():
+    a = np.arange(5 * 3 * 2, dtype=float).reshape(5, 3, 2)
+    for n in (1, 5, 7, 12):
+        expect = np.resize(a, (n, 3, 2))            # numpy's resize repeats the array cyclically
+        np.testing.assert_array_equal(benchlib.tile_frames(a, n), expect)
+        np.testing.assert_array_equal(benchlib.tile_frames(torch.from_numpy(a), n).numpy(), expect)
+
+
+def test_walk_windows_start_every_seventh_frame():
+    q = torch.arange(30.0)[:, None].repeat(1, 2)
+    w = benchlib.walk_windows(q, 6, 10)
+    assert w.shape == (6, 10, 2)
+    assert w[:, 0, 0].tolist() == [0.0, 7.0, 14.0, 1.0, 8.0, 15.0]    # 7 i mod (30 - 10)
+    with pytest.raises(ValueError, match="no window of 40 frames"):
+        benchlib.walk_windows(q, 1, 40)
+
+
+def test_timings_repeats_and_budget():
+    calls = []
+    t = benchlib.timings(lambda: calls.append(1), 4)
+    assert len(t) == 4 and len(calls) == 5          # one warm-up, untimed
+    assert len(benchlib.timings(lambda: None, 10, budget_s=0.0)) == 1
+    s = benchlib.time_summary([3.0, 1.0, 2.0])
+    assert s == {"best_s": 1.0, "median_s": 2.0, "repeats": 3}
+
+
+def test_device_audit_finds_the_known_lines(tmp_path):
+    pkg = tmp_path / "fakepkg"
+    pkg.mkdir()
+    src = textwrap.dedent("""\
+        import torch
+
+        def work(x):
+            a = torch.zeros(3)                          # line 4: factory, no device
+            b = torch.arange(4, device=x.device)        # line 5: fine
+            c = torch.tensor(2.0)                       # line 6: 0-dim, mixes with any device: fine
+            d = torch.as_tensor(x, dtype=x.dtype)       # line 7: a tensor already: fine
+            e = torch.as_tensor([1.0, 2.0, 3.0, 4.0])   # line 8: factory, no device
+            f = x * c + b + d                           # line 9: fine (a CPU scalar mixes)
+            g = x + e                                   # line 10: mixed: raises on a GPU
+            h = (a * 2).sum()                           # line 11: fine: off the device only
+            v = x.sum().item()                          # line 12: host read-back
+            if (x > 0).any():                           # line 13: host read-back (bool)
+                x = x[x > 0]                            # line 14: boolean-mask indexing
+            k = x + e.to(x.device) + e.to(x)            # line 15: fine: moved to the device
+            m = x + x.cpu()                             # line 16: read-back, then mixed: it is on the CPU
+            o = torch.ones(4, device=m.cpu().device) + x   # line 17: read-back; mixed: made on the CPU's device
+            return a, f, g, h, v, k, m, o
+        """)
+    (pkg / "mod.py").write_text(src)
+    sys.path.insert(0, str(tmp_path))
+    try:
+        from fakepkg import mod
+        x = torch.ones(4)                # on "the device": it exists before the audit starts
+        audit = benchlib.device_audit(str(pkg))
+        with audit:
+            mod.work(x)
+            mod.work(x)
+    finally:
+        sys.path.remove(str(tmp_path))
+        sys.modules.pop("fakepkg.mod", None)
+        sys.modules.pop("fakepkg", None)
+    got = {(r["kind"], r["where"]): r["count"] for r in audit.table()}
+    assert got == {("factory", "fakepkg/mod.py:4"): 2, ("factory", "fakepkg/mod.py:8"): 2,
+                   ("mixed", "fakepkg/mod.py:10"): 2, ("sync", "fakepkg/mod.py:12"): 2,
+                   ("sync", "fakepkg/mod.py:13"): 2, ("sync", "fakepkg/mod.py:14"): 2,
+                   ("sync", "fakepkg/mod.py:16"): 2, ("mixed", "fakepkg/mod.py:16"): 2,
+                   ("sync", "fakepkg/mod.py:17"): 2, ("mixed", "fakepkg/mod.py:17"): 2}
