@@ -363,6 +363,17 @@ def independent_blocks(pattern: Tensor) -> list[tuple[list[int], list[int]]]:
     return sorted(groups.values(), key=lambda g: g[1][0])
 
 
+def _sparsity_pattern(A: Tensor) -> Tensor:
+    """``(n_q, n_m)`` bool: the entries of ``A (B, n_q, n_m)`` that are non-zero in some frame; the
+    largest ``|A|`` over the frames, reduced in A's memory order (a reduction over the leading
+    dim of a transposed view, the loss's moment arms, is several times slower)."""
+    if A.shape[0] == 0:
+        return torch.zeros(A.shape[1:], dtype=torch.bool, device=A.device)
+    if A.mT.is_contiguous():
+        return A.mT.abs().amax(0).mT > 0
+    return A.contiguous().abs().amax(0) > 0
+
+
 def _solve_blocks(A, tau, lower, upper, x0, **options):
     """:func:`_solve_flat` on each independent block of the frames ``(B, n_q, n_m)``
     (:func:`independent_blocks` of their common sparsity pattern); blocks of one shape are solved
@@ -370,7 +381,7 @@ def _solve_blocks(A, tau, lower, upper, x0, **options):
     not; measured on the gait2392 walk: ~13 % faster eagerly, and the compiled step's ~3× gain is
     on these small blocks). Same returns as :func:`_solve_flat`; ``iterations`` is the most any
     block of the frame took."""
-    blocks = independent_blocks((A != 0).any(0))
+    blocks = independent_blocks(_sparsity_pattern(A))
     if len(blocks) <= 1:
         return _solve_flat(A, tau, lower, upper, x0, **options)
     n_batch, n_q, n_m = A.shape
@@ -387,7 +398,8 @@ def _solve_blocks(A, tau, lower, upper, x0, **options):
         rows = torch.tensor([r for r, _ in group], device=A.device)              # (C, r)
         cols = torch.tensor([c for _, c in group], device=A.device)              # (C, k)
         C, k = cols.shape
-        sub_A = A[:, rows[:, :, None], cols[:, None, :]].flatten(0, 1)          # (B·C, r, k)
+        sub_A = torch.stack([A.index_select(1, r).index_select(2, c)
+                             for r, c in zip(rows, cols)], 1).flatten(0, 1)          # (B·C, r, k)
         sub = [t[:, idx].flatten(0, 1) for t, idx in ((tau, rows), (lower, cols), (upper, cols))]
         sub_x0 = None if x0 is None else x0[:, cols].flatten(0, 1)
         xs, lo, up, it, conv, viol = _solve_flat(sub_A, *sub, sub_x0, **options)
@@ -453,12 +465,11 @@ def _unit_box_problem(A, tau, lower, width):
     ``A f − τ = s (Â ξ − τ̂)`` with ``f = lower + width ∘ ξ``; the scale ``s`` (per frame) makes
     ``‖τ̂‖ ≤ 1`` and every column norm ``≤ 1``, so all tolerances are relative.
     """
-    A_hat = A * width.unsqueeze(-2)
     tau_hat = tau - _matvec(A, lower)
-    colnorm = _column_norms(A_hat)
+    colnorm = _column_norms(A) * width            # ‖a_j‖ w_j, without an A-sized temporary
     scale = torch.maximum(torch.linalg.vector_norm(tau_hat, dim=-1), colnorm.amax(dim=-1))
-    scale = scale.clamp_min(torch.finfo(A.dtype).tiny)
-    return A_hat / scale[:, None, None], tau_hat / scale[:, None], colnorm / scale[:, None]
+    scale = scale.clamp_min(torch.finfo(A.dtype).tiny).unsqueeze(-1)
+    return A * (width / scale).unsqueeze(-2), tau_hat / scale, colnorm / scale
 
 
 # Batched matrix–vector products as row vector × matrix: about twice as fast on CPU as the
@@ -505,24 +516,30 @@ def _interior_point(A, tau, dead, *, tol, max_iter, compiled=False):
     work = torch.arange(n_batch, device=A.device)
     A_w, tau_w = A, tau
     eye = torch.eye(n_q, dtype=A.dtype, device=A.device)
-    step = _compiled_ipm_step() if compiled else _ipm_step
+    # eagerly, Â of every step is written into one buffer (its rows 0..b): a fresh A-sized
+    # tensor per step costs as much again in page faults once A is large
+    step, scratch = (_compiled_ipm_step(), None) if compiled else (_ipm_step, torch.empty_like(A))
     for it in range(max_iter):
         if work.numel() == 0:
             break
-        xi, z, w, r, stalled, gap = step(A_w, tau_w, xi, z, w, r, gap, eye)
+        new_xi, new_z, new_w, r, ok, gap = step(A_w, tau_w, xi, z, w, r, gap, eye,
+                                                None if scratch is None else scratch[:work.numel()])
         objective = (r * r).sum(-1)
         zero = objective <= exact_tol
-        done = (gap <= tol * objective.clamp_min(tol)) | stalled | zero
+        done = (gap <= tol * objective.clamp_min(tol)) | ~ok | zero
         if it == max_iter - 1:
             done = torch.ones_like(done)
         if bool(done.any()):     # frames leaving the working batch keep their last iterate
             left = done.nonzero().squeeze(-1)
             out = work[left]
-            out_xi[out], out_z[out], out_w[out] = xi[left], z[left], w[left]
+            moved = ok[left].unsqueeze(-1)           # a stalled frame keeps the iterate it had
+            out_xi[out], out_z[out], out_w[out] = (torch.where(moved, a[left], b[left])
+                                                   for a, b in ((new_xi, xi), (new_z, z), (new_w, w)))
             exact[out], iterations[out] = zero[left], it + 1
             keep = (~done).nonzero().squeeze(-1)
-            work, xi, z, w, r, gap, A_w, tau_w = (t.index_select(0, keep)
-                                                 for t in (work, xi, z, w, r, gap, A_w, tau_w))
+            work, new_xi, new_z, new_w, r, gap, A_w, tau_w = (
+                t.index_select(0, keep) for t in (work, new_xi, new_z, new_w, r, gap, A_w, tau_w))
+        xi, z, w = new_xi, new_z, new_w
 
     near = math.sqrt(tol) / 2
     at_lo = ((out_z > out_xi) | (out_xi <= near)) & (out_xi < 0.5) & ~dead & ~exact[:, None]
@@ -543,67 +560,75 @@ def _compiled_ipm_step():
     return _COMPILED_STEP[0]
 
 
-def _ipm_step(A, tau, xi, z, w, r, gap, eye):
+def _ipm_step(A, tau, xi, z, w, r, gap, eye, scratch=None):
     """One predictor–corrector step from ``ξ, z, w`` with ``r = A ξ − τ`` and the duality gap
-    ``ξᵀz + (1−ξ)ᵀw`` (shape ``(b,)``); returns ξ, z, w, r and the gap at the new iterate, and
-    which frames stalled (kept unchanged).
+    ``ξᵀz + (1−ξ)ᵀw`` (shape ``(b,)``); returns the new ξ, z, w, and ``r``, the gap there, and
+    ``ok`` ``(b,)``: False where the step failed (failed factorisation, tiny step, non-finite
+    values), whose ξ, z, w the caller must not take (their ``r`` and gap stay the old ones).
+    ``scratch``: optional ``(b, n_q, n_m)`` buffer for ``Â`` (None: a new tensor).
 
     Newton system: ``(AᵀA + D) dξ = −Aᵀr + t`` with ``D = diag(z/ξ + w/(1−ξ))`` and ``t = 0``
     (predictor) or the shifted complementarity terms ``t = c_l/ξ − c_u/(1−ξ)`` (corrector,
     Mehrotra's second-order term in ``c``); the duals follow as ``dz = c_l/ξ − z − (z/ξ) dξ``,
     ``dw = c_u/(1−ξ) − w + (w/(1−ξ)) dξ``. Through Woodbury, with ``Â = A D⁻¹`` and the n_q × n_q
-    Cholesky factor of ``M = I + Â Aᵀ``: ``dξ = D⁻¹ t − Âᵀ M⁻¹ (r + Â t)`` — one ``Â`` and one
-    factorisation per step, ``Aᵀr`` is never formed, and no large terms cancel (the textbook
-    ``D⁻¹ rhs − D⁻¹Aᵀ M⁻¹ A D⁻¹ rhs`` subtracts two of size ``‖D⁻¹‖`` on the free muscles). ``D`` is floored at ``100 ε`` (a proximal term on the free muscles, whose ``D → 0``):
-    it keeps ``M`` numerically positive definite in float32 and costs only accuracy that the
-    active-set polish restores. Frames that cannot progress (failed factorisation, tiny step,
-    non-finite values) stay where they were.
+    Cholesky factor of ``M = I + Â Aᵀ``: ``dξ = D⁻¹ (t − Aᵀ M⁻¹ (r + Â t))`` — one factorisation
+    per step, ``Aᵀr`` is never formed, and no large terms cancel (the textbook
+    ``D⁻¹ rhs − D⁻¹Aᵀ M⁻¹ A D⁻¹ rhs`` subtracts two of size ``‖D⁻¹‖`` on the free muscles).
+    ``D`` is floored at ``100 ε`` (a proximal term on the free muscles, whose ``D → 0``): it
+    keeps ``M`` numerically positive definite in float32 and costs only accuracy that the
+    active-set polish restores.
     """
     n = 2 * xi.shape[-1]
     inv_lo, inv_up = xi.reciprocal(), (1 - xi).reciprocal()
     z_lo, w_up = z * inv_lo, w * inv_up
     d_inv = (z_lo + w_up + 100 * torch.finfo(xi.dtype).eps).reciprocal()
-    A_d = A * d_inv.unsqueeze(-2)
+    A_d = (A * d_inv.unsqueeze(-2) if scratch is None
+           else torch.mul(A, d_inv.unsqueeze(-2), out=scratch))
     chol, info = torch.linalg.cholesky_ex(torch.baddbmm(eye, A_d, A.mT))
 
-    def newton(u):             # dξ − D⁻¹ t = −Âᵀ M⁻¹ u for u = r + Â t
-        return -_rmatvec(A_d, torch.cholesky_solve(u.unsqueeze(-1), chol).squeeze(-1))
+    def newton(u):             # Aᵀ M⁻¹ u
+        return _rmatvec(A, torch.cholesky_solve(u.unsqueeze(-1), chol).squeeze(-1))
 
     mu = (gap / n).unsqueeze(-1)
-    # predictor (affine scaling)
-    dx = newton(r)
-    dz = -torch.addcmul(z, z_lo, dx)
-    dw = torch.addcmul(-w, w_up, dx)
-    alpha = _step_to_boundary(inv_lo, inv_up, z, w, dx, dz, dw).clamp_max(1.0)
+    neg_z, neg_w = -z, -w
+    # predictor (affine scaling); its dual ratios dz/z = −1 − dξ/ξ, dw/w = −1 + dξ/(1−ξ)
+    dx = -d_inv * newton(r)
+    p, q = dx * inv_lo, dx * inv_up
+    dz = torch.addcmul(neg_z, z, p, value=-1)
+    dw = torch.addcmul(neg_w, w, q)
+    alpha = _step_to_boundary(p, q).clamp_max(1.0)
     # μ after the affine step: (1 − α) gap + α² Σ dξ (dz − dw), from the linearised complementarity
     mu_aff = ((1 - alpha) * gap.unsqueeze(-1) + alpha * alpha * (dx * (dz - dw)).sum(-1, keepdim=True)) / n
-    sigma = (mu_aff / mu).clamp(0.0, 1.0) ** 3
+    sigma_mu = (mu_aff / mu).clamp(0.0, 1.0) ** 3 * mu
     # corrector with Mehrotra's second-order term
-    t_lo = (sigma * mu - dx * dz) * inv_lo
-    t_up = (sigma * mu + dx * dw) * inv_up
+    t_lo = torch.addcmul(sigma_mu * inv_lo, p, dz, value=-1)     # (σμ − dξ dz) / ξ
+    t_up = torch.addcmul(sigma_mu * inv_up, q, dw)               # (σμ + dξ dw) / (1 − ξ)
     t = t_lo - t_up
-    dx = torch.addcmul(newton(r + _matvec(A_d, t)), d_inv, t)
-    dz = torch.addcmul(t_lo - z, z_lo, dx, value=-1)
-    dw = torch.addcmul(t_up - w, w_up, dx)
-    alpha = (0.99 * _step_to_boundary(inv_lo, inv_up, z, w, dx, dz, dw)).clamp_max(1.0)
-    new = (torch.addcmul(xi, alpha, dx), torch.addcmul(z, alpha, dz), torch.addcmul(w, alpha, dw))
-    lo, hi = torch.aminmax(new[0], dim=-1)          # NaN propagates: fails both tests
-    ok = (info == 0) & (alpha.squeeze(-1) > 1e-8) & (lo > 0) & (hi < 1)
-    ok = ok & torch.isfinite(new[1].sum(-1) + new[2].sum(-1))
-    keep = ok.unsqueeze(-1)
-    xi, z, w = (torch.where(keep, a, b) for a, b in zip(new, (xi, z, w)))
-    r = torch.where(keep, _matvec(A, xi) - tau, r)
-    gap = torch.addcmul(w, xi, z - w).sum(-1)
-    return xi, z, w, r, ~ok, gap
+    dx = d_inv * (t - newton(r + _matvec(A, d_inv * t)))
+    dz = torch.addcmul(t_lo + neg_z, z_lo, dx, value=-1)
+    dw = torch.addcmul(t_up + neg_w, w_up, dx)
+    alpha = (0.99 * _step_to_boundary(dx * inv_lo, dx * inv_up, dz / z, dw / w)).clamp_max(1.0)
+    xi, z, w = torch.addcmul(xi, alpha, dx), torch.addcmul(z, alpha, dz), torch.addcmul(w, alpha, dw)
+    # NaN fails both bounds' tests
+    ok = (info == 0) & (alpha.squeeze(-1) > 1e-8) & (xi.amin(-1) > 0) & (xi.amax(-1) < 1)
+    ok = ok & torch.isfinite(z.sum(-1) + w.sum(-1))
+    r = torch.where(ok.unsqueeze(-1), _matvec(A, xi) - tau, r)
+    gap = torch.where(ok, torch.addcmul(w, xi, z - w).sum(-1), gap)
+    return xi, z, w, r, ok, gap
 
 
-def _step_to_boundary(inv_lo, inv_up, z, w, dx, dz, dw):
+def _step_to_boundary(p, q, dz_z=None, dw_w=None):
     """Largest α (per frame, shape ``(b, 1)``) keeping ξ+αdξ ∈ [0,1] and z+αdz, w+αdw ≥ 0, from
-    the slacks' reciprocals ``1/ξ``, ``1/(1−ξ)``: ``1 / max(0, max_j dξ_j/(1−ξ_j), max_j −dξ_j/ξ_j,
-    max_j −dz_j/z_j, max_j −dw_j/w_j)`` (``inf`` where nothing blocks)."""
-    rate = torch.stack([(dx * inv_up).amax(-1), -(dx * inv_lo).amin(-1),
-                        -(dz / z).amin(-1), -(dw / w).amin(-1)], -1).amax(-1, keepdim=True)
-    return rate.clamp_min(0.0).reciprocal()
+    ``p = dξ/ξ``, ``q = dξ/(1−ξ)`` and the duals' ``dz/z``, ``dw/w`` (default the affine step's,
+    ``−1 − p`` and ``−1 + q``): ``1 / max(0, max q, −min p, −min dz/z, −min dw/w)`` (``inf``
+    where nothing blocks)."""
+    p_min, p_max, q_min, q_max = p.amin(-1), p.amax(-1), q.amin(-1), q.amax(-1)
+    if dz_z is None:
+        dual = torch.maximum(1 + p_max, 1 - q_min)
+    else:
+        dual = torch.maximum(-dz_z.amin(-1), -dw_w.amin(-1))
+    rate = torch.maximum(torch.maximum(q_max, -p_min), dual)
+    return rate.clamp_min(0.0).reciprocal().unsqueeze(-1)
 
 
 # --------------------------------------------------------------------------------------------
@@ -775,6 +800,7 @@ class _BoxLSQFunction(torch.autograd.Function):
         grad_x = 2.0 * _rmatvec(A, residual)
         lower_attr, upper_attr = _attribute_bounds(at_lower, at_upper, grad_x)
         ctx.save_for_backward(A, x, residual, grad_x, lower_attr, upper_attr)
+        ctx.face = None
         ctx.set_materialize_grads(False)
         return x, residual, value
 
@@ -794,8 +820,10 @@ class _BoxLSQFunction(torch.autograd.Function):
             g_bound = g_bound + c * grad_x
 
         if g_residual is not None or g_x is not None:  # implicit differentiation on the face
+            if ctx.face is None:     # kept for further backward passes through the same graph
+                ctx.face = _face_operators(A, ~bound)    # (one per residual column, as in Gauss–Newton)
+            proj, pinv_T, pinv = ctx.face
             free = ~bound
-            proj, pinv_T, pinv = _face_operators(A, free)
             w_r = torch.zeros_like(r) if g_residual is None else g_residual
             v_x = torch.zeros_like(x) if g_x is None else g_x
             v_free = torch.where(free, v_x, 0.0)
