@@ -7,6 +7,8 @@ through IK inside the run.
 - inputs checked before any work, naming the key, file and element: missing files (all at once),
   a file that is not an IK setup, IK marker tasks the trial lacks (before the model loads), or
   the model lacks (before IK), a window outside the trial, an IK setup naming no marker file;
+- frames with no marker seen: a short gap interpolated (its neighbours as without it), a long one
+  refused naming its frames;
 - the Rajagopal walk from its markers through the installed ``torchmsk`` (a 0.2 s window, two
   Adam steps): ``ik.mot`` holds the coordinates ``torchmsk ik`` writes for the same model, setup
   and frames (equal), its marker error is at OpenSim 4.6's IK level on the same frames (OpenSim's
@@ -255,3 +257,30 @@ def test_gait2392_from_markers_with_scale_setup(data_root, tmp_path):
               ",".join(f"{t:.6f}" for t in report["ik"]["time_range"]), "--out", str(alone))
     _assert_same_motion(run / "ik.mot", alone)
     assert report["ik"]["markers"].endswith("subject01_walk1.trc")
+
+
+def test_frames_without_markers(data_env, tmp_path):
+    """Frames with no marker seen: a short gap is interpolated (as ``torchmsk ik --undetermined
+    interpolate``; counted in the report) and its neighbours solved as without it; a gap longer
+    than 10 frames is a MotionError naming its frames."""
+    from torchmsk.io.trc import MarkerData, read_trc, write_trc
+    from torchmsk.pipeline.problem import load_problem
+    data = read_trc(data_env / MARKERS["markers"])
+    cfg = {"motion": {**MARKERS, "start": 1.0, "end": 1.2, "lowpass": None}}
+    whole = load_problem(cfg)
+
+    def with_gap(lo, hi, name):
+        xyz = data.xyz.copy()
+        xyz[(data.time > lo) & (data.time < hi)] = np.nan
+        path = tmp_path / name
+        write_trc(path, MarkerData(data.time, data.names, xyz, data.rate))
+        return str(path)
+    gap = load_problem({"motion": {**cfg["motion"], "markers": with_gap(1.07, 1.11, "gap.trc")}})
+    ik = gap.sources["ik"]
+    assert ik["status"]["interpolated"] == 2 and ik["status"]["solved"] == ik["frames"] - 2
+    assert np.isfinite(gap.q.numpy()).all()
+    solved = (np.abs(gap.times - 1.08) > 0.02) & (np.abs(gap.times - 1.1) > 0.02)
+    assert float((gap.q - whole.q)[solved].abs().max()) < 1e-3     # rad / m: the same minimum
+    with pytest.raises(MotionError, match=r"long_gap.trc: IK cannot determine the pose in frames 2-14 "
+                                          r"\(t=1.033-1.233 s\)"):
+        load_problem({"motion": {**cfg["motion"], "end": 1.4, "markers": with_gap(1.02, 1.24, "long_gap.trc")}})

@@ -311,12 +311,14 @@ def build_model(cfg: RunConfig, files: dict[str, str], dtype: torch.dtype, run_d
 
 def solve_marker_motion(model, markers: MarkerMotion):
     """Inverse kinematics of a marker motion on the run's model, as ``torchmsk ik --setup``
-    solves it (:func:`~torchmsk.optim.ik.run_ik`, its defaults), refusing frames the visible
-    markers cannot determine. Returns the :class:`~torchmsk.optim.ik.IKResult`.
+    solves it (:func:`~torchmsk.optim.ik.run_ik`, its defaults); frames the visible markers cannot
+    determine are interpolated over gaps of up to 10 frames (``torchmsk ik --undetermined
+    interpolate``: counted in the report, with a warning), longer gaps refused. Returns the
+    :class:`~torchmsk.optim.ik.IKResult`.
 
     Raises:
         ModelError naming the IK setup and the markers / coordinates the model lacks (before the
-        solve).
+        solve); MotionError naming the frames no marker data determine.
     """
     from ..io.ik_setup import check_against_model
     from ..optim.ik import run_ik
@@ -325,7 +327,18 @@ def solve_marker_motion(model, markers: MarkerMotion):
         check_against_model(setup, model)
     result = run_ik(model, markers.data, setup.marker_weights if setup else None,
                     setup.coordinate_tasks if setup else (), coordinate_data=markers.coordinates,
-                    time_range=markers.time_range, undetermined="error")
+                    time_range=markers.time_range, undetermined="interpolate")
+    from ..optim.ik.determinacy import describe_frames
+    time = np.asarray(result.time, float)
+    left = np.nonzero(~np.isfinite(result.q.detach().cpu().numpy()).all(-1))[0]
+    if len(left):
+        raise MotionError(f"{markers.data.file}: IK cannot determine the pose in {describe_frames(left, time)} "
+                          f"(too few visible markers, gaps longer than 10 frames); choose motion.start / "
+                          f"motion.end around them")
+    filled = np.nonzero(result.status == "interpolated")[0]
+    if len(filled):
+        log.warning("IK of %s: %s interpolated (too few visible markers to determine the pose)",
+                    markers.data.file, describe_frames(filled, time))
     s = result.summary()
     log.info("IK of %s: %d frames, marker error RMS %.1f mm mean, max %.1f mm", markers.data.file, s["frames"],
              1e3 * s["rms_mean"], 1e3 * s["max"])
