@@ -229,3 +229,41 @@ def test_heading_stays_continuous_past_180(walk):
     qr = JointsToModel(model)(model_joints(model, qt))
     assert torch.diff(qr[:, k]).abs().max() < math.radians(5)
     assert (qr[:, k] - qt[:, k]).abs().max() < math.radians(0.5)
+
+
+def test_scale_to_bone_lengths(walk, data_root):
+    """scale='bones' on joints made by the FK of the model scaled by OpenSim's rules
+    (torchmsk.optim.scale.scale_model: a factor per segment, 0.9-1.2; the virtual markers scale
+    with their bodies, as OpenSim's markers do): the segment factors recovered within 1 %; the
+    hip/knee/ankle coordinates within 2° RMS (the fixed body misses them by ~6°); the scaled map
+    reproduces the scaled model's joints exactly at the true factors; gradcheck through it (the
+    factors' dependence on the joints included)."""
+    from torchmsk.adapters.joints import SEGMENTS, JointMap, _combine
+    from torchmsk.optim.scale import scale_model
+    model, q, _ = walk
+    truth = {"pelvis": 1.1, "thigh_r": 0.9, "shank_r": 1.05, "foot_r": 1.2, "thigh_l": 0.93,
+             "shank_l": 1.07, "foot_l": 0.95, "trunk": 1.15}
+    bodies = {b: truth[s] for s, (_, _, bs) in SEGMENTS.items() if s in truth for b in bs if b in model.body_names}
+    scaled = scale_model(model, {b: (v, v, v) for b, v in bodies.items()})
+    ik = JointsToModel(model, scale="bones")
+    assert sorted(ik.segments) == sorted(truth)
+    jm = ik.jmap
+    grow = torch.tensor([bodies.get(model.body_names[int(b)], 1.0) for b in jm.body], dtype=q.dtype)
+    j = model_joints(scaled, q, jmap=JointMap(jm.body, jm.local * grow[:, None], jm.weight))
+    s = ik.scale_factors(j)
+    expected = torch.tensor([truth[k] for k in ik.segments], dtype=q.dtype)
+    assert ((s - expected).abs() / expected).max() < 0.01, s
+    C = ik._weights_map(expected.expand(len(q), -1))
+    _, xb, _ = model.point_kinematics(q, ik._body, ik._local)
+    assert (_combine(C, xb) - j).abs().max() < 1e-10
+    names = model.coordinate_names
+    idx = [names.index(f"{c}_{sd}") for sd in "rl" for c in ("hip_flexion", "hip_adduction", "hip_rotation",
+                                                            "knee_angle", "ankle_angle")]
+    rms = lambda qr: torch.rad2deg(qr[:, idx] - q[:, idx]).pow(2).mean().sqrt()
+    assert rms(ik(j)) < 2.0 and rms(JointsToModel(model)(j)) > 4.0
+    x = (j[30:33] + 0.005 * torch.randn(j[30:33].shape, generator=torch.Generator().manual_seed(6),
+                                        dtype=j.dtype)).requires_grad_()
+    tight = JointsToModel(model, iterations=200, tol=1e-13, scale="bones")
+    assert torch.autograd.gradcheck(tight, (x,), eps=1e-6, atol=1e-5, rtol=1e-4, fast_mode=True)
+    with pytest.raises(ConfigError, match="scale must be"):
+        JointsToModel(model, scale="height")

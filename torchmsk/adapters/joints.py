@@ -152,6 +152,89 @@ PRIOR = 1e-6
 ROOT = ("pelvis_tilt", "pelvis_list", "pelvis_rotation", "pelvis_tx", "pelvis_ty", "pelvis_tz")
 
 
+# segments of the SMPL-22 joints: the joint pair whose distance measures each, and the model bodies
+# it scales (bodies a model lacks are skipped; gait2392's arms are torso points: no arm segments)
+SEGMENTS = {
+    "pelvis": ("left_hip", "right_hip", ("pelvis",)),
+    "thigh_r": ("right_hip", "right_knee", ("femur_r",)), "thigh_l": ("left_hip", "left_knee", ("femur_l",)),
+    "shank_r": ("right_knee", "right_ankle", ("tibia_r", "patella_r")),
+    "shank_l": ("left_knee", "left_ankle", ("tibia_l", "patella_l")),
+    "foot_r": ("right_ankle", "right_foot", ("talus_r", "calcn_r", "toes_r")),
+    "foot_l": ("left_ankle", "left_foot", ("talus_l", "calcn_l", "toes_l")),
+    "trunk": ("spine1", "neck", ("torso",)),
+    "upper_arm_r": ("right_shoulder", "right_elbow", ("humerus_r",)),
+    "upper_arm_l": ("left_shoulder", "left_elbow", ("humerus_l",)),
+    "forearm_r": ("right_elbow", "right_wrist", ("ulna_r", "radius_r", "hand_r")),
+    "forearm_l": ("left_elbow", "left_wrist", ("ulna_l", "radius_l", "hand_l")),
+}
+
+
+def _scaled_points(model, jmap: JointMap, body: list[int], local: list[torch.Tensor], C: torch.Tensor,
+                   segments: list[str]):
+    """Joints of a model whose bodies are scaled uniformly, segment by segment, as linear
+    combinations of points of the unscaled model: ``K (J, P', 1 + S)`` with the joints
+    ``x(s) = (K @ [1, s]) · p`` for the unscaled positions ``p (P', 3)`` of the fit points
+    (``body``, ``local``, extended in place by the body origins and joint centres the chains
+    pass). OpenSim's ``Model::scale`` with one factor per body: a joint's parent offset and
+    translation scale by the parent body's factor, its child offset by the child's, a body's
+    points by its own, so each body origin is its parent's plus the scaled parent-side and
+    child-side legs, and these legs are differences of unscaled points."""
+    names = model.body_names
+    factor = {b: 1 + k for k, s in enumerate(segments) for b in SEGMENTS[s][2]}   # column of [1, s]
+    S = len(segments)
+    nodes: dict[tuple, int] = {}
+
+    def node(b: int, x) -> int:
+        key = (b,) + tuple(round(float(v), 12) for v in x)
+        if key not in nodes:
+            for k in range(len(body)):
+                if body[k] == b and torch.allclose(local[k], torch.as_tensor(x, dtype=local[k].dtype)):
+                    nodes[key] = k
+                    break
+            else:
+                nodes[key] = len(body)
+                body.append(b)
+                local.append(torch.as_tensor(x, dtype=C.dtype, device=C.device))
+        return nodes[key]
+
+    joint_of = {j.child.body: j for j in model.spec.joints}
+    cache: dict[int, dict] = {}
+
+    def origin(b: int) -> dict:
+        """The scaled origin of body b: {(node, column): coefficient}."""
+        if b in cache:
+            return cache[b]
+        jt = joint_of[names[b]]
+        o = {(node(b, (0.0, 0.0, 0.0)), 0): 1.0}
+        if jt.parent.body != "ground":
+            par = names.index(jt.parent.body)
+            centre = node(b, jt.child.p)                          # the joint centre, fixed on b
+            o = dict(origin(par))
+            fp, fb = factor.get(names[par], 0), factor.get(names[b], 0)
+            for key, c in (((centre, fp), 1.0), ((node(par, (0.0, 0.0, 0.0)), fp), -1.0),
+                           ((node(b, (0.0, 0.0, 0.0)), fb), 1.0), ((centre, fb), -1.0)):
+                o[key] = o.get(key, 0.0) + c
+        cache[b] = o
+        return o
+
+    terms = []
+    P = C.shape[1]
+    for j in range(C.shape[0]):
+        b = int(jmap.body[j])
+        t = dict(origin(b))
+        fb, ob = factor.get(names[b], 0), node(b, (0.0, 0.0, 0.0))
+        for k in range(P):
+            if C[j, k] != 0:
+                t[(k, fb)] = t.get((k, fb), 0.0) + float(C[j, k])
+        t[(ob, fb)] = t.get((ob, fb), 0.0) - 1.0
+        terms.append(t)
+    K = torch.zeros(C.shape[0], len(body), 1 + S, dtype=C.dtype, device=C.device)
+    for j, t in enumerate(terms):
+        for (n_, col), c in t.items():
+            K[j, n_, col] += c
+    return K
+
+
 def _fit_points(jmap: JointMap) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The points the IK evaluates, ``body (P,)`` and ``local (P, 3)``, and the affine map
     ``C (J, P)`` from them to the joints. A point's position and Jacobian are affine in its
@@ -213,11 +296,22 @@ def _pcg(apply_A, b: torch.Tensor, L: torch.Tensor, u: torch.Tensor, rtol: float
     return u, met
 
 
+def _combine(C: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+    """Joints ``(N, J, 3)`` from fit points ``p (N, P, 3)`` by ``C (J, P)`` or per frame ``(N, J, P)``."""
+    return torch.einsum("jp,npc->njc" if C.dim() == 2 else "njp,npc->njc", C, p)
+
+
+def _spread(C: torch.Tensor, r: torch.Tensor) -> torch.Tensor:
+    """Cᵀ r: joint vectors ``r (N, J, 3)`` onto the fit points ``(N, P, 3)``."""
+    return torch.einsum("jp,njc->npc" if C.dim() == 2 else "njp,njc->npc", C, r)
+
+
 class _ImplicitIK(torch.autograd.Function):
     """q*(x) = argmin_q E(q, x), E = ½ Σ_m w_m ‖f_m(q) − x_m‖² + ½ Σ_k λ_k (q_k − q0_k)², with
     the gradient of the implicit function theorem: at the solution ∇_q E = 0, so
     dq*/dx = H⁻¹ Jᵀ W (H = ∇²_q E; coordinates at a range limit, locked or coupled are held:
-    their rows are dropped). ``x (N, J, 3)`` holds motions of ``lengths`` frames one after the other.
+    their rows are dropped). ``x (N, J, 3)`` holds motions of ``lengths`` frames one after the other;
+    ``s (N, S)`` (or None) each frame's segment scale factors, whose gradient is −(∂∇E/∂s)ᵀ H⁻¹ v.
 
     With ``hessian="exact"`` H⁻¹ v is solved by conjugate gradients on exact Hessian–vector
     products (one backward pass through ∇_q E each, by automatic differentiation), preconditioned
@@ -226,17 +320,18 @@ class _ImplicitIK(torch.autograd.Function):
     where H is not positive definite (not at a minimum) get the dense H instead."""
 
     @staticmethod
-    def forward(ctx, x, ik, lengths):
+    def forward(ctx, x, s, ik, lengths):
         with torch.no_grad():
-            q, held = ik._solve(x, lengths)
+            q, held = ik._solve(x, lengths, ik._weights_map(s))
         ctx.ik = ik
-        ctx.save_for_backward(x, q, held)
+        ctx.save_for_backward(x, s, q, held)
         return q
 
     @staticmethod
     def backward(ctx, grad_q):
-        x, q, held = ctx.saved_tensors
+        x, s, q, held = ctx.saved_tensors
         ik = ctx.ik
+        C = ik._weights_map(s)
         n = q.shape[-1]
         eye = torch.eye(n, dtype=q.dtype, device=q.device)
         free = ~held
@@ -244,13 +339,13 @@ class _ImplicitIK(torch.autograd.Function):
         b = torch.where(free, grad_q, torch.zeros_like(grad_q))
         with torch.no_grad():
             _, xb, Jb = ik.model.point_kinematics(q, ik._body, ik._local)
-            Hgn = torch.where(pair, ik._normal(q, xb, Jb, x)[2], eye.expand(len(q), n, n))
+            Hgn = torch.where(pair, ik._normal(q, xb, Jb, x, C)[2], eye.expand(len(q), n, n))
             L = torch.linalg.cholesky(Hgn)
             u = torch.cholesky_solve(b[..., None], L)[..., 0]
         if ik.hessian == "exact":
             with torch.enable_grad():
                 qv = q.detach().requires_grad_()
-                g = ik._gradient(qv, x.detach())                               # (N, n_q)
+                g = ik._gradient(qv, x.detach(), C)                            # (N, n_q)
 
                 def apply_H(v):
                     v = torch.where(free, v, torch.zeros_like(v))
@@ -260,12 +355,19 @@ class _ImplicitIK(torch.autograd.Function):
                 u, met = _pcg(apply_H, b, L, u, rtol, 2 * n)
             if not bool(met.all()):
                 bad = (~met).nonzero().squeeze(-1)
-                H = torch.where(pair[bad], ik._hessian(q[bad], x[bad]), eye.expand(len(bad), n, n))
+                H = torch.where(pair[bad], ik._hessian(q[bad], x[bad], C if C.dim() == 2 else C[bad]),
+                                eye.expand(len(bad), n, n))
                 u = u.index_copy(0, bad, torch.linalg.solve(H, b[bad]))
         with torch.no_grad():
-            Ju = torch.einsum("npci,ni->npc", Jb, u)
-            grad_x = ik.w[:, None] * torch.einsum("jp,npc->njc", ik._C, Ju)
-        return grad_x, None, None
+            grad_x = ik.w[:, None] * _combine(C, torch.einsum("npci,ni->npc", Jb, u))
+        grad_s = None
+        if s is not None and ctx.needs_input_grad[1]:
+            with torch.enable_grad():
+                sv = s.detach().requires_grad_()
+                r = _combine(ik._weights_map(sv), xb) - x
+                g = torch.einsum("npci,npc->ni", Jb, _spread(ik._weights_map(sv) * ik.w[:, None], r))
+                grad_s, = torch.autograd.grad(g, sv, -u)
+        return grad_x, grad_s, None, None
 
 
 class JointsToModel(nn.Module):
@@ -288,7 +390,7 @@ class JointsToModel(nn.Module):
 
     Args:
         model: a Delp-family :class:`torchmsk.Model` (gait2392, Rajagopal2016), the body the
-            joints are fitted to (no scaling to each sample's bone lengths).
+            joints are fitted to.
         skeleton: the joints' skeleton (``"smpl22"``).
         up: the joints' up axis, ``"y"`` (HumanML3D) or ``"z"``; checked against the data
             (:func:`check_up`).
@@ -301,11 +403,18 @@ class JointsToModel(nn.Module):
             gradient of the usual GN formula, exact only where the joints are fitted with zero
             residual: 3 % off on the model's own FK joints, 88 % off on joints 2 cm away from any
             pose of the body).
+        scale: ``"fixed"`` (default): the model's body as it is; ``"bones"``: the model scaled
+            to each motion's bone lengths — one factor per segment (:data:`SEGMENTS`: pelvis
+            width, thighs, shanks, feet, trunk, arms where the model has them) from
+            :meth:`scale_factors`, applied as OpenSim's ``Model::scale`` applies uniform body
+            factors (joint offsets and translations, body-fixed points; :func:`_scaled_points`).
+            The coordinates are those of the scaled body (its pelvis translations in metres of
+            the data); the gradient includes the factors' dependence on the joints.
     """
 
     def __init__(self, model, skeleton: str = "smpl22", up: str = "y", fps: float = 20.0, *,
                  iterations: int = 60, tol: float | None = None, stride: int = 8,
-                 hessian: str = "exact"):
+                 hessian: str = "exact", scale: str = "fixed"):
         super().__init__()
         self.skeleton = get_skeleton(skeleton) if isinstance(skeleton, str) else skeleton
         to_y_up(torch.zeros(3), up)                         # validates up
@@ -322,6 +431,23 @@ class JointsToModel(nn.Module):
         self.iterations, self.tol = int(iterations), float(tol)
         self.jmap = joint_map(model, self.skeleton)
         self._body, self._local, self._C = _fit_points(self.jmap)
+        if scale not in ("fixed", "bones"):
+            raise ConfigError(f"scale must be 'fixed' (the model's body) or 'bones' (each sample's bone "
+                              f"lengths), got {scale!r}")
+        self.scale = scale
+        self.segments: list[str] = []
+        if scale == "bones":
+            sk = self.skeleton.names
+            self.segments = [k for k, (a, b, bodies) in SEGMENTS.items()
+                             if a in sk and b in sk and any(n in model.body_names for n in bodies)
+                             and all(self.jmap.weight[sk.index(j)] > 0 for j in (a, b))]
+            body, local = self._body.tolist(), list(self._local)
+            self._K = _scaled_points(model, self.jmap, body, local, self._C, self.segments)
+            self._body, self._local = torch.tensor(body, device=model.device), torch.stack(local)
+            ref = model_joints(model, model.default_pose()[None], jmap=self.jmap)[0]
+            self._pairs = torch.tensor([[sk.index(SEGMENTS[k][0]), sk.index(SEGMENTS[k][1])]
+                                        for k in self.segments], device=model.device)
+            self._lengths = (ref[self._pairs[:, 0]] - ref[self._pairs[:, 1]]).norm(dim=-1)   # (S,)
         names = list(model.coordinate_names)
         missing = [c for c in ROOT if c not in names]
         if missing:
@@ -330,8 +456,6 @@ class JointsToModel(nn.Module):
         self._root = [names.index(c) for c in ROOT]
         dt, dev = model.dtype, model.device
         self.w = self.jmap.weight / self.jmap.weight.sum()
-        self._Cw = self._C * self.w[:, None]                        # W C   (J, P)
-        self._M = self._C.T @ self._Cw                              # Cᵀ W C (P, P)
         lam = torch.tensor([0.0 if c in ROOT else PRIOR_UNOBSERVED if c.startswith(UNOBSERVED)
                             else PRIOR_WEAK if c.startswith(WEAK) else PRIOR
                             for c in names], dtype=dt, device=dev)
@@ -360,34 +484,53 @@ class JointsToModel(nn.Module):
         q[:, [tx, ty, tz]] = x[:, pelvis] - p[:, pelvis]
         return q
 
-    def _normal(self, q, xb, Jb, x):
+    def scale_factors(self, joints: torch.Tensor) -> torch.Tensor:
+        """Each motion's segment scale factors ``(..., S)`` (order :attr:`segments`) from joints
+        ``(..., T, J, 3)`` (Y up): the median over frames of each segment's length (its joint pair
+        of :data:`SEGMENTS`) over the model's at the default pose. Needs ``scale="bones"``."""
+        if self.scale != "bones":
+            raise ConfigError("scale_factors needs JointsToModel(..., scale='bones')")
+        d = (joints[..., self._pairs[:, 0], :] - joints[..., self._pairs[:, 1], :]).norm(dim=-1)  # (..., T, S)
+        return d.median(-2).values / self._lengths
+
+    def _weights_map(self, s: torch.Tensor | None) -> torch.Tensor:
+        """The joints from the fit points: ``C (J, P)``, or per frame ``(N, J, P')`` for segment
+        factors ``s (N, S)`` (:func:`_scaled_points`)."""
+        if s is None:
+            return self._C
+        return torch.einsum("jpk,nk->njp", self._K, torch.cat([torch.ones_like(s[:, :1]), s], -1))
+
+    def _normal(self, q, xb, Jb, x, C):
         """E ``(N,)``, ∇E ``(N, n_q)`` and the Gauss–Newton matrix JᵀWJ + Λ ``(N, n_q, n_q)`` from
-        the fit points ``xb (N, P, 3)`` and their Jacobians ``Jb (N, P, 3, n_q)``."""
-        r = torch.einsum("jp,npc->njc", self._C, xb) - x                       # (N, J, 3)
+        the fit points ``xb (N, P, 3)``, their Jacobians ``Jb (N, P, 3, n_q)`` and the map ``C``."""
+        r = _combine(C, xb) - x                                                 # (N, J, 3)
         dq = q - self.q0
         E = 0.5 * ((r * r).sum(-1) * self.w).sum(-1) + 0.5 * (self.lam * dq * dq).sum(-1)
-        g = torch.einsum("npci,npc->ni", Jb, torch.einsum("jp,njc->npc", self._Cw, r)) + self.lam * dq
-        H = torch.einsum("npci,npck->nik", Jb, torch.einsum("pd,ndck->npck", self._M, Jb)) \
-            + torch.diag(self.lam)
+        Cw = C * self.w[:, None]
+        g = torch.einsum("npci,npc->ni", Jb, _spread(Cw, r)) + self.lam * dq
+        if C.dim() == 2:
+            JM = torch.einsum("pd,ndck->npck", C.T @ Cw, Jb)
+        else:
+            JM = torch.einsum("npd,ndck->npck", C.transpose(-1, -2) @ Cw, Jb)
+        H = torch.einsum("npci,npck->nik", Jb, JM) + torch.diag(self.lam)
         return E, g, H
 
-    def _gradient(self, q: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    def _gradient(self, q: torch.Tensor, x: torch.Tensor, C: torch.Tensor) -> torch.Tensor:
         """∇_q E ``(N, n_q)`` (differentiable in q: the backward's Hessian)."""
         _, xb, Jb = self.model.point_kinematics(q, self._body, self._local)
-        r = torch.einsum("jp,npc->njc", self._C, xb) - x
-        return torch.einsum("npci,npc->ni", Jb, torch.einsum("jp,njc->npc", self._Cw, r)) \
-            + self.lam * (q - self.q0)
+        r = _combine(C, xb) - x
+        return torch.einsum("npci,npc->ni", Jb, _spread(C * self.w[:, None], r)) + self.lam * (q - self.q0)
 
-    def _hessian(self, q: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    def _hessian(self, q: torch.Tensor, x: torch.Tensor, C: torch.Tensor) -> torch.Tensor:
         """The exact ∇²_q E ``(N, n_q, n_q)``, one backward pass per column."""
         n = q.shape[-1]
         with torch.enable_grad():
             qv = q.detach().requires_grad_()
-            g = self._gradient(qv, x.detach())
+            g = self._gradient(qv, x.detach(), C)
             return torch.stack([torch.autograd.grad(g[:, i].sum(), qv, retain_graph=i < n - 1)[0]
                                 for i in range(n)], -2)
 
-    def _lm(self, q: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    def _lm(self, q: torch.Tensor, x: torch.Tensor, C: torch.Tensor) -> torch.Tensor:
         """Levenberg–Marquardt from ``q (N, n_q)`` on joints ``x (N, J, 3)``; frames iterate until
         their own step is below ``tol`` (the others stop being computed): ``(N, n_q)``."""
         pk, body, local = self.model.point_kinematics, self._body, self._local
@@ -398,7 +541,7 @@ class JointsToModel(nn.Module):
         qa, xa = q, x
         mu = torch.full((len(q),), 1e-3, dtype=q.dtype, device=q.device)
         prev = torch.zeros_like(q)                                       # the last accepted GN step
-        E, g, H = self._normal(qa, *pk(qa, body, local)[1:], xa)
+        E, g, H = self._normal(qa, *pk(qa, body, local)[1:], xa, C)
         for _ in range(self.iterations):
             at_lo, at_hi = (qa <= self.lo) & (g > 0), (qa >= self.hi) & (g < 0)
             act = free[None] & ~at_lo & ~at_hi
@@ -411,7 +554,7 @@ class JointsToModel(nn.Module):
             rho = (step * prev).sum(-1) / (prev * prev).sum(-1).clamp_min(torch.finfo(q.dtype).tiny)
             rho = torch.where((rho > 0) & (rho < 0.9), rho, torch.zeros_like(rho))
             q_new = torch.maximum(torch.minimum(qa + step / (1 - rho[:, None]), self.hi), self.lo)
-            E_new, g_new, H_new = self._normal(q_new, *pk(q_new, body, local)[1:], xa)
+            E_new, g_new, H_new = self._normal(q_new, *pk(q_new, body, local)[1:], xa, C)
             ok = E_new <= E * (1 + 1e-12)          # round-off: E stops resolving steps below ~1e-8
             prev = torch.where(ok[:, None], step, torch.zeros_like(step))
             qa = torch.where(ok[:, None], q_new, qa)
@@ -426,9 +569,11 @@ class JointsToModel(nn.Module):
             if not bool(moving.all()):
                 keep = moving.nonzero().squeeze(-1)
                 idx, qa, xa, g, H, E, mu, prev = (t.index_select(0, keep) for t in (idx, qa, xa, g, H, E, mu, prev))
+                C = C if C.dim() == 2 else C.index_select(0, keep)
         return q
 
-    def _solve(self, x: torch.Tensor, lengths: tuple[int, ...]) -> tuple[torch.Tensor, torch.Tensor]:
+    def _solve(self, x: torch.Tensor, lengths: tuple[int, ...], C: torch.Tensor
+               ) -> tuple[torch.Tensor, torch.Tensor]:
         """Minimisers ``(N, n_q)`` for joints ``x (N, J, 3)`` — motions of ``lengths`` frames one
         after the other — and the held mask ``(N, n_q)``: every ``stride``-th frame of each motion
         (and its last) from the default pose, then the frames at half that spacing from those
@@ -440,7 +585,8 @@ class JointsToModel(nn.Module):
         frames = [torch.arange(T, device=dev) for T in lengths]
         rows = [torch.unique(torch.cat([f[::self.stride], f[-1:]])) for f in frames]   # per motion
         glob = torch.cat([o + r for o, r in zip(starts, rows)])
-        qc = self._lm(self._initial(x[glob]), x[glob])
+        sub = (lambda rows: C) if C.dim() == 2 else (lambda rows: C[rows])
+        qc = self._lm(self._initial(x[glob]), x[glob], sub(glob))
         rot = self._root[:3]                                       # the free pelvis angles: unwrap
         known = list(qc.split([len(r) for r in rows]))
         for k, qk in enumerate(known):
@@ -460,15 +606,22 @@ class JointsToModel(nn.Module):
             if not len(glob):
                 continue
             start = torch.maximum(torch.minimum(torch.cat(guess), self.hi), self.lo)
-            solved = self._lm(start, x[glob]).split([len(r) for r in new])
+            solved = self._lm(start, x[glob], sub(glob)).split([len(r) for r in new])
             for k, (r, s) in enumerate(zip(new, solved)):
                 merged = torch.cat([rows[k], r])
                 order = torch.argsort(merged)
                 rows[k], known[k] = merged[order], torch.cat([known[k], s])[order]
         q = torch.cat(known)
-        g = self._gradient(q, x)
+        g = self._gradient(q, x, C)
         held = self.fixed[None] | ((q <= self.lo) & (g >= 0)) | ((q >= self.hi) & (g <= 0))
         return q, held
+
+    def _frame_scales(self, x: torch.Tensor, lengths: tuple[int, ...]) -> torch.Tensor | None:
+        """Each frame's segment factors ``(N, S)`` (its motion's), or None at ``scale="fixed"``."""
+        if self.scale != "bones":
+            return None
+        s = torch.stack([self.scale_factors(xi) for xi in x.split(lengths)])       # (M, S)
+        return s.repeat_interleave(torch.tensor(lengths, device=x.device), 0)
 
     def fit(self, motions: list[torch.Tensor]) -> list[torch.Tensor]:
         """Coordinates ``[(T_i, n_q)]`` of motions of different lengths ``[(T_i, J, 3)]`` (metres,
@@ -484,15 +637,17 @@ class JointsToModel(nn.Module):
         for i, xi in enumerate(x.split(lengths)):
             check_up(xi, self.skeleton, self.up)
         with torch.no_grad():
-            q, _ = self._solve(x, lengths)
+            q, _ = self._solve(x, lengths, self._weights_map(self._frame_scales(x, lengths)))
             return list(self.model.enforce_couplers(q).split(lengths))
 
     def forward(self, joints: torch.Tensor) -> torch.Tensor:
-        """Coordinates ``(..., T, n_q)`` of joints ``(..., T, J, 3)`` (metres, ``up`` as declared)."""
+        """Coordinates ``(..., T, n_q)`` of joints ``(..., T, J, 3)`` (metres, ``up`` as declared);
+        with ``scale="bones"`` of the model scaled to each motion's :meth:`scale_factors`."""
         check_joints(joints, self.skeleton.n_joints)
         x = to_y_up(joints.to(self.model.dtype), self.up)
         check_up(x.detach(), self.skeleton, self.up)
         lead, T = x.shape[:-2], x.shape[-3]
         x = x.reshape(-1, self.skeleton.n_joints, 3)
-        q = _ImplicitIK.apply(x, self, (T,) * (len(x) // T))
+        lengths = (T,) * (len(x) // T)
+        q = _ImplicitIK.apply(x, self._frame_scales(x, lengths), self, lengths)
         return self.model.enforce_couplers(q).reshape(lead + (q.shape[-1],))
