@@ -310,6 +310,9 @@ def test_split_support_matches_scipy():
     paper = _paper_shares(pt, ut, ct, foot)
     W, c = split_support(pt, ut, ct, foot, paper)
     assert torch.allclose((W[..., None] * c).sum(-2), pt, atol=1e-10)
+    W2, c2 = split_support(pt.reshape(2, 60, 2), ut.reshape(2, 60, K, 2), ct.reshape(2, 60, K), foot,
+                           paper.reshape(2, 60, 2))                       # two leading dims
+    assert torch.allclose(W2.reshape(N, 2), W, atol=1e-15) and torch.allclose(c2.reshape(N, 2, 2), c, atol=1e-15)
     moved = 0
     for n in range(N):
         P0, P1 = uv[n, :6][contact[n, :6]], uv[n, 6:][contact[n, 6:]]
