@@ -7,8 +7,8 @@ through IK inside the run.
 - inputs checked before any work, naming the key, file and element: missing files (all at once),
   a file that is not an IK setup, IK marker tasks the trial lacks (before the model loads), or
   the model lacks (before IK), a window outside the trial, an IK setup naming no marker file;
-- frames with no marker seen: a short gap interpolated (its neighbours as without it), a long one
-  refused naming its frames;
+- a .c3d of the trial gives the .trc's coordinates; frames with no marker seen: a short gap
+  interpolated (its neighbours as without it), a long one refused naming its frames;
 - the Rajagopal walk from its markers through the installed ``torchmsk`` (a 0.2 s window, two
   Adam steps): ``ik.mot`` holds the coordinates ``torchmsk ik`` writes for the same model, setup
   and frames (equal), its marker error is at OpenSim 4.6's IK level on the same frames (OpenSim's
@@ -284,3 +284,24 @@ def test_frames_without_markers(data_env, tmp_path):
     with pytest.raises(MotionError, match=r"long_gap.trc: IK cannot determine the pose in frames 2-14 "
                                           r"\(t=1.033-1.233 s\)"):
         load_problem({"motion": {**cfg["motion"], "end": 1.4, "markers": with_gap(1.02, 1.24, "long_gap.trc")}})
+
+
+def test_c3d_markers(data_env, tmp_path):
+    """The same trial as a .c3d (Z up, mm: written by ezc3d, its vertical axis detected on reading)
+    gives the coordinates of the .trc (to the c3d's float32 storage)."""
+    pytest.importorskip("ezc3d")
+    from torchmsk.io.c3d import write_c3d
+    from torchmsk.io.trc import read_trc
+    from torchmsk.pipeline.problem import load_problem
+    window = {"start": 1.0, "end": 1.1, "lowpass": None}
+    trc = load_problem({"motion": {**MARKERS, **window}})
+    data = read_trc(data_env / MARKERS["markers"])
+    assert data.time[0] == 0.0             # (a .c3d's times start at 0)
+    path = tmp_path / "walk.c3d"
+    write_c3d(path, data, units="mm", up="z")
+    c3d = load_problem({"motion": {**MARKERS, **window, "markers": str(path)}})
+    np.testing.assert_allclose(c3d.times, trc.times, atol=1e-6)
+    # the float32 samples move where the solver stops (tolerance 1e-5 relative) by up to ~0.1 deg on
+    # the coordinates the markers observe least; the fit itself is the same to a micrometre
+    assert float((c3d.q - trc.q).abs().max()) < np.deg2rad(0.25)
+    assert c3d.sources["ik"]["marker_error_rms"] == pytest.approx(trc.sources["ik"]["marker_error_rms"], abs=1e-6)
