@@ -305,3 +305,26 @@ def test_c3d_markers(data_env, tmp_path):
     # the coordinates the markers observe least; the fit itself is the same to a micrometre
     assert float((c3d.q - trc.q).abs().max()) < np.deg2rad(0.25)
     assert c3d.sources["ik"]["marker_error_rms"] == pytest.approx(trc.sources["ik"]["marker_error_rms"], abs=1e-6)
+
+
+def test_scale_setup_naming_another_generic_model_warns(data_env, tmp_path, monkeypatch, caplog):
+    """model.* is the generic model a scale setup scales; a setup naming another (existing) one
+    says so, with the key to pass."""
+    import torchmsk.optim.scale_tool
+    from torchmsk.pipeline.problem import load_problem
+    text = (data_env / S01 / "subject01_Setup_Scale.xml").read_text()
+    setup = tmp_path / "scale.xml"
+    setup.write_text(text.replace("<model_file> gait2392_simbody.osim </model_file>",
+                                  f"<model_file>{data_env / GENERIC_GAIT}</model_file>"))
+    assert str(data_env / GENERIC_GAIT) in setup.read_text()
+
+    class Stop(Exception):
+        pass
+
+    def stop(*args, **kwargs):
+        raise Stop
+    monkeypatch.setattr(torchmsk.optim.scale_tool, "scale", stop)
+    with pytest.raises(Stop):
+        load_problem({"motion": {**MARKERS, "scale_setup": str(setup)}})
+    assert "scaling model.file=opensim-models/Pipelines/Gait2392_Simbody/OutputReference/subject01_simbody.osim " \
+           "instead" in caplog.text and f"pass model.file={data_env / GENERIC_GAIT}" in caplog.text

@@ -281,8 +281,16 @@ def build_model(cfg: RunConfig, files: dict[str, str], dtype: torch.dtype, run_d
     m = cfg.model
     out = run_dir / "model_scaled.osim" if run_dir is not None else None
     if cfg.motion.scale_setup:
+        from ..data import resolve
+        from ..io.scale_setup import read_scale_setup
         from ..optim.scale_tool import scale
-        result = scale(files["motion.scale_setup"], model=m.file, skip=list(m.skip), dtype=dtype, out=out)
+        setup = read_scale_setup(files["motion.scale_setup"])
+        generic = Path(resolve(m.file)).resolve()
+        if setup.model_file is not None and Path(setup.model_file).is_file() and Path(setup.model_file).resolve() != generic:
+            log.warning("motion.scale_setup names the generic model %s; scaling model.file=%s instead (model.* is "
+                        "the generic model: pass model.file=%s for the setup's)", setup.model_file, m.file,
+                        setup.model_file)
+        result = scale(setup, model=m.file, skip=list(m.skip), dtype=dtype, out=out)
         errors = list(result.marker_errors.values())
         report = {"setup": files["motion.scale_setup"], "generic_model": result.model_file,
                   "static_trials": result.static_files, "mass": result.mass, "factors": result.factors,
