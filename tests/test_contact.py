@@ -137,8 +137,9 @@ def test_estimated_ground_reactions_vs_force_plates(walk):
     standard kinematics-only split, the smooth transition assumption, in walking — 0.84 N/kg
     (8.6 % body weight; Park & Lee 2026, J. Sensor Sci. Technol. 35(3):225, against force plates)
     — and the default zmp split closer to the plates than the paper's com split (the README's
-    claim; measured 4.7/5.1 % against 13.8/14.1 %); in single support the ZMP is the centre of
-    pressure, so the estimate must fall within half a foot's width (5 cm) of the measured one on
+    claim; measured 3.0/4.0 % against 4.0/4.7 % with the split a floor can give, 4.7/5.1 % against
+    13.8/14.1 % with the paper's shares everywhere and the CoPs clamped into the feet); in single
+    support the ZMP is the centre of pressure, so the estimate must fall within half a foot's width (5 cm) of the measured one on
     average, or it would not say which side of the foot carries the load (measured 3.4 cm)."""
     model, prepared, kin, measured = walk
     need = inverse_dynamics(model, prepared.q, prepared.qd, prepared.qdd, full=True)
