@@ -101,6 +101,8 @@ class Model(nn.Module):
                                                          dtype=torch.long).reshape(-1))
         self.register_buffer("_lin_column", torch.tensor([c for row in cols for c in row[3:]],
                                                          dtype=torch.long).reshape(-1))
+        self.register_buffer("_axis_column", torch.tensor([c for row in cols for c in row],
+                                                          dtype=torch.long).reshape(-1))
         # the axes that move with a coordinate, for point Jacobians straight from the axes
         # (:meth:`point_kinematics`): their joint, slot (0-2 rotation, 3-5 translation), coordinate
         moving = [(j, k, inputs[6 * j + k]) for j in range(nj) for k in range(6) if inputs[6 * j + k] >= 0]
@@ -318,20 +320,21 @@ class Model(nn.Module):
         return R, t, w, lin
 
     def _scatter_axes(self, x: torch.Tensor, column: torch.Tensor) -> torch.Tensor:
-        """(..., nj, 3, 3 axes) per-axis columns -> (..., nj, 3, n_q) per-coordinate columns."""
+        """(..., nj, 3, A axes) per-axis columns -> (..., nj, 3, n_q) per-coordinate columns."""
         nj = len(self.joint_names)
-        flat = x.transpose(-3, -2).reshape(x.shape[:-3] + (3, nj * 3))     # (..., 3, nj*3)
+        flat = x.transpose(-3, -2).reshape(x.shape[:-3] + (3, nj * x.shape[-1]))   # (..., 3, nj*A)
         out = x.new_zeros(x.shape[:-3] + (3, nj * (self.n_q + 1)))
         out = out.index_add(-1, column, flat)
         return out.unflatten(-1, (nj, self.n_q + 1))[..., :self.n_q].transpose(-3, -2)
 
-    def kinematics(self, q: torch.Tensor, *, jacobians: bool = False, couplers: bool = True,
+    def kinematics(self, q: torch.Tensor, *, jacobians: bool | str = False, couplers: bool = True,
                    fold: bool = True) -> "Kinematics":
         """Forward kinematics, optionally with every body's Jacobian.
 
         Args:
             q: ``(..., n_q)`` coordinates (rad, m) in the model's order.
-            jacobians: also compute ``Jw``/``Jv``.
+            jacobians: also compute ``Jw``/``Jv`` (and the joints' motion); ``"joints"``: only the
+                joints' motion ``joint_w``/``joint_v`` (what :meth:`moment_arms` needs; cheaper).
             couplers: enforce CoordinateCouplerConstraints first (leave True unless ``q`` already
                 satisfies them).
             fold: fold the dependent coordinates' Jacobian columns into their independent ones
@@ -346,6 +349,8 @@ class Model(nn.Module):
             :class:`Kinematics`).
         """
         self.check_q(q)
+        if jacobians not in (True, False, "joints"):
+            raise ValueError(f"jacobians must be True, False or 'joints', got {jacobians!r}")
         if couplers:
             q = self.enforce_couplers(q)
         R_FM, p_FM, w, lin = self._joint_motion(q, jacobians)
@@ -355,9 +360,13 @@ class Model(nn.Module):
         # each joint's motion in ground, then summed along every body's path to ground:
         # Jw_b = Σ_j w_j, Jv_b = Σ_j (w_j × (o_b − o_Mj) + t_j) over the joints j above body b
         R_WF, o_M = self.joint_frames(R, p, p_FM)
-        Wg = R_WF @ self._scatter_axes(w, self._rot_column)                   # (..., nj, 3, n_q)
-        Lg = R_WF @ self._scatter_axes(lin, self._lin_column)
-        V0 = skew(o_M) @ Wg + Lg                      # velocity of the point at ground's origin
+        w_g = R_WF @ w                                                      # (..., nj, 3, 3 axes)
+        Wg = self._scatter_axes(w_g, self._rot_column)                      # (..., nj, 3, n_q)
+        # the linear velocity of the point at ground's origin: o_M × w + t
+        V0 = self._scatter_axes(torch.cat([cross(o_M[..., None], w_g, dim=-2), R_WF @ lin], -1),
+                                self._axis_column)
+        if jacobians == "joints":
+            return Kinematics(q, R, p, None, None, Wg, V0)
         Jw = self.along_paths(Wg, 2)
         Jv = self.along_paths(V0, 2) - skew(p) @ Jw
         if fold:
@@ -517,8 +526,8 @@ class Model(nn.Module):
 
         Args:
             q: ``(..., n_q)``.
-            kin: the :meth:`kinematics` of ``q`` with ``jacobians=True`` (folded or not), if the
-                caller has it: forward kinematics is then not computed again.
+            kin: the :meth:`kinematics` of ``q`` with ``jacobians=True`` (folded or not) or
+                ``"joints"``, if the caller has it: forward kinematics is then not computed again.
             create_graph: keep the result differentiable with respect to ``q`` (for optimisation
                 through moment arms). Straight paths are differentiable in any case; this only
                 decides whether the wrapping muscles' reverse pass keeps its graph.
@@ -526,9 +535,10 @@ class Model(nn.Module):
             l_MT ``(..., n_muscles)`` and r ``(..., n_muscles, n_q)`` (metres).
         """
         if kin is None:
-            kin = self.kinematics(q, jacobians=True, fold=False)
+            kin = self.kinematics(q, jacobians="joints")
         elif kin.joint_w is None:
-            raise ModelError("moment_arms: kin has no Jacobians; pass model.kinematics(q, jacobians=True)")
+            raise ModelError("moment_arms: kin has no joint motion; pass model.kinematics(q, jacobians=True) "
+                             "or jacobians='joints'")
         elif kin.q.shape != q.shape:
             raise ModelError(f"moment_arms: kin is of coordinates {tuple(kin.q.shape)}, q is {tuple(q.shape)}")
         l, dl = self.paths.length_gradients(kin, create_graph=create_graph)

@@ -86,20 +86,37 @@ class MusclePaths(nn.Module):
         self.register_buffer("cond_coord", torch.tensor(cond_coord, dtype=torch.long))
         self.register_buffer("cond_lo", torch.tensor(cond_lo, dtype=f64))
         self.register_buffer("cond_hi", torch.tensor(cond_hi, dtype=f64))
-        self.register_buffer("_arange", torch.arange(P))
-        # where each moving point's three axes land in the (muscle, coordinate) moment-arm table
+        # straight segments on the flat point list: each point's muscle, and the points before it
+        # in its path back to the nearest one that is always active (conditional points may be off)
+        conditional = set(cond_rows)
+        muscle_of, chains = [], []
+        for m, muscle in enumerate(muscles):
+            rows = [int(flat_of[m, k]) for k in range(len(muscle.path))]
+            for k, row in enumerate(rows):
+                muscle_of.append(m)
+                chain = []
+                for before in reversed(rows[:k]):
+                    chain.append(before)
+                    if before not in conditional:
+                        break
+                chains.append(chain)
+        C = max([len(c) for c in chains], default=1) or 1
+        self.register_buffer("point_muscle", torch.tensor(muscle_of, dtype=torch.long))
+        self.register_buffer("_before", torch.tensor([c + [-1] * (C - len(c)) for c in chains],
+                                                     dtype=torch.long).reshape(-1, C))
         row_to_mk = {int(flat_of[m, k]): (m, k) for m in range(M) for k in range(P) if valid[m, k]}
-        self.register_buffer("moving_slot", torch.tensor(
-            [row_to_mk[r][0] * P + row_to_mk[r][1] for r in moving_rows], dtype=torch.long))
         nq = len(coordinate_index)
-        self.register_buffer("moving_column", torch.tensor(
-            [row_to_mk[r][0] * (nq + 1) + (nq if c < 0 else c)
-             for i, r in enumerate(moving_rows) for c in moving_inputs[3 * i:3 * i + 3]],
-            dtype=torch.long))
+        # each moving point's axes driven by a coordinate: the axis (3 i + a) and its place
+        # m·n_q + c in the (muscle, coordinate) table
+        driven = [(3 * i + a, row_to_mk[r][0] * nq + c) for i, r in enumerate(moving_rows)
+                  for a, c in enumerate(moving_inputs[3 * i:3 * i + 3]) if c >= 0]
+        self.register_buffer("moving_axis", torch.tensor([a for a, _ in driven], dtype=torch.long))
+        self.register_buffer("moving_slot", torch.tensor([c for _, c in driven], dtype=torch.long))
         self.n_q = nq
         self.n_muscles, self.max_points = M, P
         self._init_wrapping(spec, body_index)
-        point_bodies = [[(m * P + k, body[flat_of[m, k]]) for k in range(P) if valid[m, k]] for m in range(M)]
+        point_bodies = [[(int(flat_of[m, k]), body[flat_of[m, k]]) for k in range(P) if valid[m, k]]
+                        for m in range(M)]
         self._init_crossings(point_bodies, ancestry, joint_coordinates)
 
     def _init_crossings(self, point_bodies: list[list[tuple[int, int]]], ancestry: np.ndarray,
@@ -107,10 +124,11 @@ class MusclePaths(nn.Module):
         """Index tables of the (muscle, joint) pairs where a muscle crosses a joint: some but not
         all of its path points and wrap objects lie on bodies below the joint.
 
-        ``_cross_point``/``_cross_point_pair``: each (point slot m·P + k, pair) entry with the
+        ``_cross_point``/``_cross_point_pair``: each (point row, pair) entry with the
         point below the pair's joint; ``_cross_wrap``/``_cross_wrap_pair`` the same for wrap
-        object slots; ``_term_pair``, ``_term_column`` (j·n_q + k into the joints' motion) and
-        ``_term_slot`` (m·n_q + k into dl/dq) one entry per pair and coordinate moving its joint.
+        object slots; ``_term_pair``, ``_term_motion`` (rows j·6·n_q + c·n_q + k, c = 0..5, of the
+        joints' spatial motion) and ``_term_slot`` (m·n_q + k into dl/dq) one entry per pair and
+        coordinate moving its joint.
         """
         wrap_bodies = [[] for _ in range(self.n_muscles)]
         if self.has_wrapping:
@@ -138,13 +156,13 @@ class MusclePaths(nn.Module):
                         tables["wrap_pair"].append(n_pairs)
                 for k in joint_coordinates[j]:
                     tables["pair"].append(n_pairs)
-                    tables["column"].append(j * nq + k)
+                    tables["column"].extend(j * 6 * nq + c * nq + k for c in range(6))
                     tables["slot"].append(m * nq + k)
                 n_pairs += 1
         self.n_crossings = n_pairs
         for name, values in (("_cross_point", "point"), ("_cross_point_pair", "point_pair"),
                              ("_cross_wrap", "wrap"), ("_cross_wrap_pair", "wrap_pair"),
-                             ("_term_pair", "pair"), ("_term_column", "column"), ("_term_slot", "slot")):
+                             ("_term_pair", "pair"), ("_term_motion", "column"), ("_term_slot", "slot")):
             self.register_buffer(name, torch.tensor(tables[values], dtype=torch.long))
 
     # ---- wrapping --------------------------------------------------------------------------------
@@ -176,6 +194,11 @@ class MusclePaths(nn.Module):
         self.register_buffer("wrap_method", meth)
         bodies = [body_index[o.frame.body] for o in objects]
         self.register_buffer("wrap_slot_body", torch.tensor(bodies, dtype=torch.long)[virtual])
+        # the wrapping muscles' valid points: their rows in the flat list, their slots in the layout
+        P = self.max_points
+        slots = [(i * P + k) for i in range(len(muscles)) for k in range(P) if bool(self.valid[muscles[i], k])]
+        self.register_buffer("_wrap_point_slot", torch.tensor(slots, dtype=torch.long))
+        self.register_buffer("_wrap_point_row", self.layout[self.wrap_muscles].flatten()[self._wrap_point_slot])
 
     def wrap_table(self) -> W.WrapObjectTable:
         return W.WrapObjectTable(*(getattr(self, f"_wrap_{n}") for n in self._TABLE))
@@ -185,12 +208,6 @@ class MusclePaths(nn.Module):
         return W.wrap_object_frames(R.index_select(-3, self.wrap_slot_body),
                                     p.index_select(-2, self.wrap_slot_body), self.wrap_table())
 
-    def _wrapped_lengths(self, pts, active, obj_R, obj_p) -> torch.Tensor:
-        sel = self.wrap_muscles
-        return W.wrapped_path(pts.index_select(-3, sel), active.index_select(-2, sel),
-                              self.wrap_slot_object, self.wrap_range, self.wrap_table(),
-                              obj_R, obj_p, self.wrap_method).length
-
     def point_locations(self, q: torch.Tensor) -> torch.Tensor:
         """Every path point in its body's frame, ``(..., n_points, 3)`` (moving points follow q)."""
         local = self.point_local.expand(q.shape[:-1] + self.point_local.shape)
@@ -199,9 +216,39 @@ class MusclePaths(nn.Module):
             local = local.index_copy(-2, self.moving_rows, apply(self.moving_R, self.moving_p, xyz))
         return local
 
-    def points(self, q: torch.Tensor, R: torch.Tensor, p: torch.Tensor, local: torch.Tensor | None = None
-               ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Path points in ground and which are active.
+    # The hot paths below work batch-last: every per-point quantity is (n_points, components, B)
+    # with the B = prod(leading dims) frames innermost, so that each gather or scatter over points
+    # moves whole contiguous rows and each sum over components adds rows.
+    @staticmethod
+    def _frames_last(q: torch.Tensor, R: torch.Tensor, p: torch.Tensor):
+        """``q (..., n_q)``, ``R (..., nb, 3, 3)``, ``p (..., nb, 3)`` -> ``q (B, n_q)``,
+        ``R (nb, 3, 3, B)``, ``p (nb, 3, B)``."""
+        B = q[..., 0].numel()
+        return (q.reshape(B, q.shape[-1]), R.reshape((B,) + R.shape[-3:]).movedim(0, -1).contiguous(),
+                p.reshape((B,) + p.shape[-2:]).movedim(0, -1).contiguous())
+
+    def _flat_points(self, q: torch.Tensor, R: torch.Tensor, p: torch.Tensor
+                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Every path point in ground ``(n_points, 3, B)`` (muscle by muscle, in path order),
+        whether it is active ``(n_points, B)`` (False for inactive conditional points), and the
+        bodies' rotations at the points ``(n_points, 3, 3, B)``, from batch-last ``q, R, p``
+        (:meth:`_frames_last`)."""
+        Rb = R.index_select(0, self.point_body)                                # (n, 3, 3, B)
+        x = (Rb * self.point_local[:, None, :, None]).sum(2) + p.index_select(0, self.point_body)
+        if len(self.moving_rows):
+            xyz = self.moving(q)[0].unflatten(-1, (-1, 3))                     # (B, n_mov, 3)
+            local = apply(self.moving_R, self.moving_p, xyz).movedim(0, -1)    # (n_mov, 3, B)
+            xm = (Rb.index_select(0, self.moving_rows) * local[:, None]).sum(2)
+            x = x.index_copy(0, self.moving_rows, xm + p.index_select(0, self.point_body[self.moving_rows]))
+        active = torch.ones(self.point_body.shape + q.shape[:1], dtype=torch.bool, device=q.device)
+        if len(self.cond_rows):
+            value = q.index_select(-1, self.cond_coord).t()                    # (n_cond, B)
+            on = (value >= self.cond_lo[:, None]) & (value <= self.cond_hi[:, None])
+            active = active.index_copy(0, self.cond_rows, on)
+        return x, active, Rb
+
+    def points(self, q: torch.Tensor, R: torch.Tensor, p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Path points in ground and which are active, muscle by muscle.
 
         Args:
             q: ``(..., n_q)`` coordinates (dependent coordinates already enforced).
@@ -210,96 +257,107 @@ class MusclePaths(nn.Module):
             points ``(..., n_muscles, P, 3)`` in path order (padding repeats a valid point) and
             active ``(..., n_muscles, P)`` (False for inactive conditional points and padding).
         """
-        if local is None:
-            local = self.point_locations(q)
-        ground = apply(R.index_select(-3, self.point_body), p.index_select(-2, self.point_body), local)
-        pts = self._layout(ground)
-        active = self.valid.expand(q.shape[:-1] + self.valid.shape)
-        if len(self.cond_rows):
-            value = q[..., self.cond_coord]
-            on = (value >= self.cond_lo) & (value <= self.cond_hi)
-            flat = torch.ones(q.shape[:-1] + (self.point_body.shape[0],), dtype=torch.bool,
-                              device=q.device)
-            flat = flat.index_copy(-1, self.cond_rows, on)
-            active = active & flat.index_select(-1, self.layout.flatten()).unflatten(-1, self.layout.shape)
-        return pts, active
+        x, active, _ = self._flat_points(*self._frames_last(q, R, p))
+        lead = q.shape[:-1]
+        x = self._layout(x.movedim(-1, 0)).reshape(lead + self.layout.shape + (3,))
+        active = self._layout(active.t()[..., None])[..., 0].reshape(lead + self.layout.shape)
+        return x, active & self.valid
 
     def _layout(self, x: torch.Tensor) -> torch.Tensor:
         """Per-point rows ``(..., n_points, C)`` -> padded muscle layout ``(..., M, P, C)``."""
         return x.index_select(-2, self.layout.flatten()).unflatten(-2, self.layout.shape)
 
-    def _previous(self, active: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """For each point k ``(..., M, P)``: the last active point before it (clamped to 0) and
-        whether k is active and has one."""
-        idx = torch.where(active, self._arange, torch.full_like(self._arange, -1))
-        prev = torch.cummax(idx, dim=-1).values                              # last active <= k
-        prev = torch.cat([torch.full_like(prev[..., :1], -1), prev[..., :-1]], dim=-1)
-        return prev.clamp(min=0), active & (prev >= 0)
+    def _wrapping_layout(self, x: torch.Tensor, active: torch.Tensor, lead: tuple
+                         ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The wrapping muscles' points ``(..., Mw, P, 3)`` and active ``(..., Mw, P)`` (leading
+        dims ``lead``) from batch-last ``x (n_points, 3, B)``, ``active (n_points, B)``."""
+        rows = self.layout.index_select(0, self.wrap_muscles)
+        pts = x.index_select(0, rows.flatten()).movedim(-1, 0).reshape(lead + rows.shape + (3,))
+        on = active.index_select(0, rows.flatten()).t().reshape(lead + rows.shape)
+        return pts, on & self.valid.index_select(0, self.wrap_muscles)
 
-    def _straight(self, pts: torch.Tensor, active: torch.Tensor
+    def _previous(self, active: torch.Tensor) -> torch.Tensor:
+        """The nearest active point before each point in its path ``(n_points, B)`` (-1: none)."""
+        before = self._before
+        if not len(self.cond_rows):                 # every point active: the one before
+            return before[:, :1].expand(active.shape)
+        prev = torch.full_like(before[:, :1], -1).expand(active.shape)
+        for i in reversed(range(before.shape[1])):  # nearest last
+            b = before[:, i]
+            on = (b >= 0)[:, None] & active.index_select(0, b.clamp(min=0))
+            prev = torch.where(on, b[:, None], prev)
+        return prev
+
+    def _straight(self, x: torch.Tensor, active: torch.Tensor
                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Straight segments ending at each point: their lengths ``(..., M, P)`` (0 where k is
-        inactive or the first active point), unit vectors ``(..., M, P, 3)`` from the previous
-        active point (0 there and for a zero-length segment), and the previous point's index."""
-        prev, has_prev = self._previous(active)
-        start = torch.gather(pts, -2, prev[..., None].expand(pts.shape))
-        d = pts - start
+        """The straight segment ending at each point of ``x (n_points, 3, B)``: its length
+        ``(n_points, B)`` (0 where the point is inactive or its path's first active point), its
+        unit vector ``(n_points, 3, B)`` from the previous active point (0 there and for a
+        zero-length segment), and the index of that previous point (clamped to 0)."""
+        prev = self._previous(active)
+        has_prev = active & (prev >= 0)
+        prev = prev.clamp(min=0)
+        start = torch.gather(x, 0, prev[:, None].expand(x.shape))
+        d = x - start
         # a zero-length difference has no gradient direction; keep the norm differentiable
-        sq = (d * d).sum(-1)
+        sq = (d * d).sum(1)
         ok = has_prev & (sq > 0)
         length = torch.where(ok, sq, torch.ones_like(sq)).sqrt()
-        unit = torch.where(ok[..., None], d / length[..., None], torch.zeros_like(d))
+        unit = torch.where(ok[:, None], d / length[:, None], torch.zeros_like(d))
         return torch.where(ok, length, torch.zeros_like(sq)), unit, prev
 
-    def segments(self, pts: torch.Tensor, active: torch.Tensor) -> torch.Tensor:
-        """Straight segment lengths ``(..., n_muscles, P)``: entry k is the distance from the
-        previous active point to point k (0 where k is inactive or the first active point)."""
-        return self._straight(pts, active)[0]
+    def _muscle_sum(self, seg: torch.Tensor) -> torch.Tensor:
+        """Per-point values ``(n_points, B)`` summed per muscle ``(M, B)``."""
+        return seg.new_zeros((self.n_muscles,) + seg.shape[1:]).index_add(0, self.point_muscle, seg)
 
-    def _lengths(self, pts, active, obj_R=None, obj_p=None) -> torch.Tensor:
-        l = self.segments(pts, active).sum(-1)
-        if self.has_wrapping:
-            l = l.index_copy(-1, self.wrap_muscles, self._wrapped_lengths(pts, active, obj_R, obj_p))
-        return l
+    def straight_gradients(self, x: torch.Tensor, active: torch.Tensor
+                           ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Lengths ``(M, B)`` of the straight (unwrapped) paths through the points ``x
+        (n_points, 3, B)`` (active ``(n_points, B)``, see :meth:`_flat_points`) and their gradients
+        with respect to the points ``(n_points, 3, B)``: g_k = u_k − u_next at each active point,
+        u_k the unit vector of the segment ending at k, u_next that of the segment starting there
+        (0 at the ends and at inactive points). A closed form, differentiable once more by one
+        reverse pass."""
+        seg, unit, prev = self._straight(x, active)
+        # each segment ending at j starts at prev(j): subtract its unit vector there
+        g = unit.scatter_add(0, prev[:, None].expand(unit.shape), -unit)
+        return self._muscle_sum(seg), g
 
     def lengths(self, q: torch.Tensor, R: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
         """Musculotendon lengths ``(..., n_muscles)`` (metres), wrapping included."""
-        pts, active = self.points(q, R, p)
-        frames = self.wrap_frames(R, p) if self.has_wrapping else (None, None)
-        return self._lengths(pts, active, *frames)
+        x, active, _ = self._flat_points(*self._frames_last(q, R, p))
+        l = self._muscle_sum(self._straight(x, active)[0]).t().reshape(q.shape[:-1] + (self.n_muscles,))
+        if self.has_wrapping:
+            pts, on = self._wrapping_layout(x, active, q.shape[:-1])
+            wrapped = W.wrapped_path(pts, on, self.wrap_slot_object, self.wrap_range, self.wrap_table(),
+                                     *self.wrap_frames(R, p), self.wrap_method).length
+            l = l.index_copy(-1, self.wrap_muscles, wrapped)
+        return l
 
-    def straight_gradients(self, pts: torch.Tensor, active: torch.Tensor
-                           ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Lengths ``(..., M)`` of straight (unwrapped) paths and their gradients with respect to
-        the points ``(..., M, P, 3)``: g_k = u_k − u_next at each active point, u_k the unit vector
-        of the segment ending at k, u_next that of the segment starting there (0 at the ends and
-        at inactive points). A closed form, differentiable once more by one reverse pass."""
-        seg, unit, prev = self._straight(pts, active)
-        # each segment ending at j starts at prev(j): subtract its unit vector there
-        g = unit.scatter_add(-2, prev[..., None].expand(unit.shape), -unit)
-        return seg.sum(-1), g
-
-    def _wrapping_gradients(self, pts, active, obj_R, obj_p, create_graph: bool):
-        """Lengths ``(..., Mw)`` of the wrapping muscles and their gradients with respect to their
-        points ``(..., Mw, P, 3)`` and wrap-object frames ``(..., Mw·W, 3, 3)``, ``(..., Mw·W, 3)``,
-        by one reverse pass through the wrap algorithm (with its graph when ``create_graph``)."""
-        leaves = [pts.index_select(-3, self.wrap_muscles), obj_R, obj_p]
+    def _wrapping_gradients(self, x, active, obj_R, obj_p, lead: tuple, create_graph: bool):
+        """Lengths ``(Mw, B)`` of the wrapping muscles and their gradients with respect to their
+        valid points ``(n, 3, B)`` (rows ``_wrap_point_row`` of the flat list) and to their wrap
+        objects' frames ``(..., Mw·W, 3, 3)``, ``(..., Mw·W, 3)``, by one reverse pass through the
+        wrap algorithm (keeping its graph with ``create_graph``)."""
+        pts, on = self._wrapping_layout(x, active, lead)
+        leaves = [pts, obj_R, obj_p]
         if not create_graph:
-            leaves = [x.detach().requires_grad_(True) for x in leaves]
+            leaves = [t.detach().requires_grad_(True) for t in leaves]
         with torch.enable_grad():
-            l = W.wrapped_path(leaves[0], active.index_select(-2, self.wrap_muscles),
-                               self.wrap_slot_object, self.wrap_range, self.wrap_table(),
+            l = W.wrapped_path(leaves[0], on, self.wrap_slot_object, self.wrap_range, self.wrap_table(),
                                leaves[1], leaves[2], self.wrap_method).length
             grads = torch.autograd.grad(l.sum(), leaves, create_graph=create_graph, allow_unused=True)
-        grads = [torch.zeros_like(x) if gx is None else gx for x, gx in zip(leaves, grads)]
+        grads = [torch.zeros_like(t) if gt is None else gt for t, gt in zip(leaves, grads)]
         if not create_graph:
-            l, grads = l.detach(), [gx.detach() for gx in grads]
-        return l, grads[0], grads[1], grads[2]
+            l, grads = l.detach(), [gt.detach() for gt in grads]
+        B = x.shape[-1]
+        g = grads[0].reshape(B, -1, 3).index_select(1, self._wrap_point_slot).movedim(0, -1)
+        return l.reshape(B, -1).t(), g, grads[1], grads[2]
 
     def length_gradients(self, kin, create_graph: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
         """Lengths ``(..., M)`` and their partial derivatives dl/dq ``(..., M, n_q)`` with respect
-        to every coordinate (couplers not folded), from the kinematics ``kin`` with Jacobians
-        (its joints' motion ``joint_w``, ``joint_v``).
+        to every coordinate (couplers not folded), from the kinematics ``kin`` with the joints'
+        motion ``joint_w``, ``joint_v`` (``Model.kinematics(q, jacobians=True or "joints")``).
 
         With g = dl/dx the gradient of a muscle's length with respect to its points (and G_p, G_R
         with respect to its wrap objects' frames), the unit tension's wrench on the bodies below
@@ -307,41 +365,41 @@ class MusclePaths(nn.Module):
         ground's origin, and dl/dq_k = Σ over those joints of ω_jk·N + v_jk·F, (ω_jk, v_jk) the
         joint's spatial velocity per unit q̇_k; plus g·(dx/dq) of moving points.
         """
-        q = kin.q
-        local = self.point_locations(q)
-        pts, active = self.points(q, kin.R, kin.p, local)
-        l, g = self.straight_gradients(pts, active)
+        lead = kin.q.shape[:-1]
+        q, R, p = self._frames_last(kin.q, kin.R, kin.p)
+        B = q.shape[0]
+        x, active, Rb = self._flat_points(q, R, p)                              # (n, 3, B)
+        l, g = self.straight_gradients(x, active)                               # (M, B), (n, 3, B)
         frames = None
         if self.has_wrapping:
             obj_R, obj_p = self.wrap_frames(kin.R, kin.p)
-            l_w, g_w, G_R, G_p = self._wrapping_gradients(pts, active, obj_R, obj_p,
-                                                          create_graph and pts.requires_grad)
-            l = l.index_copy(-1, self.wrap_muscles, l_w)
-            g = g.index_copy(-3, self.wrap_muscles, g_w)
+            l_w, g_w, G_R, G_p = self._wrapping_gradients(x, active, obj_R, obj_p, lead,
+                                                          create_graph and x.requires_grad)
+            l = l.index_copy(0, self.wrap_muscles, l_w)
+            g = g.index_copy(0, self._wrap_point_row, g_w)
             # the frames: dl = G_p·dp + tr(G_Rᵀ dR), dR = [ω]× R: a force G_p at p and a torque
             A = obj_R @ G_R.transpose(-1, -2)
             torque = torch.stack([A[..., 1, 2] - A[..., 2, 1], A[..., 2, 0] - A[..., 0, 2],
                                   A[..., 0, 1] - A[..., 1, 0]], -1)
-            frames = torch.cat([G_p, cross(obj_p, G_p) + torque], -1)           # (..., Mw*W, 6)
-        wrench = torch.cat([g, cross(pts, g)], -1).flatten(-3, -2)            # (..., M*P, 6)
-        FN = wrench.new_zeros(wrench.shape[:-2] + (self.n_crossings, 6))
-        FN = FN.index_add(-2, self._cross_point_pair, wrench.index_select(-2, self._cross_point))
+            frames = torch.cat([G_p, cross(obj_p, G_p) + torque], -1)
+            frames = frames.reshape((B,) + frames.shape[-2:]).movedim(0, -1)    # (Mw*W, 6, B)
+        wrench = torch.cat([g, cross(x, g, dim=1)], 1)                          # (n, 6, B): F; N
+        FN = wrench.new_zeros((self.n_crossings,) + wrench.shape[1:])
+        FN = FN.index_add(0, self._cross_point_pair, wrench.index_select(0, self._cross_point))
         if frames is not None:
-            FN = FN.index_add(-2, self._cross_wrap_pair, frames.index_select(-2, self._cross_wrap))
-        # each joint's spatial velocity per coordinate, (linear at the origin, angular)
-        motion = torch.cat([kin.joint_v, kin.joint_w], -2)                    # (..., nj, 6, n_q)
-        motion = motion.transpose(-2, -1).flatten(-3, -2).index_select(-2, self._term_column)
-        terms = (motion * FN.index_select(-2, self._term_pair)).sum(-1)      # (..., n_terms)
-        M = self.n_muscles
-        dl = terms.new_zeros(terms.shape[:-1] + (M * self.n_q,)).index_add(-1, self._term_slot, terms)
-        dl = dl.unflatten(-1, (M, self.n_q))
+            FN = FN.index_add(0, self._cross_wrap_pair, frames.index_select(0, self._cross_wrap))
+        # each crossed joint's spatial velocity per unit speed of each coordinate moving it
+        # (linear at the origin; angular), rows of the joints' motion (nj·3·n_q, B)
+        nq, M = self.n_q, self.n_muscles
+        motion = torch.cat([kin.joint_v, kin.joint_w], -2).reshape(B, -1).t().contiguous()
+        motion = motion.index_select(0, self._term_motion).unflatten(0, (-1, 6))  # (n_terms, 6, B)
+        terms = (motion * FN.index_select(0, self._term_pair)).sum(1)          # (n_terms, B)
+        dl = terms.new_zeros((M * nq, B)).index_add(0, self._term_slot, terms)
         if len(self.moving_rows):
-            d = self.moving(q, order=1)[1].unflatten(-1, (-1, 3))             # (..., n_mov, 3 axes)
-            Rb = matmul(kin.R.index_select(-3, self.point_body[self.moving_rows]), self.moving_R)
-            dx = Rb * d[..., None, :]                                         # columns: axis motion
-            gm = g.flatten(-3, -2).index_select(-2, self.moving_slot)         # (..., n_mov, 3)
-            contrib = (gm[..., :, None] * dx).sum(-2).flatten(-2)             # (..., n_mov*3)
-            extra = dl.new_zeros(dl.shape[:-2] + (M * (self.n_q + 1),))
-            extra = extra.index_add(-1, self.moving_column, contrib)
-            dl = dl + extra.unflatten(-1, (M, self.n_q + 1))[..., :self.n_q]
-        return l, dl
+            d = self.moving(q, order=1)[1].t().unflatten(0, (-1, 3))          # (n_mov, 3 axes, B)
+            axes = torch.einsum("icjb,ija->icab", Rb.index_select(0, self.moving_rows), self.moving_R)
+            gm = g.index_select(0, self.moving_rows)                           # (n_mov, 3, B)
+            contrib = ((gm[:, :, None] * axes).sum(1) * d).flatten(0, 1)       # (n_mov·3, B)
+            dl = dl.index_add(0, self.moving_slot, contrib.index_select(0, self.moving_axis))
+        return (l.t().reshape(lead + (M,)),
+                dl.t().reshape(lead + (M, nq)))

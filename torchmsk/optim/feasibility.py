@@ -243,7 +243,11 @@ class Feasibility(nn.Module):
         self._fibers = None
 
     def kinematics(self, q: torch.Tensor):
-        """The model's forward kinematics of ``q`` (compiled with ``compiled``)."""
+        """The model's forward kinematics of ``q`` (compiled with ``compiled``), with the joints'
+        motion when the exact paths need it for moment arms: computed once, shared by the
+        dynamics, the contact and the paths (pass it to :meth:`forward`)."""
+        if self.paths is None:
+            return self._kinematics(q, jacobians="joints")
         return self._kinematics(q)
 
     @property
@@ -266,12 +270,15 @@ class Feasibility(nn.Module):
     def forward(self, q: torch.Tensor, qd: torch.Tensor, qdd: torch.Tensor, contact: torch.Tensor,
                 warm_start: bool = True, kin=None) -> FeasibilityTerms:
         """Feasibility terms of the motion ``q, qd, qdd (T, n_q)`` with contact ``(T, K)`` bool;
-        ``kin``: the model's :meth:`~torchmsk.Model.kinematics` of ``q`` if already computed."""
+        ``kin``: :meth:`kinematics` of ``q`` if already computed (computed here otherwise)."""
         model = self.model
         q = model.enforce_couplers(q)
+        if self.paths is None and (kin is None or kin.joint_w is None):
+            kin = self.kinematics(q)                    # the moment arms need the joints' motion
         # one forward Newton–Euler pass; the ground's and other loads enter its backward pass
         wrenches = self._body_wrenches(model, q, qd, qdd, gravity=self.gravity, kin=kin)
-        kin = wrenches.kinematics()
+        if kin is None:
+            kin = wrenches.kinematics()
         extra = self.external_loads(kin)
         if self.contact is None:
             balance = None
@@ -283,7 +290,7 @@ class Feasibility(nn.Module):
             tau = self._generalized_forces(model, wrenches, loads=BodyLoads.cat([balance.loads, extra]),
                                            fold=True)
         if self.paths is None:
-            l_mt, r = model.moment_arms(q, create_graph=torch.is_grad_enabled())
+            l_mt, r = model.moment_arms(q, kin=kin, create_graph=torch.is_grad_enabled())
             v_mt = -(r @ qd[..., None])[..., 0]
             A = r.index_select(-1, self.actuated).transpose(-1, -2)           # (T, n_act, M)
         else:   # the same, without the dense (T, M, n_q) moment arms

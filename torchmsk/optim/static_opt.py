@@ -99,7 +99,7 @@ def static_optimization(model, prepared, tau: torch.Tensor, *, muscles=None, act
     check_actuators(model, actuators)
     q, qd = prepared.q, prepared.qd
     kin = model.kinematics(q, jacobians=True)
-    l_mt, r = model.moment_arms(q)
+    l_mt, r = model.moment_arms(q, kin=kin)
     v_mt = -(r @ qd[..., None])[..., 0]
     tau = fold_generalized(model, q, tau)
     cols = generalized_columns(model, actuators, kin)                         # (T, n_q, n_a), folded
