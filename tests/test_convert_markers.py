@@ -214,7 +214,8 @@ def test_rajagopal_walk_from_markers(data_root, tmp_path):
     raj = data_root / RAJ            # (torchmsk ik reads its --scale-set / --marker-set as paths)
     _torchmsk(data_root, "ik", "--model", "opensim-models/Models/Rajagopal/Rajagopal2016.osim",
               "--scale-set", str(raj / "Scale/scaleSet_applied_walk.xml"),
-              "--marker-set", str(raj / "Scale/subject_scaled_walk_markerset.xml"), "--setup", str(raj / "IK/ik_setup_walk.xml"),
+              "--marker-set", str(raj / "Scale/subject_scaled_walk_markerset.xml"),
+              "--setup", str(raj / "IK/ik_setup_walk.xml"),
               "--time-range", ",".join(f"{t:.6f}" for t in ik["time_range"]), "--out", str(alone))
     _assert_same_motion(run / "ik.mot", alone)
 

@@ -426,8 +426,8 @@ def _check_sources(motion: MotionConfig, model: ModelConfig) -> None:
     given = {k: v for k, v in (("motion.file", motion.file), ("motion.bvh", motion.bvh),
                                ("motion.markers", motion.markers), ("motion.ik_setup", motion.ik_setup)) if v}
     if bool(motion.file) + bool(motion.bvh) + bool(markers) != 1:
-        raise ConfigError(f"{', '.join(f'{k}={_show(v)}' for k, v in given.items()) or 'motion.file=null, motion.bvh=null'}"
-                          f": give exactly one motion source (an OpenSim .mot/.sto as motion.file, a BVH "
+        shown = ", ".join(f"{k}={_show(v)}" for k, v in given.items()) or "motion.file=null, motion.bvh=null"
+        raise ConfigError(f"{shown}: give exactly one motion source (an OpenSim .mot/.sto as motion.file, a BVH "
                           f"as motion.bvh with motion.map, or markers as motion.markers=FILE.trc|.c3d "
                           f"and/or motion.ik_setup=IK_SETUP.xml)")
     if motion.bvh and not motion.map:

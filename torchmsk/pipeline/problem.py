@@ -171,20 +171,20 @@ def contact_points(model, cfg: ContactConfig) -> list[ContactPoint] | None:
         out.append(ContactPoint(f"{p.body}_{k}", p.body, tuple(p.location), p.foot))
     return out
 
+
 # ---- a motion given as captured markers: scale, then IK --------------------------------------------
 @dataclass
 class MarkerMotion:
     """A marker motion's inputs, read and checked against each other before any work: the trial
     ``data`` (m, Y up), the IK ``setup`` (None: every marker the model and the trial share, weight
     1), the ``window`` (start, end) s of the motion (None: not cut), the ``time_range`` IK solves
-    (the window and a margin, None: the whole trial), the ``coordinates`` motion of ``from_file``
-    coordinate tasks and the ``scale_setup`` file (None: no scaling)."""
+    (the window and a margin, None: the whole trial) and the ``coordinates`` motion of
+    ``from_file`` coordinate tasks."""
     data: object
     setup: object = None
     window: tuple[float | None, float | None] | None = None
     time_range: tuple[float, float] | None = None
     coordinates: object = None
-    scale_setup: str | None = None
 
 
 def _existing(cfg: RunConfig) -> dict[str, str]:
@@ -266,7 +266,7 @@ def read_marker_motion(motion: MotionConfig, files: dict[str, str]) -> MarkerMot
             raise ConfigError(f"{setup.file}: IK coordinate tasks take values from_file, but its "
                               f"<coordinate_file> {setup.coordinate_file or 'names none'} does not exist")
         coordinates = read_motion(setup.coordinate_file)
-    return MarkerMotion(data, setup, window, time_range, coordinates, files.get("motion.scale_setup"))
+    return MarkerMotion(data, setup, window, time_range, coordinates)
 
 
 def build_model(cfg: RunConfig, files: dict[str, str], dtype: torch.dtype, run_dir: Path | None = None):
@@ -285,8 +285,8 @@ def build_model(cfg: RunConfig, files: dict[str, str], dtype: torch.dtype, run_d
         from ..io.scale_setup import read_scale_setup
         from ..optim.scale_tool import scale
         setup = read_scale_setup(files["motion.scale_setup"])
-        generic = Path(resolve(m.file)).resolve()
-        if setup.model_file is not None and Path(setup.model_file).is_file() and Path(setup.model_file).resolve() != generic:
+        named = Path(setup.model_file) if setup.model_file is not None else None
+        if named is not None and named.is_file() and named.resolve() != Path(resolve(m.file)).resolve():
             log.warning("motion.scale_setup names the generic model %s; scaling model.file=%s instead (model.* is "
                         "the generic model: pass model.file=%s for the setup's)", setup.model_file, m.file,
                         setup.model_file)
@@ -330,13 +330,13 @@ def solve_marker_motion(model, markers: MarkerMotion):
     """
     from ..io.ik_setup import check_against_model
     from ..optim.ik import run_ik
+    from ..optim.ik.determinacy import describe_frames
     setup = markers.setup
     if setup is not None:
         check_against_model(setup, model)
     result = run_ik(model, markers.data, setup.marker_weights if setup else None,
                     setup.coordinate_tasks if setup else (), coordinate_data=markers.coordinates,
                     time_range=markers.time_range, undetermined="interpolate")
-    from ..optim.ik.determinacy import describe_frames
     time = np.asarray(result.time, float)
     left = np.nonzero(~np.isfinite(result.q.detach().cpu().numpy()).all(-1))[0]
     if len(left):
