@@ -502,17 +502,18 @@ class JointsToModel(nn.Module):
 
     def _normal(self, q, xb, Jb, x, C):
         """E ``(N,)``, ∇E ``(N, n_q)`` and the Gauss–Newton matrix JᵀWJ + Λ ``(N, n_q, n_q)`` from
-        the fit points ``xb (N, P, 3)``, their Jacobians ``Jb (N, P, 3, n_q)`` and the map ``C``."""
+        the fit points ``xb (N, P, 3)``, their Jacobians ``Jb (N, P, 3, n_q)`` and the map ``C``
+        (as matrix products over the Jacobian's (3, P) rows, which lie contiguous)."""
         r = _combine(C, xb) - x                                                 # (N, J, 3)
         dq = q - self.q0
         E = 0.5 * ((r * r).sum(-1) * self.w).sum(-1) + 0.5 * (self.lam * dq * dq).sum(-1)
         Cw = C * self.w[:, None]
-        g = torch.einsum("npci,npc->ni", Jb, _spread(Cw, r)) + self.lam * dq
-        if C.dim() == 2:
-            JM = torch.einsum("pd,ndck->npck", C.T @ Cw, Jb)
-        else:
-            JM = torch.einsum("npd,ndck->npck", C.transpose(-1, -2) @ Cw, Jb)
-        H = torch.einsum("npci,npck->nik", Jb, JM) + torch.diag(self.lam)
+        Jc = Jb.transpose(-3, -2)                                               # (N, 3, P, n_q)
+        rows = Jc.flatten(1, 2).mT                                              # (N, n_q, 3P)
+        rb = torch.einsum("jp,njc->ncp" if C.dim() == 2 else "njp,njc->ncp", Cw, r)
+        g = (rows @ rb.reshape(len(q), -1, 1))[..., 0] + self.lam * dq
+        M = C.mT @ Cw if C.dim() == 2 else (C.mT @ Cw)[:, None]                 # Cᵀ W C
+        H = rows @ (M @ Jc).flatten(1, 2) + torch.diag(self.lam)
         return E, g, H
 
     def _gradient(self, q: torch.Tensor, x: torch.Tensor, C: torch.Tensor) -> torch.Tensor:
