@@ -8,8 +8,10 @@ same frames in the same run; the table gives frames/s and the ratio to scipy, pl
 relative difference of the optimal value from scipy's on those frames.
 
 Rows: cold solve (float64, and float32), warm start from the previous solution after a small
-change of τ and A (what successive spacetime-optimisation steps see), and the backward pass of
-the value and residual.
+change of τ and A (what successive spacetime-optimisation steps see), the backward pass of
+the value and residual, and a solve followed by one backward pass per residual column through
+the same graph (how the converter's Gauss–Newton system is built; the face operators are
+factorised once per graph).
 
 Run:  .venv/bin/python scripts/bench_qp.py [--frames 10000] [--device cpu|cuda] [--threads 2]
 """
@@ -69,6 +71,8 @@ def main() -> None:
     parser.add_argument("--repeat", type=int, default=2)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: leave)")
+    parser.add_argument("--no-jacobian", dest="jacobian", action="store_false",
+                        help="skip the row timing a solve plus one backward pass per residual column")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -119,6 +123,13 @@ def main() -> None:
                 res.value.sum() + res.residual.sum(), grad_inputs, retain_graph=True),
                 args.repeat, device)
             report("backward (V and r)", seconds, res, compare=False)
+            if args.jacobian:
+                def jacobian():     # Gauss–Newton: one backward pass per residual column
+                    fresh = solve_box_lsq(*grad_inputs, on_fail="ignore")
+                    for i in range(args.n_q):
+                        torch.autograd.grad(fresh.residual[:, i].sum(), grad_inputs, retain_graph=True)
+                seconds, _ = best_time(jacobian, args.repeat, device)
+                report(f"solve + {args.n_q} r-column bwd", seconds, res, compare=False)
 
     header = ("solver", "seconds", "frames/s", "x scipy", "iters mean/max", "converged",
               "max rel ΔV")

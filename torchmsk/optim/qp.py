@@ -374,6 +374,18 @@ def _sparsity_pattern(A: Tensor) -> Tensor:
     return A.contiguous().abs().amax(0) > 0
 
 
+def _gather_blocks(A: Tensor, rows: Tensor, cols: Tensor) -> Tensor:
+    """The blocks ``A[:, rows[c]][:, :, cols[c]]`` of ``A (B, n_q, n_m)`` as ``(B·C, r, k)`` for
+    ``rows (C, r)``, ``cols (C, k)``: one gather along each frame's storage, in A's memory order
+    (the loss's moment arms are a transposed view; advanced indexing is several times slower)."""
+    n_batch, n_q, n_m = A.shape
+    if A.mT.is_contiguous():
+        flat, offset = A.mT.reshape(n_batch, -1), cols[:, None, :] * n_q + rows[:, :, None]
+    else:
+        flat, offset = A.reshape(n_batch, -1), rows[:, :, None] * n_m + cols[:, None, :]
+    return flat.index_select(1, offset.flatten()).view(n_batch * rows.shape[0], rows.shape[1], cols.shape[1])
+
+
 def _solve_blocks(A, tau, lower, upper, x0, **options):
     """:func:`_solve_flat` on each independent block of the frames ``(B, n_q, n_m)``
     (:func:`independent_blocks` of their common sparsity pattern); blocks of one shape are solved
@@ -398,8 +410,7 @@ def _solve_blocks(A, tau, lower, upper, x0, **options):
         rows = torch.tensor([r for r, _ in group], device=A.device)              # (C, r)
         cols = torch.tensor([c for _, c in group], device=A.device)              # (C, k)
         C, k = cols.shape
-        sub_A = torch.stack([A.index_select(1, r).index_select(2, c)
-                             for r, c in zip(rows, cols)], 1).flatten(0, 1)          # (B·C, r, k)
+        sub_A = _gather_blocks(A, rows, cols)                                  # (B·C, r, k)
         sub = [t[:, idx].flatten(0, 1) for t, idx in ((tau, rows), (lower, cols), (upper, cols))]
         sub_x0 = None if x0 is None else x0[:, cols].flatten(0, 1)
         xs, lo, up, it, conv, viol = _solve_flat(sub_A, *sub, sub_x0, **options)
@@ -437,16 +448,17 @@ def _solve_flat(A, tau, lower, upper, x0, *, max_iter, tol, max_ipm_iter, max_wa
 
     cold = (~converged).nonzero().squeeze(-1)
     if cold.numel():
-        xi_c, lo_c, up_c, it_ipm, exact = _interior_point(A_hat[cold], tau_hat[cold], dead[cold], tol=tol,
-                                                           max_iter=max_ipm_iter, compiled=compiled)
+        xi_c, lo_c, up_c, it_ipm, exact = _interior_point(
+            *(_rows(t, cold) for t in (A_hat, tau_hat, dead)), tol=tol, max_iter=max_ipm_iter,
+            compiled=compiled)
         xi[cold], at_lo[cold], at_up[cold] = xi_c, lo_c, up_c
         iterations[cold] += it_ipm
         converged[cold[exact]] = True
         polish = cold[~exact]
         if polish.numel():
             xi_p, lo_p, up_p, it_as, conv_p = _active_set(
-                A_hat[polish], tau_hat[polish], colnorm[polish], dead[polish], xi[polish],
-                at_lo[polish], at_up[polish], tol=tol, max_iter=max_iter)
+                *(_rows(t, polish) for t in (A_hat, tau_hat, colnorm, dead, xi, at_lo, at_up)),
+                tol=tol, max_iter=max_iter)
             xi[polish], at_lo[polish], at_up[polish] = xi_p, lo_p, up_p
             iterations[polish] += it_as
             converged[polish] = conv_p
@@ -457,6 +469,12 @@ def _solve_flat(A, tau, lower, upper, x0, *, max_iter, tol, max_ipm_iter, max_wa
     active_upper = at_up | (width <= 0)
     x = torch.where(active_lower & ~at_up, lower, torch.where(at_up, upper, x))
     return x, active_lower, active_upper, iterations, converged, kkt
+
+
+def _rows(t: Tensor, index: Tensor) -> Tensor:
+    """``t[index]`` for sorted, distinct frame indices (from ``nonzero``): ``t`` itself, not a copy,
+    when they are all of its frames (a copy of a 10 000-frame A is 170 MB in float64)."""
+    return t if index.numel() == t.shape[0] else t.index_select(0, index)
 
 
 def _unit_box_problem(A, tau, lower, width):
@@ -658,9 +676,9 @@ def _active_set(A, tau, colnorm, dead, xi, at_lo, at_up, *, tol, max_iter):
         iterations[work] += 1
         converged[work] = done
         if bool(done.any()):
-            keep = ~done
+            keep = (~done).nonzero().squeeze(-1)
             work, x, lo, up, precise, A_w, tau_w, inv_w, dead_w = (
-                t[keep] for t in (work, x, lo, up, precise, A_w, tau_w, inv_w, dead_w))
+                t.index_select(0, keep) for t in (work, x, lo, up, precise, A_w, tau_w, inv_w, dead_w))
     return xi, at_lo, at_up, iterations, converged
 
 
