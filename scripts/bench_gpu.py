@@ -437,9 +437,17 @@ def _row(rows: list, name: str, unit: str, fn) -> None:
         rows.append({"row": name, "unit": unit, "error": f"{type(e).__name__}: {e}",
                      "traceback": traceback.format_exc(limit=8)})
         print(f"{name}: FAILED {type(e).__name__}: {e}", flush=True)
+        _release_cuda_cache()
         return
     rows.append(r)
     print(_line(r), flush=True)
+
+
+def _release_cuda_cache() -> None:
+    """After a failed row (out of memory, typically) the next one starts with the cache emptied."""
+    import torch
+    if torch.cuda.is_available():
+        torch.cuda.empty_cache()
 
 
 def _line(r: dict) -> str:
@@ -502,6 +510,10 @@ def main(argv=None) -> int:
     result = {"device": info, "sizes": "quick" if args.quick else "full", "repeats": args.repeats,
               "targets": {k: {"unit": u, "value": v} for k, (u, v) in TARGETS.items()},
               "rows": rows, "wall_s": time.perf_counter() - t0}
+    result["against_targets"] = against_targets(rows)
+    for k, t in result["against_targets"].items():
+        print(f"target ({k}, one H100-class GPU): >= {t['target']:g} {t['unit']}; this run's best "
+              f"{t['best']:.4g} ({t['row']})", flush=True)
     if args.audit:
         result["audit"] = audit(device)
         for name, table in result["audit"].items():
@@ -520,6 +532,19 @@ def main(argv=None) -> int:
               file=sys.stderr)
         return 1
     return 0
+
+
+def against_targets(rows: list[dict]) -> dict:
+    """Issue #19's GPU targets beside this run's best row of each (whatever the device)."""
+    out = {}
+    for key, (unit, target) in TARGETS.items():
+        field = "windows_per_s" if unit == "windows/s" else "frames_per_s"
+        mine = [r for r in rows if r["row"].startswith(key) and field in r]
+        if mine:
+            best = max(mine, key=lambda r: r[field])
+            out[key] = {"unit": unit, "target": target, "best": best[field], "row": best["row"],
+                        "met": best[field] >= target}
+    return out
 
 
 def _finite_positive(r: dict) -> bool:

@@ -160,3 +160,47 @@ def test_device_audit_finds_the_known_lines(tmp_path):
                    ("sync", "fakepkg/mod.py:13"): 2, ("sync", "fakepkg/mod.py:14"): 2,
                    ("sync", "fakepkg/mod.py:16"): 2, ("mixed", "fakepkg/mod.py:16"): 2,
                    ("sync", "fakepkg/mod.py:17"): 2, ("mixed", "fakepkg/mod.py:17"): 2}
+
+
+def _mixed_device_lines(fn) -> list[str]:
+    import torchmsk
+    audit = benchlib.device_audit(os.path.dirname(torchmsk.__file__))
+    with audit:
+        fn()
+    return [r["where"] for r in audit.table() if r["kind"] == "mixed"]
+
+
+@pytest.fixture(scope="module")
+def walk32(data_root):
+    import bench_gpu
+    import torchmsk
+    model = torchmsk.load_model(bench_gpu.MODEL).to(torch.float32)
+    return model, bench_gpu.walk_q(model)
+
+
+def test_polynomial_paths_stay_on_the_model_device(walk32):
+    """Fitted and evaluated with the model on "the device", no operation mixes in a CPU tensor
+    (the fit's samples lived on the CPU beside the model's ranges; the index buffers on the CPU
+    beside the groups' coefficients)."""
+    import torchmsk
+    model, q = walk32
+    coords = torch.arange(6, model.n_q)
+
+    def work():
+        paths = torchmsk.PolynomialPaths.fit(model, around=q[::4], samples=300)
+        paths.muscle_kinematics(q[:5], torch.zeros_like(q[:5]), coords)
+        paths(q[:5])
+    assert _mixed_device_lines(work) == []
+
+
+@pytest.mark.xfail(strict=True, reason="PhysiologicalLoss builds HillMuscles and GroundContact with "
+                   ".to(model.dtype) only (torchmsk/loss.py), so on a GPU their buffers stay on the CPU; "
+                   "remove this mark once they are built with .to(model.device, model.dtype)")
+def test_loss_runs_on_the_model_device(walk32):
+    import torchmsk
+    model, q = walk32
+    x = benchlib.walk_windows(q, 2, 20).requires_grad_()
+
+    def work():
+        torchmsk.PhysiologicalLoss(model, ground_height="auto", ground_velocity="auto")(x, fps=60.0).sum().backward()
+    assert _mixed_device_lines(work) == []
