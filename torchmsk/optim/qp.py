@@ -228,10 +228,13 @@ def solve_box_lsq(
 
     x_star = unflat(x_flat).to(A.dtype)
     at_lower, at_upper = unflat(at_lower), unflat(at_upper)
-    x, residual, value = _BoxLSQFunction.apply(A, tau, lower, upper, x_star, at_lower, at_upper)
     with torch.no_grad():
+        residual = _matvec(A, x_star) - tau
         grad_x = 2.0 * _rmatvec(A, residual)
         lower_attr, upper_attr = _attribute_bounds(at_lower, at_upper, grad_x)
+    x, residual, value = _BoxLSQFunction.apply(A, tau, lower, upper, x_star, residual, grad_x,
+                                               lower_attr, upper_attr)
+    with torch.no_grad():
         mult_lower = torch.where(lower_attr, grad_x, 0.0)
         mult_upper = torch.where(upper_attr, -grad_x, 0.0)
     return BoxLSQResult(
@@ -803,20 +806,20 @@ def _attribute_bounds(at_lower: Tensor, at_upper: Tensor, grad_x: Tensor):
 
 
 class _BoxLSQFunction(torch.autograd.Function):
-    """``(A, τ, lower, upper; x*, masks) ↦ (x*, r = A x* − τ, V = ‖r‖²)`` with the analytic backward.
+    """``(A, τ, lower, upper; x*, r, G, masks) ↦ (x*, r = A x* − τ, V = ‖r‖²)`` with the analytic
+    backward.
 
-    ``x*`` and the active masks come from the solver (no gradient); the backward implements the
+    ``x*`` and the active masks come from the solver, ``r`` and ``G = 2 Aᵀ r`` with the masks'
+    attribution (:func:`_attribute_bounds`) from the caller, who needs them for the multipliers
+    too (no gradient through any of them); the backward implements the
     envelope theorem for V and implicit differentiation on the active set for x* and r (module
     docstring). Its plain-autograd twin is :func:`_box_lsq_naive`.
     """
 
     @staticmethod
-    def forward(ctx, A, tau, lower, upper, x_star, at_lower, at_upper):
-        x = x_star.clone()
-        residual = _matvec(A, x) - tau
+    def forward(ctx, A, tau, lower, upper, x_star, residual, grad_x, lower_attr, upper_attr):
+        x, residual = x_star.clone(), residual.clone()
         value = (residual * residual).sum(-1)
-        grad_x = 2.0 * _rmatvec(A, residual)
-        lower_attr, upper_attr = _attribute_bounds(at_lower, at_upper, grad_x)
         ctx.save_for_backward(A, x, residual, grad_x, lower_attr, upper_attr)
         ctx.face = None
         ctx.set_materialize_grads(False)
@@ -827,15 +830,13 @@ class _BoxLSQFunction(torch.autograd.Function):
     def backward(ctx, g_x, g_residual, g_value):
         A, x, r, grad_x, lower_attr, upper_attr = ctx.saved_tensors
         bound = lower_attr | upper_attr
-        g_A = torch.zeros_like(A)
-        g_tau = torch.zeros_like(r)
-        g_bound = torch.zeros_like(x)  # cotangent of the bound muscles' forces x_B
+        # g_A = u xᵀ − r vᵀ and g_τ = −u, accumulated as vectors: one or two A-sized passes
+        u = v = g_bound = None   # g_bound: cotangent of the bound muscles' forces x_B
 
         if g_value is not None:  # envelope theorem
             c = g_value.unsqueeze(-1)
-            g_tau = g_tau - 2.0 * c * r
-            g_A = g_A + 2.0 * (c * r).unsqueeze(-1) * x.unsqueeze(-2)
-            g_bound = g_bound + c * grad_x
+            u = 2.0 * c * r
+            g_bound = c * grad_x
 
         if g_residual is not None or g_x is not None:  # implicit differentiation on the face
             if ctx.face is None:     # kept for further backward passes through the same graph
@@ -850,14 +851,21 @@ class _BoxLSQFunction(torch.autograd.Function):
             q = pinv_T(v_free)                           # A_F⁺ᵀ v_F
             zz = pinv(q)                                 # (A_FᵀA_F)⁺ v_F = A_F⁺ A_F⁺ᵀ v_F
             sq = s - q
-            g_tau = g_tau - sq
-            g_A = g_A + sq.unsqueeze(-1) * x.unsqueeze(-2) - r.unsqueeze(-1) * (p + zz).unsqueeze(-2)
-            g_bound = g_bound + _rmatvec(A, sq) + v_x
+            u = sq if u is None else u + sq
+            v = p + zz
+            g_face = _rmatvec(A, sq) + v_x
+            g_bound = g_face if g_bound is None else g_bound + g_face
 
+        if u is None:
+            return (None,) * 9
+        g_A = u.unsqueeze(-1) * x.unsqueeze(-2)
+        if v is not None:
+            g_A = torch.addcmul(g_A, r.unsqueeze(-1), v.unsqueeze(-2), value=-1)
+        g_tau = -u
         g_bound = torch.where(bound, g_bound, 0.0)
         g_lower = torch.where(lower_attr, g_bound, 0.0)
         g_upper = torch.where(upper_attr, g_bound, 0.0)
-        return g_A, g_tau, g_lower, g_upper, None, None, None
+        return g_A, g_tau, g_lower, g_upper, None, None, None, None, None
 
 
 def _face_operators(A: Tensor, free: Tensor):
