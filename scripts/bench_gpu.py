@@ -374,9 +374,11 @@ def bench_memory(device, sizes, args) -> list[dict]:
 
 def audit(device) -> dict[str, list[dict]]:
     """The loss (defaults; polynomial paths, eager: ``torch.compile`` traces the same functions),
-    ID, the ID tool, IK and SO at the quick sizes, each under its own :func:`benchlib.device_audit`.
-    The models and inputs are made before (they are "on the device"); the losses' and tools' own
-    set-up (muscle models, contact, polynomial fit) is inside."""
+    ID, the ID tool, IK, SO and the conversion at the quick sizes, each under its own
+    :func:`benchlib.device_audit`. The models and inputs are made before (they are "on the
+    device"); the losses' and tools' own set-up (muscle models, contact, polynomial fit) is
+    inside. The conversion loads everything itself under ``with torch.device(...)`` (as the
+    ``convert`` row runs it): its audit takes factories to make device tensors."""
     import torch
     import torchmsk
     from torchmsk.dynamics.actuators import read_actuators
@@ -404,10 +406,11 @@ def audit(device) -> dict[str, list[dict]]:
                                                          loads=body_loads),
             "inverse dynamics tool": lambda: run_inverse_dynamics(model, prepared, external_loads=loads),
             "inverse_kinematics": lambda: run_ik(model, data, setup.marker_weights, setup.coordinate_tasks),
-            "static_optimization": lambda: static_optimization(model, prepared, tau, actuators=actuators)}
+            "static_optimization": lambda: static_optimization(model, prepared, tau, actuators=actuators),
+            "convert": lambda: bench_convert(device, sizes, argparse.Namespace())}
     out = {}
     for name, fn in work.items():
-        a = benchlib.device_audit(os.path.dirname(torchmsk.__file__))
+        a = benchlib.device_audit(os.path.dirname(torchmsk.__file__), default_device=name == "convert")
         try:
             with a:
                 fn()
@@ -456,14 +459,16 @@ def _line(r: dict) -> str:
         s = (f"{r['windows_per_s']:10.1f} windows/s (median {r['windows_per_s_median']:.1f}), "
              f"best {r['best_s']:.4f} s of {r['repeats']}, first call {r['first_call_s']:.2f} s")
     elif "frames_per_s" in r:
-        s = f"{r['frames_per_s']:10.0f} frames/s (median {r['frames_per_s_median']:.0f}), best {r['best_s']:.4f} s of {r['repeats']}"
+        s = (f"{r['frames_per_s']:10.0f} frames/s (median {r['frames_per_s_median']:.0f}), "
+             f"best {r['best_s']:.4f} s of {r['repeats']}")
     elif name == "convert":
         s = (f"{r['best_s']:.1f} s end to end ({r['frames']} frames, {r['iterations']} iterations, "
              f"conversion {r['conversion_s']:.1f} s), J {r['J_initial']:.4g} -> {r['J_final']:.4g}")
     elif "rss_peak_bytes" in r:
         s = f"RSS peak +{r['rss_peak_bytes'] / 2**20:.1f} MiB ({r['rss_bytes_per_frame'] / 1024:.1f} KiB/frame)"
         if "cuda_peak_bytes" in r:
-            s += f", CUDA max allocated +{r['cuda_peak_bytes'] / 2**20:.1f} MiB ({r['cuda_bytes_per_frame'] / 1024:.1f} KiB/frame)"
+            s += (f", CUDA max allocated +{r['cuda_peak_bytes'] / 2**20:.1f} MiB "
+                  f"({r['cuda_bytes_per_frame'] / 1024:.1f} KiB/frame)")
     else:
         s = ", ".join(f"{k} {v:.3g}" for k, v in r.items() if isinstance(v, float))
     return f"{name:28s} {s}"

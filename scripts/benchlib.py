@@ -139,14 +139,16 @@ _SYNCS = {"item", "tolist", "numpy", "cpu", "__bool__", "__float__", "__int__", 
           "nonzero", "unique", "masked_select"}
 
 
-def device_audit(package_dir: str):
+def device_audit(package_dir: str, *, default_device: bool = False):
     """A :class:`DeviceAudit` of the sources under ``package_dir`` (torch imported only here: the
-    OpenSim peers import this module in an interpreter that may lack torch)."""
+    OpenSim peers import this module in an interpreter that may lack torch). ``default_device``:
+    simulate a run under ``with torch.device(GPU)``, where a factory without ``device=`` makes its
+    tensor on the GPU (only ``.cpu()``, ``"cpu"`` and what derives from them are off it)."""
     from torch.overrides import TorchFunctionMode
 
     class DeviceAudit(_DeviceAuditMixin, TorchFunctionMode):
         pass
-    return DeviceAudit(package_dir)
+    return DeviceAudit(package_dir, default_device=default_device)
 
 
 _OFF = "_bench_off_device"      # attribute a DeviceAudit puts on tensors made off the model's device
@@ -200,6 +202,8 @@ class _DeviceAuditMixin:
       dimension (only CPU scalars mix with CUDA tensors): it raises on a GPU. Off-device tensors
       made at set-up (module buffers kept on the CPU by a ``.to(dtype)``) show up here, at the
       line that first uses them;
+    - under ``default_device`` (a ``torch.device`` context): factories make device tensors, and a
+      factory drawing from a ``generator=`` (a CPU one unless made on the device) counts as mixed;
     - ``sync``: a host read-back (``.item()``, ``.tolist()``, ``.numpy()``, ``.cpu()``, ``bool()``,
       ``float()``, ``int()``, ``nonzero``/``unique``/``masked_select``/boolean-mask indexing, whose
       output size depends on the data): each waits for the GPU's queue to drain.
@@ -208,9 +212,10 @@ class _DeviceAuditMixin:
     pass (autograd's engine runs no Python), and ``torch.from_numpy`` (it bypasses torch-function
     modes: its tensors count as on the device).
     """
-    def __init__(self, package_dir: str):
+    def __init__(self, package_dir: str, default_device: bool = False):
         super().__init__()
         self.package_dir = os.path.abspath(package_dir) + os.sep
+        self.default_device = default_device
         self.hits: dict[tuple[str, str, str], int] = {}
         self.off_devices: dict[int, object] = {}    # id -> the ``.device`` objects of off-device tensors (kept alive)
 
@@ -243,7 +248,10 @@ class _DeviceAuditMixin:
                 self.off_devices[id(out)] = out
             return out
         place = _placement(name, args, kwargs, self.off_devices)
-        if name in _FACTORIES and "device" not in kwargs and not (name == "as_tensor" and ins):
+        if self.default_device and name in _FACTORIES and "generator" in kwargs and "device" not in kwargs:
+            self._record("mixed")      # a CPU generator drawing on the default (GPU) device raises
+        if (name in _FACTORIES and "device" not in kwargs and not (name == "as_tensor" and ins)
+                and not self.default_device):
             outs = list(_tensors(out))
             if any(t.dim() > 0 for t in outs):
                 self._record("factory")
@@ -251,7 +259,8 @@ class _DeviceAuditMixin:
         elif place is not None:
             if name == "cpu":
                 self._record("sync")
-            if isinstance(out, torch.Tensor) and any(out is t for t in ins) and bool(getattr(out, _OFF, False)) != place:
+            same = isinstance(out, torch.Tensor) and any(out is t for t in ins)
+            if same and bool(getattr(out, _OFF, False)) != place:
                 out = out.clone()       # on a GPU a copy on the other device; the tensor itself stays
             self._mark(_tensors(out), place)
         else:

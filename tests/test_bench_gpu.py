@@ -40,7 +40,7 @@ def _numbers(row: dict):
 
 def test_quick_cpu_run_gives_every_row(tmp_path, data_root):
     out = tmp_path / "tmp.json"
-    p = _run("--device", "cpu", "--quick", "--threads", "1", "--repeats", "2", "--out", str(out),
+    p = _run("--device", "cpu", "--quick", "--threads", "1", "--repeats", "2", "--audit", "--out", str(out),
              data_root=data_root)
     assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
     result = json.loads(out.read_text())
@@ -73,6 +73,18 @@ def test_quick_cpu_run_gives_every_row(tmp_path, data_root):
     for B in (2, 8):
         m = rows[f"memory B={B}"]
         assert m["rss_bytes_per_frame"] == pytest.approx(m["rss_peak_bytes"] / (B * 20))
+    targets = result["against_targets"]
+    assert targets["loss"]["target"] == 10_000 and targets["inverse_dynamics"]["target"] == 1e6
+    assert targets["loss"]["best"] == max(rows[f"loss {s} B={B}"]["windows_per_s"]
+                                          for s in ("defaults", "fastest") for B in (2, 4))
+    # the audit ran every workload; where nothing is known to mix devices, nothing does
+    audit = result["audit"]
+    assert set(audit) == {"loss defaults", "loss polynomial paths (eager)", "inverse_dynamics",
+                          "inverse dynamics tool", "inverse_kinematics", "static_optimization", "convert"}
+    for name, table in audit.items():
+        assert not [r for r in table if r["kind"] == "error"], name
+    for name in ("inverse_dynamics", "inverse dynamics tool", "inverse_kinematics", "convert"):
+        assert not [r for r in audit[name] if r["kind"] == "mixed"], (name, audit[name])
     lin = rows["memory linearity"]
     assert lin["rss_bytes_per_frame_ratio"] == pytest.approx(
         rows["memory B=8"]["rss_bytes_per_frame"] / rows["memory B=2"]["rss_bytes_per_frame"])
@@ -204,3 +216,35 @@ def test_loss_runs_on_the_model_device(walk32):
     def work():
         torchmsk.PhysiologicalLoss(model, ground_height="auto", ground_velocity="auto")(x, fps=60.0).sum().backward()
     assert _mixed_device_lines(work) == []
+
+
+def test_device_audit_under_a_default_device(tmp_path):
+    """Simulating ``with torch.device(GPU)``: factories make device tensors, a CPU generator
+    drawing there and a read-back mixed in are what would fail."""
+    pkg = tmp_path / "fakepkg2"
+    pkg.mkdir()
+    (pkg / "mod.py").write_text(textwrap.dedent("""\
+        import torch
+
+        def work(x):
+            a = torch.zeros(4)                          # line 4: on the default device: fine
+            g = torch.Generator().manual_seed(0)
+            r = torch.rand(4, generator=g)              # line 6: mixed: a CPU generator
+            b = x + a                                   # line 7: fine
+            c = x + x.cpu()                             # line 8: read-back, then mixed
+            return r, b, c
+        """))
+    sys.path.insert(0, str(tmp_path))
+    try:
+        from fakepkg2 import mod
+        x = torch.ones(4)
+        audit = benchlib.device_audit(str(pkg), default_device=True)
+        with audit:
+            mod.work(x)
+    finally:
+        sys.path.remove(str(tmp_path))
+        sys.modules.pop("fakepkg2.mod", None)
+        sys.modules.pop("fakepkg2", None)
+    got = {(r["kind"], r["where"]): r["count"] for r in audit.table()}
+    assert got == {("mixed", "fakepkg2/mod.py:6"): 1, ("sync", "fakepkg2/mod.py:8"): 1,
+                   ("mixed", "fakepkg2/mod.py:8"): 1}

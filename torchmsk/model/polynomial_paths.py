@@ -233,10 +233,11 @@ class PolynomialPaths(nn.Module):
 
         def draw(n):
             if ref is None:         # uniform in the coordinate ranges
-                q = lo + (hi - lo) * torch.rand(n, model.n_q, generator=gen, dtype=torch.float64)
+                q = lo + (hi - lo) * torch.rand(n, model.n_q, generator=gen, dtype=torch.float64, device="cpu")
             else:                   # the reference's frames, each coordinate moved by up to ±margin
-                pick = torch.randint(len(ref), (n,), generator=gen)
-                step = (2 * torch.rand(n, model.n_q, generator=gen, dtype=torch.float64) - 1) * margin
+                pick = torch.randint(len(ref), (n,), generator=gen, device="cpu")
+                u = torch.rand(n, model.n_q, generator=gen, dtype=torch.float64, device="cpu")
+                step = (2 * u - 1) * margin
                 q = torch.minimum(torch.maximum(ref[pick] + step, lo), hi)
             q = torch.where(free, q, torch.zeros_like(q))
             return model.enforce_couplers(q.to(dtype=dtype, device=device))

@@ -82,7 +82,7 @@ def _starts(q: torch.Tensor, prob: _Problem, free: torch.Tensor, heading: int | 
     turns = torch.tensor([0.0, 0.5, 1.0, 1.5], dtype=q.dtype, device=q.device) * math.pi
     starts = q.expand(4 + n_random, n).clone()
     gen = torch.Generator().manual_seed(0)
-    u = torch.rand(n_random, n, generator=gen, dtype=q.dtype).to(q.device)
+    u = torch.rand(n_random, n, generator=gen, dtype=q.dtype, device="cpu").to(q.device)   # the generator's device
     lo = torch.where(torch.isfinite(prob.lo), prob.lo, q - math.pi / 4)
     hi = torch.where(torch.isfinite(prob.hi), prob.hi, q + math.pi / 4)
     rand = lo + u * (hi - lo)
@@ -324,7 +324,7 @@ def _global_restart(model, q: torch.Tensor, cost: torch.Tensor, converged: torch
         for i, u in enumerate(stage):
             mask[i, u.coords] = True
         starts = qr.expand(U, K, R, n).clone()
-        u01 = torch.rand(U, K - 1, R, n, generator=gen, dtype=q.dtype).to(q.device)
+        u01 = torch.rand(U, K - 1, R, n, generator=gen, dtype=q.dtype, device="cpu").to(q.device)
         draw = (mask & drawn)[:, None, None]
         starts[:, 1:] = torch.where(draw, lo_s + u01 * (hi_s - lo_s), starts[:, 1:])
         starts = torch.minimum(torch.maximum(starts, prob.lo), prob.hi).flatten(0, 2)   # (B, n)
