@@ -67,7 +67,7 @@ def test_quick_cpu_run_gives_every_row(tmp_path, data_root):
             assert r["windows_per_s"] == pytest.approx(B / r["best_s"])
     # the IK rows solve the walk's real markers: OpenSim's IK tool leaves 22.1 mm RMS on these
     # frames (BENCHMARKS.md, scripts/bench_ik.py); a wrong or empty workload would not
-    assert 15.0 < rows["inverse_kinematics"]["marker_rms_mm"] < 30.0
+    assert 20.0 < rows["inverse_kinematics"]["marker_rms_mm"] < 24.5
     assert rows["static_optimization"]["converged_fraction"] == 1.0
     assert rows["convert"]["iterations"] >= 1 and rows["convert"]["J_final"] <= rows["convert"]["J_initial"]
     for B in (2, 8):
