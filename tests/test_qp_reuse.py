@@ -9,9 +9,11 @@ dense ``torch.linalg.solve`` of the n_m × n_m Newton system, ``(A != 0).any(0)`
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 
 from tests.test_qp import assert_values_close, dense, realistic, scipy_values
+from torchmsk.errors import MotionError
 from torchmsk.optim.qp import _box_lsq_naive, _ipm_step, _sparsity_pattern, solve_box_lsq
 
 F64 = torch.float64
@@ -116,3 +118,10 @@ def test_transposed_view_block_problems_match_scipy():
     res = solve_box_lsq(A_view, tau, lower, upper)
     assert bool(res.converged.all())
     assert_values_close(res.value, scipy_values(A, tau, lower, upper), tau)
+
+
+def test_leading_dims_that_do_not_broadcast_are_named():
+    """Frames of A and τ that do not broadcast: a MotionError naming every input's leading dims."""
+    A, tau, lower, upper = realistic(3, seed=1)
+    with pytest.raises(MotionError, match=r"do not broadcast: A \(3,\), tau \(2,\)"):
+        solve_box_lsq(A, tau[:2], lower, upper)

@@ -95,6 +95,7 @@ from torch import Tensor
 from torch.autograd.function import once_differentiable
 
 from torchmsk.errors import ConfigError, ModelError, MotionError
+from torchmsk.model.wrap.common import _broadcast_shapes
 
 __all__ = ["BoxLSQResult", "BoxLSQConvergenceWarning", "solve_box_lsq"]
 
@@ -304,10 +305,13 @@ def _broadcast_inputs(A, tau, lower, upper, x0):
                 f"solve_box_lsq: {name} has {t.shape[-1]} entries but A has n_m={n_m} columns "
                 "(muscles); pass one bound per muscle in A's column order"
             )
-    batch = torch.broadcast_shapes(
-        A.shape[:-2], tau.shape[:-1], lower.shape[:-1], upper.shape[:-1],
-        *(() if x0 is None else (x0.shape[:-1],)),
-    )
+    leading = {"A": A.shape[:-2], "tau": tau.shape[:-1], "lower": lower.shape[:-1],
+               "upper": upper.shape[:-1], **({} if x0 is None else {"x0": x0.shape[:-1]})}
+    try:     # not torch.broadcast_shapes: its first call imports torch's symbolic shapes (~0.4 s)
+        batch = torch.Size(_broadcast_shapes(*leading.values()))
+    except ValueError:
+        raise MotionError("solve_box_lsq: the leading (frame) dims do not broadcast: "
+                          + ", ".join(f"{k} {tuple(v)}" for k, v in leading.items())) from None
     A = A.expand(*batch, n_q, n_m)
     tau = tau.expand(*batch, n_q)
     lower = lower.expand(*batch, n_m)
