@@ -351,7 +351,7 @@ class _ImplicitIK(torch.autograd.Function):
                     v = torch.where(free, v, torch.zeros_like(v))
                     Hv, = torch.autograd.grad(g, qv, v, retain_graph=True)
                     return torch.where(free, Hv, v)
-                rtol = torch.finfo(q.dtype).eps ** 0.75
+                rtol = torch.finfo(q.dtype).eps ** 0.5
                 u, met = _pcg(apply_H, b, L, u, rtol, 2 * n)
             if not bool(met.all()):
                 bad = (~met).nonzero().squeeze(-1)
@@ -381,10 +381,12 @@ class JointsToModel(nn.Module):
     :data:`PRIOR` for the others (none for the pelvis) — projected onto the coordinate ranges
     (every coordinate's, whether the file clamps it or not; the pelvis is free). Every
     ``stride``-th frame of each motion (and its last) starts from the default pose placed and
-    turned onto the frame's pelvis and hips; the other frames start from those solutions
-    interpolated (cubic Hermite; the pelvis angles unwrapped along the motion, so a body turning
-    past ±180° keeps a continuous heading) and need a few iterations instead of a dozen. Each frame
-    iterates until its own step is below ``tol``. The range limits fix the knee's sign (flexion
+    turned onto the frame's pelvis and hips; then the frames at half that spacing start from those
+    solutions interpolated (cubic Hermite; the pelvis angles unwrapped along the motion, so a body
+    turning past ±180° keeps a continuous heading), and so on down to every frame. Each frame
+    iterates until its own step is below ``tol``. Where the joints do not fit the body exactly
+    (other bone lengths) Gauss–Newton converges only linearly, its steps shrinking by a steady
+    ratio; the steps are extrapolated by it (Aitken). The range limits fix the knee's sign (flexion
     only). Gradients flow to the joints by the implicit function theorem (:class:`_ImplicitIK`),
     not through the iterations.
 
@@ -399,8 +401,8 @@ class JointsToModel(nn.Module):
             is below it (rad or m; default 1e-10 in float64, 1e-5 in float32).
         stride: frames between the ones solved from the default pose (1: every frame from it).
         hessian: the backward's ∇²E: ``"exact"`` (default; conjugate gradients on exact
-            Hessian–vector products, :class:`_ImplicitIK`) or ``"gauss-newton"`` (JᵀWJ + Λ, no extra passes: the
-            gradient of the usual GN formula, exact only where the joints are fitted with zero
+            Hessian–vector products, :class:`_ImplicitIK`) or ``"gauss-newton"`` (JᵀWJ + Λ, no
+            extra passes: the gradient of the usual GN formula, exact only where the joints are fitted with zero
             residual: 3 % off on the model's own FK joints, 88 % off on joints 2 cm away from any
             pose of the body).
         scale: ``"fixed"`` (default): the model's body as it is; ``"bones"``: the model scaled
@@ -531,9 +533,10 @@ class JointsToModel(nn.Module):
             return torch.stack([torch.autograd.grad(g[:, i].sum(), qv, retain_graph=i < n - 1)[0]
                                 for i in range(n)], -2)
 
-    def _lm(self, q: torch.Tensor, x: torch.Tensor, C: torch.Tensor) -> torch.Tensor:
+    def _lm(self, q: torch.Tensor, x: torch.Tensor, C: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Levenberg–Marquardt from ``q (N, n_q)`` on joints ``x (N, J, 3)``; frames iterate until
-        their own step is below ``tol`` (the others stop being computed): ``(N, n_q)``."""
+        their own step is below ``tol`` (the others stop being computed): the minimisers and ∇E
+        there, ``(N, n_q)`` each."""
         pk, body, local = self.model.point_kinematics, self._body, self._local
         n = q.shape[-1]
         eye = torch.eye(n, dtype=q.dtype, device=q.device)
@@ -543,6 +546,7 @@ class JointsToModel(nn.Module):
         mu = torch.full((len(q),), 1e-3, dtype=q.dtype, device=q.device)
         prev = torch.zeros_like(q)                                       # the last accepted GN step
         E, g, H = self._normal(qa, *pk(qa, body, local)[1:], xa, C)
+        grad = g
         for _ in range(self.iterations):
             at_lo, at_hi = (qa <= self.lo) & (g > 0), (qa >= self.hi) & (g < 0)
             act = free[None] & ~at_lo & ~at_hi
@@ -563,7 +567,7 @@ class JointsToModel(nn.Module):
             H = torch.where(ok[:, None, None], H_new, H)
             E = torch.where(ok, E_new, E)
             mu = torch.where(ok, mu * 0.3, mu * 10.0).clamp(1e-12, 1e12)
-            q = q.index_copy(0, idx, qa)
+            q, grad = q.index_copy(0, idx, qa), grad.index_copy(0, idx, g)
             moving = step.abs().amax(-1) >= self.tol
             if not bool(moving.any()):
                 break
@@ -571,7 +575,7 @@ class JointsToModel(nn.Module):
                 keep = moving.nonzero().squeeze(-1)
                 idx, qa, xa, g, H, E, mu, prev = (t.index_select(0, keep) for t in (idx, qa, xa, g, H, E, mu, prev))
                 C = C if C.dim() == 2 else C.index_select(0, keep)
-        return q
+        return q, grad
 
     def _solve(self, x: torch.Tensor, lengths: tuple[int, ...], C: torch.Tensor
                ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -587,9 +591,10 @@ class JointsToModel(nn.Module):
         rows = [torch.unique(torch.cat([f[::self.stride], f[-1:]])) for f in frames]   # per motion
         glob = torch.cat([o + r for o, r in zip(starts, rows)])
         sub = (lambda rows: C) if C.dim() == 2 else (lambda rows: C[rows])
-        qc = self._lm(self._initial(x[glob]), x[glob], sub(glob))
+        qc, gc = self._lm(self._initial(x[glob]), x[glob], sub(glob))
         rot = self._root[:3]                                       # the free pelvis angles: unwrap
         known = list(qc.split([len(r) for r in rows]))
+        grads = list(gc.split([len(r) for r in rows]))
         for k, qk in enumerate(known):
             turns = torch.round(torch.diff(qk[:, rot], dim=0) / (2 * torch.pi)).cumsum(0)
             qk[1:, rot] -= 2 * torch.pi * turns
@@ -607,13 +612,13 @@ class JointsToModel(nn.Module):
             if not len(glob):
                 continue
             start = torch.maximum(torch.minimum(torch.cat(guess), self.hi), self.lo)
-            solved = self._lm(start, x[glob], sub(glob)).split([len(r) for r in new])
-            for k, (r, s) in enumerate(zip(new, solved)):
+            solved, sg = (t.split([len(r) for r in new]) for t in self._lm(start, x[glob], sub(glob)))
+            for k, (r, s, gk) in enumerate(zip(new, solved, sg)):
                 merged = torch.cat([rows[k], r])
                 order = torch.argsort(merged)
                 rows[k], known[k] = merged[order], torch.cat([known[k], s])[order]
-        q = torch.cat(known)
-        g = self._gradient(q, x, C)
+                grads[k] = torch.cat([grads[k], gk])[order]
+        q, g = torch.cat(known), torch.cat(grads)
         held = self.fixed[None] | ((q <= self.lo) & (g >= 0)) | ((q >= self.hi) & (g <= 0))
         return q, held
 
