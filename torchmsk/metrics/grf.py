@@ -16,7 +16,8 @@ from __future__ import annotations
 
 import torch
 
-from ..dynamics.contact import GroundPlane, closest_point_in_hull
+from ..dynamics.contact import GroundPlane
+from ..dynamics.support import closest_point_in_hull
 from ..errors import ConfigError
 
 __all__ = ["grf_realizability"]

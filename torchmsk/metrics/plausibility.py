@@ -37,7 +37,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from ..dynamics.contact import closest_point_in_hull
+from ..dynamics.support import closest_point_in_hull
 from ..errors import ConfigError, MotionError
 
 __all__ = ["penetration", "floating", "skate", "phys_err", "skating_ratio", "pfc", "zmp_outside",
