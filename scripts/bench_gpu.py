@@ -7,7 +7,10 @@ Rows (all on ``--device``; the full sizes, ``--quick`` in brackets — CI runs t
   the windows of scripts/bench_loss.py), ground level and belt speed "auto", B = 64, 256, 1024,
   4096 [2, 4]; two settings: ``defaults`` (exact paths, eager) and ``fastest`` (polynomial paths
   fitted around the walk, ``compile=True``: the fastest setting BENCHMARKS.md documents; its
-  first call at each B, which compiles, is reported apart). Windows per second.
+  first call at each B, which compiles, is reported apart). Windows per second, and the peak
+  memory of one more call (CUDA max allocated on a GPU, resident memory on a CPU); a larger B whose
+  memory, extrapolated from the smaller B's per frame, would pass 80 % of what is available is
+  not run (an error row says so).
 - ``inverse_dynamics``: Newton–Euler of the walk's states with its measured ground reactions
   (6 Hz, 0.5–2.5 s, float64: the tool's defaults), tiled to T = 10 000 [300] frames; frames/s.
 - ``inverse_kinematics``: :func:`torchmsk.optim.ik.run_ik` of the walk's markers (0.5–2.5 s)
@@ -57,6 +60,9 @@ SIZES = {
     "quick": dict(loss_batches=[2, 4], loss_frames=20, frames=300, memory_batches=[2, 8],
                   convert_iterations=1, convert_end=1.0),
 }
+# row fields that may be 0: a converged conversion's costs; a loss call's peak above the memory the
+# process already held (its allocator may reuse what the repeats before it freed)
+NONNEGATIVE = ("J_initial", "J_final", "tau_ext_rms", "peak_bytes", "peak_bytes_per_frame")
 TARGETS = {"loss": ("windows/s", 10_000), "inverse_dynamics": ("frames/s", 1e6)}   # on one H100-class GPU
 
 
@@ -161,8 +167,15 @@ def bench_loss(device, sizes, args) -> list[dict]:
         loss, extra = _attempt(rows, f"loss {setting}", build)
         if loss is None:
             continue
+        per_frame = None     # peak bytes per frame of the last B: a larger B that would not fit is not tried
         for B in sizes["loss_batches"]:
             def one():
+                if per_frame is not None:
+                    need, free = per_frame * B * T, available_bytes(device)
+                    if need > 0.8 * free:
+                        raise MemoryError(f"not run: B={B} would need about {need / 2**30:.1f} GiB (the "
+                                          f"{per_frame / 1024:.0f} KiB per frame of the smaller B), "
+                                          f"{free / 2**30:.1f} GiB available on {device}")
                 x = benchlib.walk_windows(q, B, T).requires_grad_()
                 t0 = time.perf_counter()
                 loss_step(loss, x)                     # the first call at this B (compiles with compile=True)
@@ -170,11 +183,49 @@ def bench_loss(device, sizes, args) -> list[dict]:
                 first = time.perf_counter() - t0
                 s = benchlib.time_summary(benchlib.timings(lambda: loss_step(loss, x), args.repeats,
                                                            device=device, budget_s=args.budget))
+                m = peaks(lambda: loss_step(loss, x), device)
+                peak = m["cuda_peak_bytes" if device.type == "cuda" else "rss_peak_bytes"]
                 return {"B": B, "T": T, **s, "first_call_s": first, **extra,
                         "windows_per_s": B / s["best_s"], "windows_per_s_median": B / s["median_s"],
-                        "frames_per_s": B * T / s["best_s"]}
+                        "frames_per_s": B * T / s["best_s"], "peak_bytes": peak,
+                        "peak_bytes_per_frame": peak / (B * T)}
             _row(rows, f"loss {setting} B={B}", "windows/s", one)
+            if "peak_bytes_per_frame" in rows[-1]:
+                per_frame = rows[-1]["peak_bytes_per_frame"]
     return rows
+
+
+def peaks(fn, device) -> dict:
+    """Peak memory ``fn()`` takes above what was held just before it: ``rss_peak_bytes`` (resident
+    memory: Linux VmHWM, reset through ``/proc/self/clear_refs``) and on a GPU ``cuda_peak_bytes``
+    (``torch.cuda.max_memory_allocated``)."""
+    import torch
+    benchlib.sync(device)
+    if device.type == "cuda":
+        torch.cuda.reset_peak_memory_stats(device)
+        cuda0 = torch.cuda.memory_allocated(device)
+    with open("/proc/self/clear_refs", "w") as f:                      # VmHWM := VmRSS now
+        f.write("5")
+    rss0 = _status_bytes("VmRSS")
+    fn()
+    benchlib.sync(device)
+    out = {"rss_peak_bytes": _status_bytes("VmHWM") - rss0}
+    if device.type == "cuda":
+        out["cuda_peak_bytes"] = torch.cuda.max_memory_allocated(device) - cuda0
+    return out
+
+
+def available_bytes(device) -> int:
+    """Memory a new allocation can still take: the GPU's free memory plus what torch's cache holds
+    unused, or the system's MemAvailable."""
+    import torch
+    if device.type == "cuda":
+        free, _ = torch.cuda.mem_get_info(device)
+        return free + torch.cuda.memory_reserved(device) - torch.cuda.memory_allocated(device)
+    for line in open("/proc/meminfo"):
+        if line.startswith("MemAvailable:"):
+            return int(line.split()[1]) * 1024
+    raise RuntimeError("/proc/meminfo has no MemAvailable line (not Linux?)")
 
 
 def walk_inputs(device):
@@ -312,8 +363,8 @@ def _status_bytes(key: str) -> int:
 
 
 def memory_child(device, B: int, T: int) -> dict:
-    """Peak memory of one forward+backward of the defaults loss at ``B`` windows of ``T`` frames,
-    above what the process held just before the call (this process ran nothing else)."""
+    """Peak memory (:func:`peaks`) of one forward+backward of the defaults loss at ``B`` windows of
+    ``T`` frames, in a process that ran nothing else (one small call first: one-time set-up)."""
     import torch
     import torchmsk
     model = torchmsk.load_model(MODEL).to(device, torch.float32)
@@ -321,20 +372,7 @@ def memory_child(device, B: int, T: int) -> dict:
     loss = torchmsk.PhysiologicalLoss(model, ground_height="auto", ground_velocity="auto")
     x = benchlib.walk_windows(q, B, T).requires_grad_()
     loss_step(loss, benchlib.walk_windows(q, 2, T).requires_grad_())   # one-time set-up off the books
-    benchlib.sync(device)
-    with open("/proc/self/clear_refs", "w") as f:                      # VmHWM := VmRSS now
-        f.write("5")
-    rss0 = _status_bytes("VmRSS")
-    out = {"B": B, "T": T}
-    if device.type == "cuda":
-        torch.cuda.reset_peak_memory_stats(device)
-        cuda0 = torch.cuda.memory_allocated(device)
-    loss_step(loss, x)
-    benchlib.sync(device)
-    out["rss_peak_bytes"] = _status_bytes("VmHWM") - rss0
-    if device.type == "cuda":
-        out["cuda_peak_bytes"] = torch.cuda.max_memory_allocated(device) - cuda0
-    return out
+    return {"B": B, "T": T, **peaks(lambda: loss_step(loss, x), device)}
 
 
 def bench_memory(device, sizes, args) -> list[dict]:
@@ -553,9 +591,8 @@ def against_targets(rows: list[dict]) -> dict:
 
 
 def _finite_positive(r: dict) -> bool:
-    nums = [v for k, v in r.items() if isinstance(v, (int, float)) and not isinstance(v, bool)
-            and k not in ("J_initial", "J_final", "tau_ext_rms")]
-    return all(math.isfinite(v) and v > 0 for v in nums)
+    nums = [(k, v) for k, v in r.items() if isinstance(v, (int, float)) and not isinstance(v, bool)]
+    return all(math.isfinite(v) and (v >= 0 if k in NONNEGATIVE else v > 0) for k, v in nums)
 
 
 if __name__ == "__main__":

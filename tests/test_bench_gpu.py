@@ -19,6 +19,7 @@ import torch
 SCRIPTS = Path(__file__).parent.parent / "scripts"
 SCRIPT = SCRIPTS / "bench_gpu.py"
 sys.path.insert(0, str(SCRIPTS))
+import bench_gpu  # noqa: E402
 import benchlib  # noqa: E402
 
 QUICK_ROWS = {"loss defaults B=2", "loss defaults B=4", "loss fastest B=2", "loss fastest B=4",
@@ -53,7 +54,7 @@ def test_quick_cpu_run_gives_every_row(tmp_path, data_root):
         nums = _numbers(r)
         assert nums, name
         for k, v in nums.items():
-            if k in ("J_initial", "J_final", "tau_ext_rms"):
+            if k in bench_gpu.NONNEGATIVE:
                 assert math.isfinite(v) and v >= 0, (name, k, v)
             else:
                 assert math.isfinite(v) and v > 0, (name, k, v)
@@ -69,6 +70,9 @@ def test_quick_cpu_run_gives_every_row(tmp_path, data_root):
     # frames (BENCHMARKS.md, scripts/bench_ik.py); a wrong or empty workload would not
     assert 20.0 < rows["inverse_kinematics"]["marker_rms_mm"] < 24.5
     assert rows["static_optimization"]["converged_fraction"] == 1.0
+    for setting in ("defaults", "fastest"):
+        r = rows[f"loss {setting} B=4"]
+        assert r["peak_bytes_per_frame"] == pytest.approx(r["peak_bytes"] / (4 * 20))
     assert rows["convert"]["iterations"] >= 1 and rows["convert"]["J_final"] <= rows["convert"]["J_initial"]
     for B in (2, 8):
         m = rows[f"memory B={B}"]
@@ -184,7 +188,6 @@ def _mixed_device_lines(fn) -> list[str]:
 
 @pytest.fixture(scope="module")
 def walk32(data_root):
-    import bench_gpu
     import torchmsk
     model = torchmsk.load_model(bench_gpu.MODEL).to(torch.float32)
     return model, bench_gpu.walk_q(model)
@@ -248,3 +251,20 @@ def test_device_audit_under_a_default_device(tmp_path):
     got = {(r["kind"], r["where"]): r["count"] for r in audit.table()}
     assert got == {("mixed", "fakepkg2/mod.py:6"): 1, ("sync", "fakepkg2/mod.py:8"): 1,
                    ("mixed", "fakepkg2/mod.py:8"): 1}
+
+
+def test_a_batch_that_would_not_fit_is_not_run(data_root, monkeypatch):
+    """The loss rows extrapolate the smaller B's peak per frame: with (pretend) 1 MiB available
+    the second B is an error row saying why, not an out-of-memory crash."""
+    import argparse
+
+    import torchmsk
+    monkeypatch.setattr(bench_gpu, "build_loss", lambda model, setting, q: (
+        torchmsk.PhysiologicalLoss(model, ground_height="auto", ground_velocity="auto"), {}))
+    monkeypatch.setattr(bench_gpu, "available_bytes", lambda device: 2 ** 20)
+    sizes = {**bench_gpu.SIZES["quick"], "loss_batches": [2, 64]}
+    rows = bench_gpu.bench_loss(torch.device("cpu"), sizes, argparse.Namespace(repeats=1, budget=None))
+    by = {r["row"]: r for r in rows}
+    assert "error" not in by["loss defaults B=2"] and by["loss defaults B=2"]["peak_bytes_per_frame"] > 0
+    err = by["loss defaults B=64"]["error"]
+    assert err.startswith("MemoryError: not run: B=64 would need about") and "available on cpu" in err
