@@ -30,8 +30,9 @@ Rows (all on ``--device``; the full sizes, ``--quick`` in brackets — CI runs t
 Every timing is best and median of ``--repeats`` after a warm-up, each ended by
 ``torch.cuda.synchronize``. A row that fails (out of memory, an operation the device lacks) is
 recorded with its error and the run goes on; the exit status is then 1. With ``--audit`` the
-loss, ID, IK and SO are run once more at the quick sizes under :func:`benchlib.device_audit`, which
-lists the source lines that make tensors off the model's device or read values back to the host.
+loss, ID, IK, SO and the conversion are run once more at the quick sizes under
+:func:`benchlib.device_audit`, which lists the source lines that would mix devices, make tensors
+off the model's device, or read values back to the host, were the model on a GPU (see :func:`audit`).
 
     TORCHMSK_DATA=/path/to/shared/data python scripts/bench_gpu.py --device cuda --out gpu.json
     TORCHMSK_DATA=/path/to/shared/data python scripts/bench_gpu.py --device cpu --quick --out cpu.json
@@ -522,9 +523,11 @@ def main(argv=None) -> int:
                     help="seconds of timed repeats per row at most (at least one repeat)")
     ap.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     ap.add_argument("--only", nargs="*", default=None,
-                    choices=["loss", "id", "ik", "so", "convert", "memory"], help="run only these")
+                    choices=["loss", "id", "ik", "so", "convert", "memory"],
+                    help="run only these (none given: nothing but --audit)")
     ap.add_argument("--audit", action="store_true",
-                    help="list the source lines that make tensors off-device or read back to the host")
+                    help="list the source lines that would mix devices, make tensors off the model's "
+                         "device, or read values back to the host on a GPU")
     ap.add_argument("--memory-child", type=int, default=None, help=argparse.SUPPRESS)
     ap.add_argument("--memory-frames", type=int, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
