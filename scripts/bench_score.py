@@ -6,15 +6,15 @@ Fixed workload, gait2392 scaled to subject01 (23 coordinates, 92 muscles), defau
    20 fps), windows of the CMU 131 start-walk-stop / hop clips long enough (cgspeed BVH, 120 → 20 fps)
    at shifted starts, scored as ``torchmsk score`` scores them (:func:`torchmsk.cli.score.score`:
    JointsToModel IK, every joint metric, the loss's model metrics) in batches of ``--batch``;
-   motions per second (the HumanML3D test split is 4,384 motions), and the time split into the IK
-   and the rest.
+   motions per second (the HumanML3D test split is 4,384 motions), and the IK's share (the same
+   chunks through ``JointsToModel.fit``).
 2. **from_joints vs coordinates**: forward + backward of ``PhysiologicalLoss.from_joints`` on
    B = 64 windows × T = 60 frames of the same joints (20 fps; IK to 1e-7, exact and Gauss–Newton
    Hessians in the backward) against the coordinate-input loss on the IK's coordinates of the
    same windows (the peer, in the same run): the ratio.
 
 Run:  TORCHMSK_DATA=../shared/data .venv/bin/python scripts/bench_score.py [--threads 2]
-      [--device cuda] [--dtype float32] [--motions 64] [--batch 16] [--repeats 3]
+      [--device cuda] [--dtype float32] [--motions 64] [--batch 64] [--repeats 3]
 On CUDA (``--device cuda``, or ``auto`` when a GPU is present) the device is printed with the numbers.
 """
 from __future__ import annotations
@@ -65,8 +65,9 @@ def main() -> None:
     ap.add_argument("--dtype", default="float64", choices=["float32", "float64"])
     ap.add_argument("--motions", type=int, default=64)
     ap.add_argument("--frames", type=int, default=196)
-    ap.add_argument("--batch", type=int, default=16)
+    ap.add_argument("--batch", type=int, default=64)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--windows", type=int, default=64, help="B of the from_joints comparison")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     dev = torch.device("cuda" if args.device == "auto" and torch.cuda.is_available() else
@@ -79,27 +80,31 @@ def main() -> None:
     # 1. scoring throughput
     ms = motions(args.motions, args.frames)
     items = [(f"m{i}", "joints", j.to(dtype), None) for i, j in enumerate(ms)]
-    score(items[:args.batch], model, 20.0, args.batch)                     # warm-up
-    sync(dev)
-    best = float("inf")
-    for _ in range(args.repeats):
-        t0 = time.perf_counter()
-        score(items, model, 20.0, args.batch)
+
+    def best_of(fn, repeats=args.repeats):
+        fn()                                                                  # warm-up
         sync(dev)
-        best = min(best, time.perf_counter() - t0)
+        t = float("inf")
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            fn()
+            sync(dev)
+            t = min(t, time.perf_counter() - t0)
+        return t
+
+    best = best_of(lambda: score(items, model, 20.0, args.batch))
+    # the same chunks' IK alone (what score runs first on each chunk of --batch motions)
     ik = JointsToModel(model, fps=20.0, iterations=30, tol=1e-4)
-    x = torch.stack([j for _, _, j, _ in items[:args.batch]]).to(dev, dtype)
-    t0 = time.perf_counter()
-    with torch.no_grad():
-        ik(x)
-    sync(dev)
-    t_ik = (time.perf_counter() - t0) * len(items) / args.batch
+    joints = [j for _, _, j, _ in items]
+    t_ik = best_of(lambda: [ik.fit(joints[k:k + args.batch]) for k in range(0, len(joints), args.batch)], 1)
     rate = len(items) / best
     print(f"score: {len(items)} motions x {args.frames} frames in {best:.2f} s = {rate:.1f} motions/s "
-          f"(IK about {t_ik:.2f} s of it); HumanML3D test split (4,384 motions): {4384 / rate / 60:.1f} min")
+          f"(IK {t_ik:.2f} s of it, the loss and metrics the rest); "
+          f"HumanML3D test split (4,384 motions): {4384 / rate / 60:.1f} min")
 
-    # 2. from_joints forward+backward vs the coordinate-input loss, B = 64, T = 60
-    win = torch.stack([ms[i % len(ms)][(i // len(ms)) * 3:(i // len(ms)) * 3 + 60] for i in range(64)]).to(dev, dtype)
+    # 2. from_joints forward+backward vs the coordinate-input loss, B = --windows (64), T = 60
+    win = torch.stack([ms[i % len(ms)][(i // len(ms)) * 3:(i // len(ms)) * 3 + 60]
+                       for i in range(args.windows)]).to(dev, dtype)
     jl = torchmsk.PhysiologicalLoss.from_joints(model, fps=20.0, iterations=30, tol=1e-7)
     with torch.no_grad():
         q = jl.ik(win)
@@ -116,21 +121,17 @@ def main() -> None:
         coord(y, 20.0, contact=contact).sum().backward()
         sync(dev)
 
-    def best_of(fn):
-        fn()
-        t = float("inf")
-        for _ in range(args.repeats):
-            t0 = time.perf_counter()
-            fn()
-            t = min(t, time.perf_counter() - t0)
-        return t
+    def ik_forward():
+        with torch.no_grad():
+            jl.ik(win)
 
     t_c = best_of(fb_coords)
+    t_f = best_of(ik_forward)
     for hessian in ("exact", "gauss-newton"):
         jl.ik.hessian = hessian
         t_j = best_of(fb_joints)
-        print(f"forward+backward, B = 64, T = 60: from_joints ({hessian} Hessian) {t_j:.2f} s, "
-              f"coordinate loss {t_c:.2f} s: ratio {t_j / t_c:.2f}")
+        print(f"forward+backward, B = {args.windows}, T = 60: from_joints ({hessian} Hessian) {t_j:.2f} s "
+              f"(its IK forward {t_f:.2f} s), coordinate loss {t_c:.2f} s: ratio {t_j / t_c:.2f}")
 
 
 if __name__ == "__main__":

@@ -65,3 +65,24 @@ def test_score_bad_input(tmp_path, capsys):
     assert "neither HumanML3D features" in capsys.readouterr().err
     assert main(["score", str(tmp_path / "missing.npy"), "--out", str(tmp_path / "o")]) == 1
     assert "no such file" in capsys.readouterr().err
+
+
+def test_score_polynomial_paths(motions, data_root, tmp_path, monkeypatch):
+    """--muscle-paths polynomial: the loss on polynomials fitted around the motions' IK coordinates; the
+    summary states their held-out errors; the model metrics stay within 15 % (or 0.01) of the exact
+    paths' (BENCHMARKS.md: the polynomial loss differs from the exact by up to 10 % on the walk),
+    and the captured walk still scores better than its noised copy."""
+    monkeypatch.setenv("TORCHMSK_DATA", str(data_root))
+    files = [str(motions / "walk_joints.npy"), str(motions / "walk_joints_noised.npy")]
+    out = {}
+    for paths in ("exact", "polynomial"):
+        assert main(["score", *files, "--out", str(tmp_path / paths), "--muscle-paths", paths, "--no-plots"]) == 0
+        out[paths] = {r["file"]: r for r in csv.DictReader(open(tmp_path / paths / "metrics.csv"))}
+    summary = json.loads((tmp_path / "polynomial" / "summary.json").read_text())
+    assert 0 < summary["paths"]["worst_moment_arm_rms_m"] < 0.005
+    for f in out["exact"]:
+        for k in ("tau_ext_rms_Nm_kg", "infeasible_share", "effort"):
+            e, p = float(out["exact"][f][k]), float(out["polynomial"][f][k])
+            assert abs(p - e) <= max(0.15 * abs(e), 0.01), (f, k, e, p)
+    poly = out["polynomial"]
+    assert float(poly["walk_joints.npy"]["tau_ext_rms_Nm_kg"]) < float(poly["walk_joints_noised.npy"]["tau_ext_rms_Nm_kg"])

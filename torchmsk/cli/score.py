@@ -46,6 +46,9 @@ def add_parser(sub) -> None:
     p.add_argument("--device", default="cpu", help="cpu or cuda")
     p.add_argument("--batch", type=int, default=64, help="motions scored together (their IK in one "
                    "batch whatever their lengths; the loss per length)")
+    p.add_argument("--muscle-paths", choices=["exact", "polynomial"], default="exact",
+                   help="muscle paths of the loss: the model's exact geometry, or polynomials fitted "
+                        "around the motions' coordinates (faster; held-out errors in summary.json)")
     p.add_argument("--no-plots", action="store_true", help="skip the histogram PNGs")
     p.set_defaults(run=run)
 
@@ -129,18 +132,23 @@ def read_one(path: Path, fmt: str, fps: float, up: str, model):
     raise ConfigError(f"unknown format {fmt!r}; one of {FORMATS}")
 
 
-def score(items, model, fps: float, batch: int, progress=None) -> list[dict]:
+def score(items, model, fps: float, batch: int, progress=None, paths: str = "exact",
+          info: dict | None = None) -> list[dict]:
     """Metrics of ``items`` [(name, kind, joints | None, q | None)] → one dict per motion, in order.
 
     Motions go in chunks of ``batch``, shortest first: a chunk's joint motions, whatever their
     lengths, are fitted by one :meth:`~torchmsk.adapters.joints.JointsToModel.fit` (all frames in
-    one IK batch); the metrics and the loss take the chunk's motions of one length together."""
+    one IK batch); the metrics and the loss take the chunk's motions of one length together.
+    ``paths="polynomial"``: every motion's IK first, then the loss on
+    :class:`~torchmsk.model.polynomial_paths.PolynomialPaths` fitted around all their frames
+    (faster; their held-out errors go into ``info["paths"]``)."""
     from ..adapters.joints import JointsToModel, model_joints
     from ..loss import PhysiologicalLoss
     from ..metrics.plausibility import joint_metrics, model_metrics
     # metrics need no more than 1e-4 rad (0.006°; the loss's gradients want JointsToModel's default)
     ik = JointsToModel(model, fps=fps, iterations=30, tol=1e-4)
-    loss = PhysiologicalLoss(model, ground_height="auto", ground_velocity="auto")
+    if paths not in ("exact", "polynomial"):
+        raise ConfigError(f"paths must be 'exact' or 'polynomial', got {paths!r}")
     length = []
     for name, kind, j, q in items:
         T = len(j) if j is not None else len(q)
@@ -149,12 +157,27 @@ def score(items, model, fps: float, batch: int, progress=None) -> list[dict]:
         length.append(T)
     rows = [None] * len(items)
     order = sorted(range(len(items)), key=lambda i: length[i])
+    chunks = [order[k:k + batch] for k in range(0, len(order), batch)]
     dev = model.device
-    for k in range(0, len(order), batch):
-        chunk = order[k:k + batch]
-        fitted = [i for i in chunk if items[i][1] != "mot"]
-        with torch.no_grad():
-            qs = dict(zip(fitted, ik.fit([items[i][2] for i in fitted])))
+    qs: dict[int, torch.Tensor] = {}
+
+    def fit(chunk):
+        fitted = [i for i in chunk if items[i][1] != "mot" and i not in qs]
+        qs.update(zip(fitted, ik.fit([items[i][2] for i in fitted])))
+    fitted_paths = "exact"
+    if paths == "polynomial":
+        from ..model.polynomial_paths import PolynomialPaths
+        for chunk in chunks:
+            fit(chunk)
+        frames = torch.cat([qs[i] if i in qs else items[i][3].to(dev, model.dtype) for i in order])
+        fitted_paths = PolynomialPaths.fit(model, around=frames[::max(1, len(frames) // 20000)])
+        errs = [e for e in fitted_paths.errors.values() if isinstance(e, dict)]
+        if info is not None:
+            info["paths"] = {"kind": "polynomial", **{f"worst_{k}_m": max(e[k] for e in errs) for k in
+                             ("length_rms", "length_max", "moment_arm_rms", "moment_arm_max")}}
+    loss = PhysiologicalLoss(model, ground_height="auto", ground_velocity="auto", paths=fitted_paths)
+    for chunk in chunks:
+        fit(chunk)
         groups: dict[tuple, list[int]] = {}
         for i in chunk:
             groups.setdefault((length[i], items[i][1] == "mot", items[i][1] == "humanml3d"), []).append(i)
@@ -163,19 +186,21 @@ def score(items, model, fps: float, batch: int, progress=None) -> list[dict]:
                 if is_mot:
                     q = torch.stack([items[i][3] for i in part]).to(dev, model.dtype)
                     j = model_joints(model, q)
-                    fit = torch.full((len(part),), float("nan"))
+                    err = torch.full((len(part),), float("nan"))
                 else:
                     j = torch.stack([items[i][2] for i in part]).to(dev, model.dtype)
                     q = torch.stack([qs[i] for i in part])
-                    fit = (model_joints(model, q) - j)[..., list(_FITTED), :].norm(dim=-1).pow(2).mean((-2, -1)).sqrt()
+                    err = (model_joints(model, q) - j)[..., list(_FITTED), :].norm(dim=-1).pow(2).mean((-2, -1)).sqrt()
                 jm = joint_metrics(j, fps, ground=0.0 if is_h3d else "auto")
                 _, parts = loss(q, fps, return_parts=True)
                 mm = model_metrics(parts, loss.mass)
             for b, i in enumerate(part):
                 row = {"file": items[i][0], "format": items[i][1], "frames": T,
-                       "ik_fit_mm": 1000 * float(fit[b])}
+                       "ik_fit_mm": 1000 * float(err[b])}
                 row.update({key: float(v[b]) for key, v in {**jm, **mm}.items()})
                 rows[i] = row
+            for i in part:
+                qs.pop(i, None)
         if progress is not None:
             progress.update(len(chunk))
     return rows
@@ -198,14 +223,14 @@ def summary(rows: list[dict]) -> dict:
     return out
 
 
-def write_outputs(rows: list[dict], out: Path, plots: bool) -> None:
+def write_outputs(rows: list[dict], out: Path, plots: bool, info: dict | None = None) -> None:
     from ..io.storage import atomic_write_text
     out.mkdir(parents=True, exist_ok=True)
     keys = list(rows[0])
     lines = [",".join(keys)] + [",".join(str(r[k]) if isinstance(r[k], str) else f"{r[k]:.6g}" for k in keys)
                                 for r in rows]
     atomic_write_text(out / "metrics.csv", "\n".join(lines) + "\n")
-    atomic_write_text(out / "summary.json", json.dumps(summary(rows), indent=2) + "\n")
+    atomic_write_text(out / "summary.json", json.dumps({**summary(rows), **(info or {})}, indent=2) + "\n")
     if not plots:
         return
     import matplotlib
@@ -244,9 +269,14 @@ def run(args) -> int:
         bar = tqdm(total=len(items), unit="motion", desc="score")
     except ImportError:
         bar = None
-    rows = score(items, model, args.fps, args.batch, bar)
+    info: dict = {}
+    rows = score(items, model, args.fps, args.batch, bar, paths=args.muscle_paths, info=info)
     if bar is not None:
         bar.close()
-    write_outputs(rows, Path(args.out), not args.no_plots)
+    if "paths" in info:
+        p = info["paths"]
+        print(f"polynomial paths: worst held-out RMS error {1000 * p['worst_length_rms_m']:.2f} mm in length, "
+              f"{1000 * p['worst_moment_arm_rms_m']:.2f} mm in moment arm (summary.json)")
+    write_outputs(rows, Path(args.out), not args.no_plots, info)
     print(f"scored {len(rows)} motions -> {os.path.join(args.out, 'metrics.csv')}")
     return 0
