@@ -1,12 +1,18 @@
-"""Benchmark: musculotendon lengths + moment arms of all 92 gait2392 muscles over the subject01 walk.
+"""Benchmark: musculotendon lengths + moment arms of all muscles of a model over a motion.
+
+``--model gait2392`` (default): the 92 gait2392 muscles over the subject01 walk (211 frames).
+``--model rajagopal2016``: Rajagopal2016's 80 muscles (40 with wrap cylinders, the gastrocnemii
+over two) at ``--frames`` (default 200) poses drawn uniformly within its coordinates' ranges
+(seed 0; no IK motion of it is shipped), written to a temporary ``.mot`` that both sides read.
 
 torchmsk (batched over all frames) against OpenSim 4.6's own per-frame loop in the same run:
 ``Muscle::getLength`` and ``Muscle::computeMomentArm`` for every muscle and every coordinate the
-CSV of ``torchmsk muscles`` reports (all 23). OpenSim runs in this interpreter if it imports
+CSV of ``torchmsk muscles`` reports (all of them). OpenSim runs in this interpreter if it imports
 ``opensim``, otherwise in the interpreter given by ``--opensim-python`` (a venv with
 ``pip install opensim==4.6``); without either, only torchmsk is timed and that is said.
 
-    TORCHMSK_DATA=../shared/data python scripts/bench_muscles.py [--opensim-python /path/to/python]
+    TORCHMSK_DATA=../shared/data python scripts/bench_muscles.py [--model rajagopal2016]
+        [--opensim-python /path/to/python] [--threads 2]
 """
 from __future__ import annotations
 
@@ -17,8 +23,22 @@ import subprocess
 import sys
 import time
 
-MODEL = "opensim-models/Pipelines/Gait2392_Simbody/OutputReference/subject01_simbody.osim"
+MODELS = {"gait2392": "opensim-models/Pipelines/Gait2392_Simbody/OutputReference/subject01_simbody.osim",
+          "rajagopal2016": "opensim-models/Models/Rajagopal/Rajagopal2016.osim"}
 MOTION = "opensim-models/Pipelines/Gait2392_Simbody/subject01_walk1_ik.mot"
+
+
+def random_poses_motion(model_path: str, frames: int, path: str) -> None:
+    """``frames`` poses uniform within the model's coordinate ranges (seed 0), couplers enforced,
+    written as an OpenSim ``.mot`` (degrees) at 100 Hz."""
+    import torch
+
+    import torchmsk
+    model = torchmsk.load_model(model_path)
+    g = torch.Generator().manual_seed(0)
+    u = torch.rand(frames, model.n_q, generator=g, dtype=torch.float64)
+    q = model.enforce_couplers(model.range_lo + (model.range_hi - model.range_lo) * u)
+    torchmsk.write_motion(path, model, torch.arange(frames, dtype=torch.float64) / 100.0, q)
 
 
 def opensim_timing(model_path: str, motion_path: str, max_frames: int) -> dict:
@@ -73,7 +93,8 @@ def torchmsk_timing(model_path: str, motion_path: str, repeats: int) -> dict:
             model.muscle_lengths(q)
             lw.append(time.perf_counter() - t0)
     best = min(walls)
-    return {"frames": len(q), "wall_s": best, "ms_per_frame": 1000 * best / len(q),
+    return {"frames": len(q), "muscles": len(model.muscle_names), "coordinates": model.n_q,
+            "wall_s": best, "ms_per_frame": 1000 * best / len(q),
             "lengths_only_ms_per_frame": 1000 * min(lw) / len(q), "threads": torch.get_num_threads(),
             "torch": torch.__version__}
 
@@ -84,6 +105,9 @@ def main() -> int:
     ap.add_argument("--opensim-frames", type=int, default=60,
                     help="frames timed in OpenSim's per-frame loop (its cost per frame is constant)")
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--model", default="gait2392", choices=list(MODELS))
+    ap.add_argument("--frames", type=int, default=200, help="rajagopal2016: poses timed")
+    ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     ap.add_argument("--opensim-only", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
     sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
@@ -91,8 +115,19 @@ def main() -> int:
         print(json.dumps(opensim_timing(os.environ["BENCH_MODEL"], os.environ["BENCH_MOTION"],
                                         args.opensim_frames)))
         return 0
+    import tempfile
+
+    import torch
+
     import torchmsk
-    model_path, motion_path = str(torchmsk.resolve(MODEL)), str(torchmsk.resolve(MOTION))
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    model_path = str(torchmsk.resolve(MODELS[args.model]))
+    if args.model == "gait2392":
+        motion_path = str(torchmsk.resolve(MOTION))
+    else:
+        motion_path = os.path.join(tempfile.mkdtemp(prefix="bench_muscles_"), "poses.mot")
+        random_poses_motion(model_path, args.frames, motion_path)
     ours = torchmsk_timing(model_path, motion_path, args.repeats)
     theirs = None
     try:
@@ -105,7 +140,10 @@ def main() -> int:
                                   "--opensim-frames", str(args.opensim_frames)],
                                  env=env, capture_output=True, text=True, check=True)
             theirs = json.loads(out.stdout.strip().splitlines()[-1])
-    print(f"workload: 92 muscles x 23 coordinates, subject01 walk ({ours['frames']} frames)")
+    what = ("subject01 walk" if args.model == "gait2392"
+            else "random poses within the coordinate ranges (seed 0)")
+    print(f"workload: {args.model}, {ours['muscles']} muscles x {ours['coordinates']} coordinates, "
+          f"{what} ({ours['frames']} frames)")
     print(f"torchmsk  lengths + moment arms: {ours['ms_per_frame']:.4f} ms/frame "
           f"(lengths only {ours['lengths_only_ms_per_frame']:.4f}; torch {ours['torch']}, "
           f"{ours['threads']} threads)")
