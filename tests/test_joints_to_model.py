@@ -267,3 +267,21 @@ def test_scale_to_bone_lengths(walk, data_root):
     assert torch.autograd.gradcheck(tight, (x,), eps=1e-6, atol=1e-5, rtol=1e-4, fast_mode=True)
     with pytest.raises(ConfigError, match="scale must be"):
         JointsToModel(model, scale="height")
+
+
+def test_pcg_against_a_direct_solve():
+    """The backward's batched preconditioned CG (_pcg) against torch.linalg.solve on random SPD
+    systems (preconditioned by their diagonals); a row with an indefinite matrix is reported as
+    not met (the backward then solves it with the dense Hessian)."""
+    from torchmsk.adapters.joints import _pcg
+    g = torch.Generator().manual_seed(7)
+    n = 12
+    B = torch.randn(5, n, n, generator=g, dtype=torch.float64)
+    A = B @ B.mT + 0.1 * torch.eye(n, dtype=torch.float64)
+    A[4] = torch.diag(torch.linspace(-1.0, 1.0, n, dtype=torch.float64))        # indefinite
+    b = torch.randn(5, n, generator=g, dtype=torch.float64)
+    d = torch.diagonal(A, dim1=-2, dim2=-1).abs().clamp_min(0.1)
+    L = torch.linalg.cholesky(torch.diag_embed(d))
+    u, met = _pcg(lambda v: (A @ v[..., None])[..., 0], b, L, torch.zeros_like(b), 1e-12, 4 * n)
+    assert met[:4].all() and not met[4]
+    assert torch.allclose(u[:4], torch.linalg.solve(A[:4], b[:4]), rtol=1e-8, atol=1e-10)
