@@ -66,7 +66,52 @@ def time_loss(loss, x, device, repeats: int, profile: bool):
         step()
         pr.disable()
         pstats.Stats(pr).sort_stats("cumulative").print_stats(25)
+        print_regions(loss, step, repeats)
     return best_fb, best_f, values
+
+
+def print_regions(loss, step, repeats: int) -> None:
+    """Forward time of each stage of the loss (grad enabled) and the backward pass as a whole,
+    best of ``repeats`` forward+backward runs (the stages' functions wrapped with timers)."""
+    import sys
+    feas = loss.feasibility
+    times: dict[str, float] = {}
+
+    def timed(name, fn):
+        def run(*a, **k):
+            t0 = time.perf_counter()
+            out = fn(*a, **k)
+            times[name] = times.get(name, 0.0) + time.perf_counter() - t0
+            return out
+        return run
+
+    module = sys.modules[type(feas).__module__]
+    patched = [(feas, "_kinematics"), (feas, "_body_wrenches"), (feas, "_generalized_forces"),
+               (feas.model, "moment_arms"), (feas.muscles, "bounds_and_fibers"), (module, "solve_box_lsq")]
+    if feas.contact is not None:
+        patched.append((feas.contact, "balance"))
+    # (object, name, original, whether the object itself holds it (else a method of its class))
+    saved = [(obj, name, getattr(obj, name), name in vars(obj)) for obj, name in patched]
+    saved.append((loss, "forward", loss.forward, False))
+    for obj, name, fn, _ in saved:
+        setattr(obj, name, timed("forward (all)" if obj is loss else name.strip("_"), fn))
+    best = None
+    try:
+        for _ in range(max(1, repeats)):
+            times.clear()
+            t0 = time.perf_counter()
+            step()
+            total = time.perf_counter() - t0
+            if best is None or total < best[0]:
+                best = (total, dict(times))
+    finally:
+        for obj, name, fn, own in saved:
+            setattr(obj, name, fn) if own else delattr(obj, name)
+    total, parts = best
+    forward = parts.pop("forward (all)")
+    print(f"stages (forward, grad enabled; best of {max(1, repeats)}): "
+          + ", ".join(f"{k} {v:.3f} s" for k, v in sorted(parts.items(), key=lambda kv: -kv[1]))
+          + f"; forward {forward:.3f} s, backward {total - forward:.3f} s, forward+backward {total:.3f} s")
 
 
 def main() -> None:
