@@ -174,9 +174,9 @@ def bench_loss(device, sizes, args) -> list[dict]:
                 if per_frame is not None:
                     need, free = per_frame * B * T, available_bytes(device)
                     if need > 0.8 * free:
-                        raise MemoryError(f"not run: B={B} would need about {need / 2**30:.1f} GiB (the "
-                                          f"{per_frame / 1024:.0f} KiB per frame of the smaller B), "
-                                          f"{free / 2**30:.1f} GiB available on {device}")
+                        raise MemoryError(f"not run: B={B} would need about {need / 2**20:.1f} MiB (the "
+                                          f"{per_frame / 1024:.1f} KiB per frame of the smaller B), "
+                                          f"{free / 2**20:.1f} MiB available on {device}")
                 x = benchlib.walk_windows(q, B, T).requires_grad_()
                 t0 = time.perf_counter()
                 loss_step(loss, x)                     # the first call at this B (compiles with compile=True)

@@ -254,17 +254,19 @@ def test_device_audit_under_a_default_device(tmp_path):
 
 
 def test_a_batch_that_would_not_fit_is_not_run(data_root, monkeypatch):
-    """The loss rows extrapolate the smaller B's peak per frame: with (pretend) 1 MiB available
-    the second B is an error row saying why, not an out-of-memory crash."""
+    """The loss rows extrapolate the smaller B's peak per frame: with (pretend) 1000 bytes per
+    frame and 1 MiB available, B = 2 (40 kB) runs and B = 64 (1.28 MB > 80 % of 1 MiB) is an error
+    row saying why, not an out-of-memory crash."""
     import argparse
 
     import torchmsk
     monkeypatch.setattr(bench_gpu, "build_loss", lambda model, setting, q: (
         torchmsk.PhysiologicalLoss(model, ground_height="auto", ground_velocity="auto"), {}))
     monkeypatch.setattr(bench_gpu, "available_bytes", lambda device: 2 ** 20)
+    monkeypatch.setattr(bench_gpu, "peaks", lambda fn, device: {"rss_peak_bytes": 1000 * 2 * 20})
     sizes = {**bench_gpu.SIZES["quick"], "loss_batches": [2, 64]}
     rows = bench_gpu.bench_loss(torch.device("cpu"), sizes, argparse.Namespace(repeats=1, budget=None))
     by = {r["row"]: r for r in rows}
-    assert "error" not in by["loss defaults B=2"] and by["loss defaults B=2"]["peak_bytes_per_frame"] > 0
-    err = by["loss defaults B=64"]["error"]
-    assert err.startswith("MemoryError: not run: B=64 would need about") and "available on cpu" in err
+    assert "error" not in by["loss defaults B=2"] and by["loss defaults B=2"]["peak_bytes_per_frame"] == 1000
+    assert by["loss defaults B=64"]["error"] == ("MemoryError: not run: B=64 would need about 1.2 MiB (the "
+                                                 "1.0 KiB per frame of the smaller B), 1.0 MiB available on cpu")
