@@ -175,10 +175,11 @@ def solve_box_lsq(
             in float32 the value is only good to about ``1e-5 ‖τ − A lower‖²``.
         on_fail: ``"warn"`` emits a :class:`BoxLSQConvergenceWarning` naming how many frames did
             not converge; ``"ignore"`` leaves it to ``result.converged``.
-        compiled: run the interior-point step through ``torch.compile`` (inductor fuses its ~100
-            elementwise passes: about 3× faster per step on CPU, after a one-off compile of ~10 s
-            per process; needs inductor's C++ compiler on CPU or Triton on GPU). Same method, same
-            tolerances; results agree with the eager solve to round-off.
+        compiled: run the interior-point step through ``torch.compile`` (inductor fuses its ~45
+            elementwise passes: the whole solve about 1.6× faster on the gait2392 loss's 3 840
+            frames on one CPU thread, after a one-off compile of seconds to a minute per process;
+            needs inductor's C++ compiler on CPU or Triton on GPU). Same method, same tolerances;
+            results agree with the eager solve to round-off.
 
     Returns:
         :class:`BoxLSQResult`; ``x``, ``residual`` and ``value`` carry autograd gradients with
@@ -397,7 +398,7 @@ def _solve_blocks(A, tau, lower, upper, x0, **options):
     """:func:`_solve_flat` on each independent block of the frames ``(B, n_q, n_m)``
     (:func:`independent_blocks` of their common sparsity pattern); blocks of one shape are solved
     as one batch. The factorisations shrink with n_q² n_m (the elementwise work per muscle does
-    not; measured on the gait2392 walk: ~13 % faster eagerly, and the compiled step's ~3× gain is
+    not; measured on the gait2392 walk: ~13 % faster eagerly, and the compiled step's gain is
     on these small blocks). Same returns as :func:`_solve_flat`; ``iterations`` is the most any
     block of the frame took."""
     blocks = independent_blocks(_sparsity_pattern(A))
@@ -593,9 +594,10 @@ def _ipm_step(A, tau, xi, z, w, r, gap, eye, scratch=None):
     ``scratch``: optional ``(b, n_q, n_m)`` buffer for ``Â`` (None: a new tensor).
 
     Newton system: ``(AᵀA + D) dξ = −Aᵀr + t`` with ``D = diag(z/ξ + w/(1−ξ))`` and ``t = 0``
-    (predictor) or the shifted complementarity terms ``t = c_l/ξ − c_u/(1−ξ)`` (corrector,
-    Mehrotra's second-order term in ``c``); the duals follow as ``dz = c_l/ξ − z − (z/ξ) dξ``,
-    ``dw = c_u/(1−ξ) − w + (w/(1−ξ)) dξ``. Through Woodbury, with ``Â = A D⁻¹`` and the n_q × n_q
+    for the affine predictor ``(dξ_a, dz_a, dw_a)``, then ``t = c_l/ξ − c_u/(1−ξ)`` for the
+    corrector, with Mehrotra's centred, second-order targets ``c_l = σμ − dξ_a dz_a``,
+    ``c_u = σμ + dξ_a dw_a`` (σ = (μ_aff/μ)³); the duals follow as ``dz = c_l/ξ − z − (z/ξ) dξ``,
+    ``dw = c_u/(1−ξ) − w + (w/(1−ξ)) dξ`` (``c = 0`` for the predictor). Through Woodbury, with ``Â = A D⁻¹`` and the n_q × n_q
     Cholesky factor of ``M = I + Â Aᵀ``: ``dξ = D⁻¹ (t − Aᵀ M⁻¹ (r + Â t))`` — one factorisation
     per step, ``Aᵀr`` is never formed, and no large terms cancel (the textbook
     ``D⁻¹ rhs − D⁻¹Aᵀ M⁻¹ A D⁻¹ rhs`` subtracts two of size ``‖D⁻¹‖`` on the free muscles).
