@@ -135,3 +135,17 @@ def test_straight_gradient_is_the_unit_vectors():
     u1, u2 = torch.tensor([0.6, 0.8, 0.0]), torch.tensor([0.0, 0.0, 1.0])
     expected = torch.stack([-u1, torch.zeros(3), u1 - u2, u2]).to(torch.float64)
     assert torch.allclose(g[..., 0], expected, atol=1e-15)
+
+
+def test_exact_muscle_kinematics_is_the_moment_arms_selected(data_root):
+    """The exact paths' muscle_kinematics (the interface the polynomial paths share): the lengths,
+    -r·q̇ and the moment-arm rows of the chosen coordinates."""
+    m = torchmsk.load_model(data_root / MODELS["gait2392"])
+    q = _poses(m, 4, seed=5)
+    qd = torch.randn(q.shape, generator=torch.Generator().manual_seed(6), dtype=q.dtype)
+    cols = torch.tensor([6, 9, 10, 11])
+    l, v, A = m.muscle_kinematics(q, qd, cols, kin=m.kinematics(q, jacobians="joints"))
+    l0, r0 = m.moment_arms(q)
+    assert torch.equal(l, l0)
+    assert torch.allclose(v, -torch.einsum("tmq,tq->tm", r0, qd), rtol=0, atol=1e-15)
+    assert torch.equal(A, r0[..., cols].transpose(-1, -2))

@@ -544,6 +544,18 @@ class Model(nn.Module):
         l, dl = self.paths.length_gradients(kin, create_graph=create_graph)
         return l, -self.fold_couplers(kin.q, dl)
 
+    def muscle_kinematics(self, q: torch.Tensor, qd: torch.Tensor, coordinates: torch.Tensor, *,
+                          kin: "Kinematics | None" = None, create_graph: bool = False, compiled: bool = False
+                          ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """What a feasibility QP needs from the exact paths — the interface
+        :meth:`~torchmsk.model.polynomial_paths.PolynomialPaths.muscle_kinematics` shares: lengths
+        ``(..., M)``, lengthening speeds dl/dq q̇ ``(..., M)`` and the moment arms about
+        ``coordinates`` (C,) as rows ``(..., C, M)``. ``kin``, ``create_graph``: as in
+        :meth:`moment_arms`; ``compiled`` is accepted for the shared signature."""
+        l, r = self.moment_arms(q, kin=kin, create_graph=create_graph)
+        v = -(r @ qd[..., None])[..., 0]
+        return l, v, r.index_select(-1, coordinates).transpose(-1, -2)
+
     def extra_repr(self) -> str:
         return (f"name={self.spec.name!r}, bodies={len(self.body_names) - 1}, "
                 f"coordinates={self.n_q}, muscles={len(self.muscle_names)}, "

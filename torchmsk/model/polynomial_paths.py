@@ -143,11 +143,15 @@ class PolynomialPaths(nn.Module):
         return l.reshape(lead + l.shape[-1:]), r.reshape(lead + (self.n_muscles, self.n_q))
 
     def muscle_kinematics(self, q: torch.Tensor, qd: torch.Tensor, coordinates: torch.Tensor, *,
-                          compiled: bool = False) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+                          kin=None, create_graph: bool = False, compiled: bool = False
+                          ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """What a feasibility QP needs, without the dense moment-arm matrix: lengths ``(..., M)``,
         lengthening speeds ∂l/∂q q̇ ``(..., M)`` and the moment arms about ``coordinates`` (C,)
         as rows ``(..., C, M)`` (the same numbers as :meth:`forward`'s, transposed and selected).
-        ``compiled``: the polynomials through ``torch.compile`` (:mod:`torchmsk.compiling`)."""
+        ``compiled``: the polynomials through ``torch.compile`` (:mod:`torchmsk.compiling`).
+        ``kin`` and ``create_graph`` are accepted for the signature the exact paths share
+        (:meth:`torchmsk.Model.muscle_kinematics`): polynomials need no kinematics and are always
+        differentiable."""
         lead = q.shape[:-1]
         qf, qdf = q.reshape(-1, q.shape[-1]), qd.reshape(-1, qd.shape[-1])
         if compiled:

@@ -289,12 +289,9 @@ class Feasibility(nn.Module):
                                            self.gravity)
             tau = self._generalized_forces(model, wrenches, loads=BodyLoads.cat([balance.loads, extra]),
                                            fold=True)
-        if self.paths is None:
-            l_mt, r = model.moment_arms(q, kin=kin, create_graph=torch.is_grad_enabled())
-            v_mt = -(r @ qd[..., None])[..., 0]
-            A = r.index_select(-1, self.actuated).transpose(-1, -2)           # (T, n_act, M)
-        else:   # the same, without the dense (T, M, n_q) moment arms
-            l_mt, v_mt, A = self.paths.muscle_kinematics(q, qd, self.actuated, compiled=self.compiled)
+        paths = model if self.paths is None else self.paths                   # exact or polynomial
+        l_mt, v_mt, A = paths.muscle_kinematics(q, qd, self.actuated, kin=kin, compiled=self.compiled,
+                                                create_graph=torch.is_grad_enabled())  # A (T, n_act, M)
         guess = self._fibers if (warm_start and self._fibers is not None
                                  and self._fibers.shape[1:] == l_mt.shape) else None
         f_min, f_max, fibers = self.muscles.bounds_and_fibers(l_mt, v_mt, guess=guess, compiled=self.compiled)
