@@ -351,7 +351,8 @@ class _ImplicitIK(torch.autograd.Function):
                     v = torch.where(free, v, torch.zeros_like(v))
                     Hv, = torch.autograd.grad(g, qv, v, retain_graph=True)
                     return torch.where(free, Hv, v)
-                rtol = torch.finfo(q.dtype).eps ** 0.5
+                # 1e-6 leaves ~1e-7 of the gradient (float64; float32 resolves √eps ≈ 3e-4)
+                rtol = max(torch.finfo(q.dtype).eps ** 0.5, 1e-6)
                 u, met = _pcg(apply_H, b, L, u, rtol, 2 * n)
             if not bool(met.all()):
                 bad = (~met).nonzero().squeeze(-1)
