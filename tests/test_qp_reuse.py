@@ -1,7 +1,7 @@
 """Tests of what the feasibility QP (``torchmsk.optim.qp``) reuses to be fast: the face operators
 kept across backward passes through one graph (Gauss–Newton: one pass per residual column), the
-interior point's Newton direction in its cancellation-free Woodbury form, and the sparsity
-pattern of a transposed moment-arm view.
+interior point's Newton direction in its cancellation-free Woodbury form, the sparsity pattern
+of a transposed moment-arm view, and the opt-in early exit of feasible frames.
 
 Independent sources: plain autograd through the face normal equations (``_box_lsq_naive``), a
 dense ``torch.linalg.solve`` of the n_m × n_m Newton system, ``(A != 0).any(0)``, scipy's BVLS.
@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from tests.test_qp import assert_values_close, dense, realistic, scipy_values
+from tests.test_qp import assert_values_close, dense, feasible_tau, realistic, scipy_values
 from torchmsk.errors import MotionError
 from torchmsk.optim.qp import _box_lsq_naive, _ipm_step, _sparsity_pattern, solve_box_lsq
 
@@ -125,3 +125,45 @@ def test_leading_dims_that_do_not_broadcast_are_named():
     A, tau, lower, upper = realistic(3, seed=1)
     with pytest.raises(MotionError, match=r"do not broadcast: A \(3,\), tau \(2,\)"):
         solve_box_lsq(A, tau[:2], lower, upper)
+
+
+def test_certify_feasible_same_values_and_a_feasible_point():
+    """``certify_feasible``: frames with V* = 0 leave the interior point at a point of the box
+    whose residual is at round-off (an independent check: ``A x − τ`` recomputed here), in fewer
+    iterations; every frame's value equals scipy's BVLS and the default solve's; infeasible
+    frames' x equals the default solve's (x* unique there)."""
+    A, tau, lower, upper = realistic(120, seed=41, n_q=7, n_m=30)
+    tau[:70] = feasible_tau(A[:70], lower[:70], upper[:70], seed=42)
+    tau[70:] = 3 * tau[70:]
+    plain = solve_box_lsq(A, tau, lower, upper)
+    fast = solve_box_lsq(A, tau, lower, upper, certify_feasible=True)
+    assert bool(fast.converged.all())
+    assert_values_close(fast.value, scipy_values(A, tau, lower, upper), tau)
+    scale = (tau ** 2).sum(-1)
+    assert bool(((fast.value - plain.value).abs() <= 1e-9 * plain.value + 1e-20 * scale).all())
+    feasible = plain.value <= 1e-20 * scale
+    assert int(feasible.sum()) >= 60
+    r = (A @ fast.x[..., None])[..., 0] - tau
+    assert bool(((r[feasible] ** 2).sum(-1) <= 1e-24 * scale[feasible]).all())
+    assert bool(((fast.x >= lower) & (fast.x <= upper)).all())
+    assert float(fast.iterations[feasible].double().mean()) < float(plain.iterations[feasible].double().mean()) - 2
+    unique = ~feasible & (plain.value > 1e-6 * scale)
+    torch.testing.assert_close(fast.x[unique], plain.x[unique], rtol=1e-7, atol=1e-7 * float(upper.max()))
+
+
+def test_certify_feasible_gradients():
+    """Value and residual gradients with ``certify_feasible`` on feasible interior and
+    infeasible frames: central finite differences (gradcheck) and the default solve's."""
+    A, tau, lower, upper = dense(4, 3, 8, seed=43)
+    tau[:2] = feasible_tau(A[:2], lower[:2], upper[:2], seed=44)
+
+    def outputs(*inputs):
+        res = solve_box_lsq(*inputs, certify_feasible=True)
+        return res.value, res.residual
+
+    inputs = [t.clone().requires_grad_() for t in (A, tau, lower, upper)]
+    assert torch.autograd.gradcheck(outputs, inputs, eps=1e-6, atol=1e-5, rtol=1e-4)
+    g_fast = torch.autograd.grad(outputs(*inputs)[0].sum(), inputs)
+    g_plain = torch.autograd.grad(solve_box_lsq(*inputs).value.sum(), inputs)
+    for a, b in zip(g_fast, g_plain):
+        torch.testing.assert_close(a, b, rtol=1e-7, atol=1e-9 * float(b.abs().max()))

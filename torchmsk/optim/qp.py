@@ -152,6 +152,7 @@ def solve_box_lsq(
     solve_dtype: torch.dtype | None = None,
     on_fail: Literal["warn", "ignore"] = "warn",
     compiled: bool = False,
+    certify_feasible: bool = False,
 ) -> BoxLSQResult:
     """Batched box-constrained least squares, the feasibility QP of Komura et al. (2001) §7.
 
@@ -180,6 +181,13 @@ def solve_box_lsq(
             frames on one CPU thread, after a one-off compile of seconds to a minute per process;
             needs inductor's C++ compiler on CPU or Triton on GPU). Same method, same tolerances;
             results agree with the eager solve to round-off.
+        certify_feasible: before each interior-point step, test whether the iterate's
+            minimum-norm correction ``ξ − Â⁺ r`` (in the unit box, one Cholesky factor of
+            ``Â Âᵀ`` per solve) is a feasible point (V* = 0), and if so return it: feasible
+            frames leave after ~2 steps instead of ~6 (float32) / ~10 (float64). The value,
+            residual and gradients are the same to round-off; ``x`` of those frames is another
+            point of the same feasible set (the minimum-norm correction of an early iterate, not
+            the later iterate the interior point reaches), so the default is off.
 
     Returns:
         :class:`BoxLSQResult`; ``x``, ``residual`` and ``value`` carry autograd gradients with
@@ -211,7 +219,7 @@ def solve_box_lsq(
                 for t in (A, tau, lower, upper)]
         x0_flat = None if x0 is None else x0.detach().reshape(-1, n_m).to(work_dtype)
         sol = _solve_blocks(*flat, x0_flat, max_iter=max_iter, tol=tol, max_ipm_iter=max_ipm_iter,
-                            max_warm_iter=max_warm_iter, compiled=compiled)
+                            max_warm_iter=max_warm_iter, compiled=compiled, certify=certify_feasible)
         x_flat, at_lower, at_upper, iterations, converged, kkt = sol
 
     unconverged = int((~converged).sum())
@@ -432,7 +440,8 @@ def _solve_blocks(A, tau, lower, upper, x0, **options):
     return x, at_lo, at_up, iterations, converged, kkt
 
 
-def _solve_flat(A, tau, lower, upper, x0, *, max_iter, tol, max_ipm_iter, max_warm_iter, compiled=False):
+def _solve_flat(A, tau, lower, upper, x0, *, max_iter, tol, max_ipm_iter, max_warm_iter, compiled=False,
+                certify=False):
     """Solves frames ``(B, n_q, n_m)``; returns x, at_lower, at_upper, iterations, converged, kkt."""
     n_batch, n_q, n_m = A.shape
     width = upper - lower
@@ -458,7 +467,7 @@ def _solve_flat(A, tau, lower, upper, x0, *, max_iter, tol, max_ipm_iter, max_wa
     if cold.numel():
         xi_c, lo_c, up_c, it_ipm, exact = _interior_point(
             *(_rows(t, cold) for t in (A_hat, tau_hat, dead)), tol=tol, max_iter=max_ipm_iter,
-            compiled=compiled)
+            compiled=compiled, certify=certify)
         xi[cold], at_lo[cold], at_up[cold] = xi_c, lo_c, up_c
         iterations[cold] += it_ipm
         converged[cold[exact]] = True
@@ -514,7 +523,7 @@ def _rmatvec(A: Tensor, v: Tensor) -> Tensor:
 # cold start: primal-dual interior point on the unit box
 
 
-def _interior_point(A, tau, dead, *, tol, max_iter, compiled=False):
+def _interior_point(A, tau, dead, *, tol, max_iter, compiled=False, certify=False):
     """Mehrotra predictor–corrector for ``min ½‖A ξ − τ‖²``, ``0 ≤ ξ ≤ 1`` (batch ``(B, ...)``).
 
     Duals ``z`` (for ξ ≥ 0) and ``w`` (for ξ ≤ 1). Stops a frame once its duality gap
@@ -524,7 +533,9 @@ def _interior_point(A, tau, dead, *, tol, max_iter, compiled=False):
     active (dual above slack, or slack below ``√tol / 2``) snapped onto them, those masks, and
     the iterations per frame, and which frames it solved outright: feasible ones (V* = 0), whose
     residual it brought below ``min(tol, 100 ε)²`` (relative) inside the box — any such point is
-    a minimiser, returned as it is with no bound active, and needs no polish.
+    a minimiser, returned as it is with no bound active, and needs no polish. With ``certify``,
+    before each step a frame whose minimum-norm correction ``ξ − A⁺ r`` (one Cholesky factor of
+    ``A Aᵀ`` per call) lies in the box with that residual is solved outright at that point.
     """
     n_batch, n_q, n_m = A.shape
     xi = torch.full((n_batch, n_m), 0.5, dtype=A.dtype, device=A.device)
@@ -541,13 +552,38 @@ def _interior_point(A, tau, dead, *, tol, max_iter, compiled=False):
 
     work = torch.arange(n_batch, device=A.device)
     A_w, tau_w = A, tau
+    gram = torch.linalg.cholesky_ex(A @ A.mT) if certify else None     # (factor, info)
     eye = torch.eye(n_q, dtype=A.dtype, device=A.device)
     # eagerly, Â of every step is written into one buffer (its rows 0..b): a fresh A-sized
     # tensor per step costs as much again in page faults once A is large
     step, scratch = (_compiled_ipm_step(), None) if compiled else (_ipm_step, torch.empty_like(A))
+
+    def leave(done, solved, it, new, old=None, moved=None):
+        """Records the frames ``done`` of the working batch: their iterate ``new`` (ξ, z, w; the
+        ``old`` one where not ``moved``), whether solved outright, ``it`` iterations. Returns the
+        indices of the frames that stay."""
+        left = done.nonzero().squeeze(-1)
+        out = work[left]
+        picked = [a[left] for a in new]
+        if old is not None:
+            keep_old = ~moved[left].unsqueeze(-1)
+            picked = [torch.where(keep_old, b[left], a) for a, b in zip(picked, old)]
+        out_xi[out], out_z[out], out_w[out] = picked
+        exact[out], iterations[out] = solved[left], it
+        return (~done).nonzero().squeeze(-1)
+
     for it in range(max_iter):
         if work.numel() == 0:
             break
+        if gram is not None:
+            point, feasible = _feasible_point(A_w, tau_w, xi, r, *gram, exact_tol)
+            if bool(feasible.any()):
+                keep = leave(feasible, feasible, it, (point, z, w))
+                work, xi, z, w, r, gap, A_w, tau_w = (
+                    t.index_select(0, keep) for t in (work, xi, z, w, r, gap, A_w, tau_w))
+                gram = tuple(t.index_select(0, keep) for t in gram)
+                if work.numel() == 0:
+                    break
         new_xi, new_z, new_w, r, ok, gap = step(A_w, tau_w, xi, z, w, r, gap, eye,
                                                 None if scratch is None else scratch[:work.numel()])
         objective = (r * r).sum(-1)
@@ -556,15 +592,12 @@ def _interior_point(A, tau, dead, *, tol, max_iter, compiled=False):
         if it == max_iter - 1:
             done = torch.ones_like(done)
         if bool(done.any()):     # frames leaving the working batch keep their last iterate
-            left = done.nonzero().squeeze(-1)
-            out = work[left]
-            moved = ok[left].unsqueeze(-1)           # a stalled frame keeps the iterate it had
-            out_xi[out], out_z[out], out_w[out] = (torch.where(moved, a[left], b[left])
-                                                   for a, b in ((new_xi, xi), (new_z, z), (new_w, w)))
-            exact[out], iterations[out] = zero[left], it + 1
-            keep = (~done).nonzero().squeeze(-1)
+            # a stalled frame keeps the iterate it had
+            keep = leave(done, zero, it + 1, (new_xi, new_z, new_w), (xi, z, w), ok)
             work, new_xi, new_z, new_w, r, gap, A_w, tau_w = (
                 t.index_select(0, keep) for t in (work, new_xi, new_z, new_w, r, gap, A_w, tau_w))
+            if gram is not None:
+                gram = tuple(t.index_select(0, keep) for t in gram)
         xi, z, w = new_xi, new_z, new_w
 
     near = math.sqrt(tol) / 2
@@ -572,6 +605,16 @@ def _interior_point(A, tau, dead, *, tol, max_iter, compiled=False):
     at_up = ((out_w > 1 - out_xi) | (1 - out_xi <= near)) & (out_xi >= 0.5) & ~dead & ~exact[:, None]
     out_xi = torch.where(at_lo, 0.0, torch.where(at_up, 1.0, out_xi))
     return out_xi, at_lo, at_up, iterations, exact
+
+
+def _feasible_point(A, tau, xi, r, factor, info, exact_tol):
+    """``ξ − Aᵀ(AAᵀ)⁻¹ r`` (``r = A ξ − τ``; ``factor``, ``info``: ``cholesky_ex(A Aᵀ)``) and
+    ``(b,)`` whether it lies in ``[0, 1]`` with ``‖A ξ' − τ‖² ≤ exact_tol``: a feasible point,
+    hence a minimiser with V = 0."""
+    point = xi - _rmatvec(A, torch.cholesky_solve(r.unsqueeze(-1), factor).squeeze(-1))
+    rest = _matvec(A, point) - tau
+    inside = (point.amin(-1) >= 0) & (point.amax(-1) <= 1)     # NaN fails
+    return point, inside & (info == 0) & ((rest * rest).sum(-1) <= exact_tol)
 
 
 _COMPILED_STEP = []
