@@ -13,7 +13,12 @@ the value and residual, and a solve followed by one backward pass per residual c
 the same graph (how the converter's Gauss–Newton system is built; the face operators are
 factorised once per graph).
 
+Options: ``--feasible F`` makes a fraction F of the frames feasible (τ = A f, f inside the box;
+the gait2392 loss's leg blocks are ~90 % feasible), ``--certify`` adds the cold solves with
+``certify_feasible=True``.
+
 Run:  .venv/bin/python scripts/bench_qp.py [--frames 10000] [--device cpu|cuda] [--threads 2]
+      [--feasible 0.9] [--certify] [--no-jacobian]
 """
 from __future__ import annotations
 
@@ -71,6 +76,11 @@ def main() -> None:
     parser.add_argument("--repeat", type=int, default=2)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: leave)")
+    parser.add_argument("--certify", action="store_true",
+                        help="also time the cold solves with certify_feasible=True (feasible frames leave early)")
+    parser.add_argument("--feasible", type=float, default=0.0,
+                        help="fraction of frames made feasible (τ = A f with f inside the bounds; the "
+                             "gait2392 loss's windows are ~90 %% feasible per leg)")
     parser.add_argument("--no-jacobian", dest="jacobian", action="store_false",
                         help="skip the row timing a solve plus one backward pass per residual column")
     args = parser.parse_args()
@@ -79,6 +89,11 @@ def main() -> None:
     device = torch.device(args.device)
 
     A, tau, lower, upper = instances(args.frames, args.n_q, args.n_m)
+    if args.feasible > 0:   # τ = A f for f uniform in the box on the first part of the frames
+        k_f = int(round(args.feasible * args.frames))
+        f = lower[:k_f] + torch.rand(lower[:k_f].shape, generator=torch.Generator().manual_seed(2),
+                                     dtype=lower.dtype) * (upper[:k_f] - lower[:k_f])
+        tau[:k_f] = (A[:k_f] @ f[..., None])[..., 0]
     g = torch.Generator().manual_seed(1)
     tau2 = tau + 0.3 * torch.randn(tau.shape, generator=g, dtype=tau.dtype)
     A2 = A * (1 + 1e-3 * torch.randn(A.shape, generator=g, dtype=A.dtype))
@@ -105,6 +120,10 @@ def main() -> None:
         inputs = [t.to(device=device, dtype=dtype) for t in (A, tau, lower, upper)]
         seconds, res = best_time(lambda: solve_box_lsq(*inputs, on_fail="ignore"), args.repeat, device)
         report(f"cold {str(dtype)[6:]}", seconds, res)
+        if args.certify:
+            seconds, certified = best_time(
+                lambda: solve_box_lsq(*inputs, on_fail="ignore", certify_feasible=True), args.repeat, device)
+            report(f"cold {str(dtype)[6:]}, certify_feasible", seconds, certified)
         if dtype == torch.float64:
             x_prev = res.x
             moved = [t.to(device=device, dtype=dtype) for t in (A2, tau2, lower, upper)]

@@ -184,7 +184,8 @@ def solve_box_lsq(
         certify_feasible: before each interior-point step, test whether the iterate's
             minimum-norm correction ``ξ − Â⁺ r`` (in the unit box, one Cholesky factor of
             ``Â Âᵀ`` per solve) is a feasible point (V* = 0), and if so return it: feasible
-            frames leave after ~2 steps instead of ~6 (float32) / ~10 (float64). The value,
+            frames leave after ~2 steps instead of ~6 (float32) / ~10 (float64); where few
+            frames are feasible the tests cost ~15 % (measured on 2 % feasible frames). The value,
             residual and gradients are the same to round-off; ``x`` of those frames is another
             point of the same feasible set (the minimum-norm correction of an early iterate, not
             the later iterate the interior point reaches), so the default is off.
