@@ -1,10 +1,12 @@
 """Muscle paths: where every path point is, which are active, and how long each path is.
 
-All muscles at once: path points are packed into one table at construction (fixed and conditional
-points as body-frame locations, moving points as functions of coordinates), and each muscle's path
-is a padded row of ``P`` points. A frame's lengths are one gather, one masked difference and one
-norm — no Python loop over muscles or frames. Wrapping over cylinders, spheres and ellipsoids is
-applied for the muscles that have PathWraps (see :mod:`torchmsk.model.wrap`).
+All muscles at once: path points are packed into one flat table at construction, muscle by muscle
+in path order (fixed and conditional points as body-frame locations, moving points as functions of
+coordinates). A frame's lengths are one gather of each point's previous active point, one
+difference and one norm — no Python loop over muscles or frames; the frames are the innermost
+dimension (batch-last), so every gather over points moves whole rows. Wrapping over cylinders,
+spheres and ellipsoids is applied for the muscles that have PathWraps (see
+:mod:`torchmsk.model.wrap`), in the padded ``(muscle, P points)`` layout it takes.
 
 Moment arms (:meth:`MusclePaths.length_gradients`): the gradient of a length with respect to its
 path points is, for a straight path, g_k = u_k − u_{k+1} at each active point k (u_k the unit
@@ -24,7 +26,7 @@ from torch import nn
 
 from . import wrap as W
 from .functions import FunctionBank
-from .kinematics import apply, cross, matmul
+from .kinematics import apply, cross
 from .spec import ModelSpec
 
 __all__ = ["MusclePaths", "CONDITIONAL_TOLERANCE"]
@@ -102,6 +104,13 @@ class MusclePaths(nn.Module):
                 chains.append(chain)
         C = max([len(c) for c in chains], default=1) or 1
         self.register_buffer("point_muscle", torch.tensor(muscle_of, dtype=torch.long))
+        # the points grouped by body: (body, first, end) blocks of the body-sorted order
+        order = np.argsort(np.asarray(body, dtype=np.int64), kind="stable")
+        sorted_body = np.asarray(body, dtype=np.int64)[order]
+        self._body_blocks = [(int(b), int(np.searchsorted(sorted_body, b)),
+                              int(np.searchsorted(sorted_body, b, side="right"))) for b in np.unique(sorted_body)]
+        self.register_buffer("_local_by_body", self.point_local[torch.as_tensor(order, dtype=torch.long)])
+        self.register_buffer("_from_body_order", torch.as_tensor(np.argsort(order), dtype=torch.long))
         self.register_buffer("_before", torch.tensor([c + [-1] * (C - len(c)) for c in chains],
                                                      dtype=torch.long).reshape(-1, C))
         row_to_mk = {int(flat_of[m, k]): (m, k) for m in range(M) for k in range(P) if valid[m, k]}
@@ -208,14 +217,6 @@ class MusclePaths(nn.Module):
         return W.wrap_object_frames(R.index_select(-3, self.wrap_slot_body),
                                     p.index_select(-2, self.wrap_slot_body), self.wrap_table())
 
-    def point_locations(self, q: torch.Tensor) -> torch.Tensor:
-        """Every path point in its body's frame, ``(..., n_points, 3)`` (moving points follow q)."""
-        local = self.point_local.expand(q.shape[:-1] + self.point_local.shape)
-        if len(self.moving_rows):
-            xyz = self.moving(q)[0].unflatten(-1, (-1, 3))                # (..., n_moving, 3)
-            local = local.index_copy(-2, self.moving_rows, apply(self.moving_R, self.moving_p, xyz))
-        return local
-
     # The hot paths below work batch-last: every per-point quantity is (n_points, components, B)
     # with the B = prod(leading dims) frames innermost, so that each gather or scatter over points
     # moves whole contiguous rows and each sum over components adds rows.
@@ -228,24 +229,29 @@ class MusclePaths(nn.Module):
                 p.reshape((B,) + p.shape[-2:]).movedim(0, -1).contiguous())
 
     def _flat_points(self, q: torch.Tensor, R: torch.Tensor, p: torch.Tensor
-                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Every path point in ground ``(n_points, 3, B)`` (muscle by muscle, in path order),
-        whether it is active ``(n_points, B)`` (False for inactive conditional points), and the
-        bodies' rotations at the points ``(n_points, 3, 3, B)``, from batch-last ``q, R, p``
-        (:meth:`_frames_last`)."""
-        Rb = R.index_select(0, self.point_body)                                # (n, 3, 3, B)
-        x = (Rb * self.point_local[:, None, :, None]).sum(2) + p.index_select(0, self.point_body)
+                     ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Every path point in ground ``(n_points, 3, B)`` (muscle by muscle, in path order) and
+        whether it is active ``(n_points, B)`` (False for inactive conditional points), from
+        batch-last ``q, R, p`` (:meth:`_frames_last`). The fixed locations are moved body by body
+        (one product of the body's points ``(k, 3)`` with its rotation ``(3, 3·B)``: no per-point
+        copy of the rotations)."""
+        B = q.shape[0]
+        Rt = R.transpose(1, 2).reshape(R.shape[0], 3, 3 * B)                  # rows: R's columns
+        x = torch.cat([(self._local_by_body[start:end] @ Rt[b]).view(end - start, 3, B) + p[b]
+                       for b, start, end in self._body_blocks] or [R.new_zeros(0, 3, B)], 0)
+        x = x.index_select(0, self._from_body_order)
         if len(self.moving_rows):
             xyz = self.moving(q)[0].unflatten(-1, (-1, 3))                     # (B, n_mov, 3)
             local = apply(self.moving_R, self.moving_p, xyz).movedim(0, -1)    # (n_mov, 3, B)
-            xm = (Rb.index_select(0, self.moving_rows) * local[:, None]).sum(2)
-            x = x.index_copy(0, self.moving_rows, xm + p.index_select(0, self.point_body[self.moving_rows]))
+            body = self.point_body[self.moving_rows]
+            xm = (R.index_select(0, body) * local[:, None]).sum(2) + p.index_select(0, body)
+            x = x.index_copy(0, self.moving_rows, xm)
         active = torch.ones(self.point_body.shape + q.shape[:1], dtype=torch.bool, device=q.device)
         if len(self.cond_rows):
             value = q.index_select(-1, self.cond_coord).t()                    # (n_cond, B)
             on = (value >= self.cond_lo[:, None]) & (value <= self.cond_hi[:, None])
             active = active.index_copy(0, self.cond_rows, on)
-        return x, active, Rb
+        return x, active
 
     def points(self, q: torch.Tensor, R: torch.Tensor, p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Path points in ground and which are active, muscle by muscle.
@@ -257,7 +263,7 @@ class MusclePaths(nn.Module):
             points ``(..., n_muscles, P, 3)`` in path order (padding repeats a valid point) and
             active ``(..., n_muscles, P)`` (False for inactive conditional points and padding).
         """
-        x, active, _ = self._flat_points(*self._frames_last(q, R, p))
+        x, active = self._flat_points(*self._frames_last(q, R, p))
         lead = q.shape[:-1]
         x = self._layout(x.movedim(-1, 0)).reshape(lead + self.layout.shape + (3,))
         active = self._layout(active.t()[..., None])[..., 0].reshape(lead + self.layout.shape)
@@ -325,7 +331,7 @@ class MusclePaths(nn.Module):
 
     def lengths(self, q: torch.Tensor, R: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
         """Musculotendon lengths ``(..., n_muscles)`` (metres), wrapping included."""
-        x, active, _ = self._flat_points(*self._frames_last(q, R, p))
+        x, active = self._flat_points(*self._frames_last(q, R, p))
         l = self._muscle_sum(self._straight(x, active)[0]).t().reshape(q.shape[:-1] + (self.n_muscles,))
         if self.has_wrapping:
             pts, on = self._wrapping_layout(x, active, q.shape[:-1])
@@ -368,7 +374,7 @@ class MusclePaths(nn.Module):
         lead = kin.q.shape[:-1]
         q, R, p = self._frames_last(kin.q, kin.R, kin.p)
         B = q.shape[0]
-        x, active, Rb = self._flat_points(q, R, p)                              # (n, 3, B)
+        x, active = self._flat_points(q, R, p)                                  # (n, 3, B)
         l, g = self.straight_gradients(x, active)                               # (M, B), (n, 3, B)
         frames = None
         if self.has_wrapping:
@@ -397,7 +403,8 @@ class MusclePaths(nn.Module):
         dl = terms.new_zeros((M * nq, B)).index_add(0, self._term_slot, terms)
         if len(self.moving_rows):
             d = self.moving(q, order=1)[1].t().unflatten(0, (-1, 3))          # (n_mov, 3 axes, B)
-            axes = torch.einsum("icjb,ija->icab", Rb.index_select(0, self.moving_rows), self.moving_R)
+            Rb = R.index_select(0, self.point_body[self.moving_rows])          # (n_mov, 3, 3, B)
+            axes = torch.einsum("icjb,ija->icab", Rb, self.moving_R)
             gm = g.index_select(0, self.moving_rows)                           # (n_mov, 3, B)
             contrib = ((gm[:, :, None] * axes).sum(1) * d).flatten(0, 1)       # (n_mov·3, B)
             dl = dl.index_add(0, self.moving_slot, contrib.index_select(0, self.moving_axis))
