@@ -138,9 +138,14 @@ def main() -> None:
             seconds, _ = best_time(lambda: torch.autograd.grad(
                 res.value.sum(), grad_inputs, retain_graph=True), args.repeat, device)
             report("backward (V only)", seconds, res, compare=False)
-            seconds, _ = best_time(lambda: torch.autograd.grad(
-                res.value.sum() + res.residual.sum(), grad_inputs, retain_graph=True),
-                args.repeat, device)
+            # through a fresh graph each time: the residual's backward factorises the face
+            # operators once per graph (later passes through the same graph reuse them)
+            seconds = float("inf")
+            for _ in range(args.repeat):
+                fresh = solve_box_lsq(*grad_inputs, on_fail="ignore")
+                t, _ = best_time(lambda: torch.autograd.grad(
+                    fresh.value.sum() + fresh.residual.sum(), grad_inputs), 1, device)
+                seconds = min(seconds, t)
             report("backward (V and r)", seconds, res, compare=False)
             if args.jacobian:
                 def jacobian():     # Gauss–Newton: one backward pass per residual column
