@@ -534,6 +534,13 @@ class Model(nn.Module):
         Returns:
             l_MT ``(..., n_muscles)`` and r ``(..., n_muscles, n_q)`` (metres).
         """
+        l, r = self._moment_arms_frames_last(q, kin, create_graph)
+        return l, r.movedim(-1, 0).reshape(q.shape[:-1] + r.shape[:2])
+
+    def _moment_arms_frames_last(self, q: torch.Tensor, kin, create_graph: bool
+                                 ) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`moment_arms` with r frames last, ``(M, n_q, B)``: folded as
+        :meth:`fold_couplers` does, on the coordinate dim."""
         if kin is None:
             kin = self.kinematics(q, jacobians="joints")
         elif kin.joint_w is None:
@@ -541,8 +548,15 @@ class Model(nn.Module):
                              "or jacobians='joints'")
         elif kin.q.shape != q.shape:
             raise ModelError(f"moment_arms: kin is of coordinates {tuple(kin.q.shape)}, q is {tuple(q.shape)}")
-        l, dl = self.paths.length_gradients(kin, create_graph=create_graph)
-        return l, -self.fold_couplers(kin.q, dl)
+        l, dl = self.paths.length_gradients_frames_last(kin, create_graph=create_graph)
+        r = -dl
+        if len(self.coupler_dependent):
+            if self._coupler_chained:
+                raise NotImplementedError("Jacobians through chained couplers are not implemented")
+            dfdq = (self.couplers(kin.q, order=1)[1] * self.coupler_scale).reshape(-1, len(self.coupler_dependent))
+            r = r.index_add(1, self.coupler_independent, r.index_select(1, self.coupler_dependent) * dfdq.t())
+            r = r.index_fill(1, self.coupler_dependent, 0.0)
+        return l, r
 
     def muscle_kinematics(self, q: torch.Tensor, qd: torch.Tensor, coordinates: torch.Tensor, *,
                           kin: "Kinematics | None" = None, create_graph: bool = False, compiled: bool = False
@@ -550,11 +564,15 @@ class Model(nn.Module):
         """What a feasibility QP needs from the exact paths — the interface
         :meth:`~torchmsk.model.polynomial_paths.PolynomialPaths.muscle_kinematics` shares: lengths
         ``(..., M)``, lengthening speeds dl/dq q̇ ``(..., M)`` and the moment arms about
-        ``coordinates`` (C,) as rows ``(..., C, M)``. ``kin``, ``create_graph``: as in
-        :meth:`moment_arms`; ``compiled`` is accepted for the shared signature."""
-        l, r = self.moment_arms(q, kin=kin, create_graph=create_graph)
-        v = -(r @ qd[..., None])[..., 0]
-        return l, v, r.index_select(-1, coordinates).transpose(-1, -2)
+        ``coordinates`` (C,) as rows ``(..., C, M)``, without the dense ``(..., M, n_q)`` moment
+        arms. ``kin``, ``create_graph``: as in :meth:`moment_arms`; ``compiled`` is accepted for
+        the shared signature."""
+        l, r = self._moment_arms_frames_last(q, kin, create_graph)             # (M, n_q, B)
+        lead = q.shape[:-1]
+        v = -(r * qd.reshape(-1, self.n_q).t()).sum(1)                         # (M, B)
+        A = r.index_select(1, coordinates).movedim(-1, 0).transpose(-1, -2)    # (B, C, M)
+        return (l, v.t().reshape(lead + v.shape[:1]),
+                A.reshape(lead + A.shape[1:]))
 
     def extra_repr(self) -> str:
         return (f"name={self.spec.name!r}, bodies={len(self.body_names) - 1}, "

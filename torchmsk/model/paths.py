@@ -363,7 +363,15 @@ class MusclePaths(nn.Module):
     def length_gradients(self, kin, create_graph: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
         """Lengths ``(..., M)`` and their partial derivatives dl/dq ``(..., M, n_q)`` with respect
         to every coordinate (couplers not folded), from the kinematics ``kin`` with the joints'
-        motion ``joint_w``, ``joint_v`` (``Model.kinematics(q, jacobians=True or "joints")``).
+        motion ``joint_w``, ``joint_v`` (``Model.kinematics(q, jacobians=True or "joints")``);
+        see :meth:`length_gradients_frames_last`."""
+        l, dl = self.length_gradients_frames_last(kin, create_graph)
+        return l, dl.movedim(-1, 0).reshape(kin.q.shape[:-1] + dl.shape[:2])
+
+    def length_gradients_frames_last(self, kin, create_graph: bool = False
+                                     ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Lengths ``(..., M)`` and dl/dq frames last, ``(M, n_q, B)`` (B the frames of ``kin``'s
+        leading dims, flattened), as :meth:`length_gradients` computes them.
 
         With g = dl/dx the gradient of a muscle's length with respect to its points (and G_p, G_R
         with respect to its wrap objects' frames), the unit tension's wrench on the bodies below
@@ -408,5 +416,4 @@ class MusclePaths(nn.Module):
             gm = g.index_select(0, self.moving_rows)                           # (n_mov, 3, B)
             contrib = ((gm[:, :, None] * axes).sum(1) * d).flatten(0, 1)       # (n_mov·3, B)
             dl = dl.index_add(0, self.moving_slot, contrib.index_select(0, self.moving_axis))
-        return (l.t().reshape(lead + (M,)),
-                dl.t().reshape(lead + (M, nq)))
+        return l.t().reshape(lead + (M,)), dl.view(M, nq, B)
