@@ -87,7 +87,8 @@ def print_regions(loss, step, repeats: int) -> None:
 
     module = sys.modules[type(feas).__module__]
     patched = [(feas, "_kinematics"), (feas, "_body_wrenches"), (feas, "_generalized_forces"),
-               (feas.model, "moment_arms"), (feas.muscles, "bounds_and_fibers"), (module, "solve_box_lsq")]
+               (feas.model if feas.paths is None else feas.paths, "muscle_kinematics"),
+               (feas.muscles, "bounds_and_fibers"), (module, "solve_box_lsq")]
     if feas.contact is not None:
         patched.append((feas.contact, "balance"))
     # (object, name, original, whether the object itself holds it (else a method of its class))
