@@ -87,7 +87,7 @@ def test_quick_cpu_run_gives_every_row(tmp_path, data_root):
                           "inverse dynamics tool", "inverse_kinematics", "static_optimization", "convert"}
     for name, table in audit.items():
         assert not [r for r in table if r["kind"] == "error"], name
-    for name in ("inverse_dynamics", "inverse dynamics tool", "inverse_kinematics", "convert"):
+    for name in audit:
         assert not [r for r in audit[name] if r["kind"] == "mixed"], (name, audit[name])
     lin = rows["memory linearity"]
     assert lin["rss_bytes_per_frame_ratio"] == pytest.approx(
@@ -208,9 +208,6 @@ def test_polynomial_paths_stay_on_the_model_device(walk32):
     assert _mixed_device_lines(work) == []
 
 
-@pytest.mark.xfail(strict=True, reason="PhysiologicalLoss builds HillMuscles and GroundContact with "
-                   ".to(model.dtype) only (torchmsk/loss.py), so on a GPU their buffers stay on the CPU; "
-                   "remove this mark once they are built with .to(model.device, model.dtype)")
 def test_loss_runs_on_the_model_device(walk32):
     import torchmsk
     model, q = walk32

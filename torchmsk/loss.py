@@ -175,15 +175,15 @@ class PhysiologicalLoss(nn.Module):
         passive = (tendon == "elastic") if passive is None else bool(passive)
         family = model_family(model) if family == "model" else family
         muscles = HillMuscles(model.spec.muscles, family=family, tendon=tendon,
-                              passive=passive).to(model.dtype)
+                              passive=passive).to(device=model.device, dtype=model.dtype)
         if strength is not None:
             if isinstance(strength, dict):
                 idx = select_muscles(muscles.names, strength.get("muscles"), strength.get("pattern"),
                                      strength.get("side"))
                 muscles.set_strength(float(strength.get("strength", 1.0)), idx)
             else:
-                muscles.set_strength(torch.as_tensor(strength, dtype=model.dtype))
-        g = model.gravity if gravity is None else torch.as_tensor(gravity, dtype=model.dtype)
+                muscles.set_strength(torch.as_tensor(strength, dtype=model.dtype, device=model.device))
+        g = model.gravity if gravity is None else torch.as_tensor(gravity, dtype=model.dtype, device=model.device)
         up = (-g / g.norm()).tolist()
         if not (ground_height == "auto" or isinstance(ground_height, (int, float))):
             raise ConfigError(f"ground_height must be a number or 'auto', got {ground_height!r}")
@@ -196,7 +196,8 @@ class PhysiologicalLoss(nn.Module):
             ground = contact_points is not None or {"calcn_r", "calcn_l"} <= set(model.body_names)
         contact = (GroundContact(model, points=contact_points, plane=plane, split=split,
                                  height_threshold=height_threshold,
-                                 speed_threshold=speed_threshold).to(model.dtype) if ground else None)
+                                 speed_threshold=speed_threshold).to(device=model.device, dtype=model.dtype)
+                   if ground else None)
         if isinstance(paths, str) and paths != "exact":
             raise ConfigError(f"paths must be 'exact' or a PolynomialPaths, got {paths!r}")
         if not isinstance(paths, str) and (getattr(paths, "names", None) != list(model.muscle_names)):

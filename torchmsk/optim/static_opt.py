@@ -93,7 +93,7 @@ def static_optimization(model, prepared, tau: torch.Tensor, *, muscles=None, act
         family = model_family(model)
         paper = criterion == "crowninshield"
         muscles = HillMuscles(model.spec.muscles, family=family, tendon="elastic" if paper else "rigid",
-                              passive=paper).to(model.dtype)
+                              passive=paper).to(device=model.device, dtype=model.dtype)
     if actuators is None:
         actuators = from_model(model) + default_reserves(model)
     check_actuators(model, actuators)
