@@ -23,12 +23,14 @@ import numpy as np
 import torch
 from torch import nn
 
-from ..errors import ModelError, MotionError
+from ..errors import MotionError
 from .functions import FunctionBank
 from .kinematics import apply, compose, cross, matmul, rotate, skew
+from .muscle_geometry import MuscleGeometry
 from .osim import read_osim
 from .paths import MusclePaths
 from .spec import ModelSpec
+from .tree import coupler_order, tree_levels
 
 __all__ = ["Model", "Kinematics", "load_model"]
 
@@ -54,7 +56,7 @@ class Kinematics:
     joint_v: torch.Tensor | None = None
 
 
-class Model(nn.Module):
+class Model(MuscleGeometry, nn.Module):
     """A musculoskeletal model (OpenSim's bodies, joints, coordinates, muscles) in torch.
 
     Build it with :func:`load_model`. Index conventions: bodies are ``["ground", *BodySet]`` (so
@@ -120,7 +122,7 @@ class Model(nn.Module):
         self.register_buffer("child_p", torch.tensor(child_p, dtype=f64))
         self.register_buffer("joint_parent", torch.tensor(parent_body, dtype=torch.long))
         self.register_buffer("joint_child", torch.tensor(child_body, dtype=torch.long))
-        self._levels = self._tree_levels(spec, parent_body, child_body)
+        self._levels = tree_levels(spec, self.body_names, parent_body, child_body)
         # Per level: the joints, and where each joint's parent body sits in the previous level's
         # output (level -1 is ground alone). Levels are computed as separate tensors and joined
         # once at the end, in body order (no scattered writes into a full-size tensor per level).
@@ -152,7 +154,7 @@ class Model(nn.Module):
         self.register_buffer("ancestry", torch.tensor(anc, dtype=f64))
 
         # -- coupled coordinates -----------------------------------------------------------------
-        order = self._coupler_order(spec)
+        order = coupler_order(spec)
         self.couplers = FunctionBank([spec.couplers[i].function for i in order],
                                      [self.coordinate_index[spec.couplers[i].independent] for i in order])
         self.register_buffer("coupler_dependent", torch.tensor(
@@ -196,52 +198,6 @@ class Model(nn.Module):
 
         joint_coordinates = [sorted({i for i in inputs[6 * j:6 * j + 6] if i >= 0}) for j in range(nj)]
         self.paths = MusclePaths(spec, self.body_index, self.coordinate_index, anc, joint_coordinates)
-
-    # ---- construction helpers ------------------------------------------------------------------
-    def _tree_levels(self, spec: ModelSpec, parent: list[int], child: list[int]) -> list[list[int]]:
-        """Joint indices grouped by the depth of their child body below ground."""
-        owner: dict[int, int] = {}
-        for j, c in enumerate(child):
-            if c in owner:
-                raise ModelError(f"{spec.file}: body {self.body_names[c]!r} is the child of two joints "
-                                 f"({spec.joints[owner[c]].name!r}, {spec.joints[j].name!r}); closed "
-                                 f"kinematic loops are not supported")
-            owner[c] = j
-        missing = [self.body_names[b] for b in range(1, len(self.body_names)) if b not in owner]
-        if missing:
-            raise ModelError(f"{spec.file}: bodies {missing} are not connected by any joint")
-        depth = {0: 0}
-        levels: list[list[int]] = []
-        pending = list(range(len(child)))
-        while pending:
-            ready = [j for j in pending if parent[j] in depth]
-            if not ready:
-                names = [spec.joints[j].name for j in pending]
-                raise ModelError(f"{spec.file}: joints {names} do not connect to ground (a loop?)")
-            for j in ready:
-                d = depth[parent[j]] + 1
-                depth[child[j]] = d
-                while len(levels) < d:
-                    levels.append([])
-                levels[d - 1].append(j)
-            pending = [j for j in pending if j not in ready]
-        return levels
-
-    @staticmethod
-    def _coupler_order(spec: ModelSpec) -> list[int]:
-        """Couplers ordered so that a dependent coordinate is set before it drives another."""
-        order, done = [], set()
-        remaining = list(range(len(spec.couplers)))
-        dependents = {c.dependent for c in spec.couplers}
-        while remaining:
-            ready = [i for i in remaining if spec.couplers[i].independent not in dependents - done]
-            if not ready:
-                raise ModelError(f"{spec.file}: CoordinateCouplerConstraints form a cycle")
-            for i in ready:
-                order.append(i)
-                done.add(spec.couplers[i].dependent)
-            remaining = [i for i in remaining if i not in ready]
-        return order
 
     @property
     def levels(self) -> list[tuple[torch.Tensor, torch.Tensor]]:
@@ -505,74 +461,6 @@ class Model(nn.Module):
     @property
     def total_mass(self) -> float:
         return float(self.body_mass.sum())
-
-    # ---- muscle paths ---------------------------------------------------------------------------------
-    def muscle_lengths(self, q: torch.Tensor) -> torch.Tensor:
-        """Musculotendon lengths l_MT ``(..., n_muscles)`` in metres."""
-        kin = self.kinematics(q)
-        return self.paths.lengths(kin.q, kin.R, kin.p)
-
-    def moment_arms(self, q: torch.Tensor, *, kin: "Kinematics | None" = None, create_graph: bool = False
-                    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Musculotendon lengths and moment arms r = -dl_MT/dq (OpenSim's ``computeMomentArm``).
-
-        Exact derivatives of the path lengths, for all muscles and coordinates at once: the
-        gradient of each length with respect to its path points and wrap-object frames (closed
-        form for straight paths, one reverse pass over the wrapping muscles) is the wrench that
-        muscle's unit tension puts on the bodies, projected on the motion of every joint it
-        crosses (see :meth:`MusclePaths.length_gradients`), plus the moving points' own motion.
-        Coupled coordinates are folded in by the chain rule (their own columns are 0), as in
-        OpenSim.
-
-        Args:
-            q: ``(..., n_q)``.
-            kin: the :meth:`kinematics` of ``q`` with ``jacobians=True`` (folded or not) or
-                ``"joints"``, if the caller has it: forward kinematics is then not computed again.
-            create_graph: keep the result differentiable with respect to ``q`` (for optimisation
-                through moment arms). Straight paths are differentiable in any case; this only
-                decides whether the wrapping muscles' reverse pass keeps its graph.
-        Returns:
-            l_MT ``(..., n_muscles)`` and r ``(..., n_muscles, n_q)`` (metres).
-        """
-        l, r = self._moment_arms_frames_last(q, kin, create_graph)
-        return l, r.movedim(-1, 0).reshape(q.shape[:-1] + r.shape[:2])
-
-    def _moment_arms_frames_last(self, q: torch.Tensor, kin, create_graph: bool
-                                 ) -> tuple[torch.Tensor, torch.Tensor]:
-        """:meth:`moment_arms` with r frames last, ``(M, n_q, B)``: folded as
-        :meth:`fold_couplers` does, on the coordinate dim."""
-        if kin is None:
-            kin = self.kinematics(q, jacobians="joints")
-        elif kin.joint_w is None:
-            raise ModelError("moment_arms: kin has no joint motion; pass model.kinematics(q, jacobians=True) "
-                             "or jacobians='joints'")
-        elif kin.q.shape != q.shape:
-            raise ModelError(f"moment_arms: kin is of coordinates {tuple(kin.q.shape)}, q is {tuple(q.shape)}")
-        l, dl = self.paths.length_gradients_frames_last(kin, create_graph=create_graph)
-        r = -dl
-        if len(self.coupler_dependent):
-            if self._coupler_chained:
-                raise NotImplementedError("Jacobians through chained couplers are not implemented")
-            dfdq = (self.couplers(kin.q, order=1)[1] * self.coupler_scale).reshape(-1, len(self.coupler_dependent))
-            r = r.index_add(1, self.coupler_independent, r.index_select(1, self.coupler_dependent) * dfdq.t())
-            r = r.index_fill(1, self.coupler_dependent, 0.0)
-        return l, r
-
-    def muscle_kinematics(self, q: torch.Tensor, qd: torch.Tensor, coordinates: torch.Tensor, *,
-                          kin: "Kinematics | None" = None, create_graph: bool = False, compiled: bool = False
-                          ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """What a feasibility QP needs from the exact paths — the interface
-        :meth:`~torchmsk.model.polynomial_paths.PolynomialPaths.muscle_kinematics` shares: lengths
-        ``(..., M)``, lengthening speeds dl/dq q̇ ``(..., M)`` and the moment arms about
-        ``coordinates`` (C,) as rows ``(..., C, M)``, without the dense ``(..., M, n_q)`` moment
-        arms. ``kin``, ``create_graph``: as in :meth:`moment_arms`; ``compiled`` is accepted for
-        the shared signature."""
-        l, r = self._moment_arms_frames_last(q, kin, create_graph)             # (M, n_q, B)
-        lead = q.shape[:-1]
-        v = -(r * qd.reshape(-1, self.n_q).t()).sum(1)                         # (M, B)
-        A = r.index_select(1, coordinates).movedim(-1, 0).transpose(-1, -2)    # (B, C, M)
-        return (l, v.t().reshape(lead + v.shape[:1]),
-                A.reshape(lead + A.shape[1:]))
 
     def extra_repr(self) -> str:
         return (f"name={self.spec.name!r}, bodies={len(self.body_names) - 1}, "
