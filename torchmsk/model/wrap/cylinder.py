@@ -23,6 +23,7 @@ from .common import (
     _div,
     _dot,
     _dsign,
+    _eps2,
     _finish,
     _intersect_lines,
     _norm,
@@ -207,53 +208,76 @@ def _cylinder_adjust_tangents(p, s, r1, r2, R, long_wrap):
     (the spiral sampled every 2 mm); when they differ by more than 0.1 deg r1 is moved along the
     axis, and likewise for r2 (whose chord OpenSim samples from the already moved r1), and the
     spiral is rebuilt. OpenSim stops after 100 passes. (n, 3) elements.
+
+    Only the axial coordinates z1, z2 of the tangent points move, so the loop runs on them alone
+    (the swept angle and everything horizontal is fixed before it): the same arithmetic as
+    _cylinder_adjust_point on 3-vectors, a third of the operations for the tape to replay.
     """
     sense = torch.where(long_wrap, -1.0, 1.0).to(r1.dtype)
+    theta = _cylinder_spiral_angle(r1, r2, long_wrap)
+    R_theta_sq = ((R * theta) ** 2).detach()
+    x1, y1, z1 = r1.unbind(-1)
+    x2, y2, z2 = r2.unbind(-1)
+    end1 = _AxialEnd(p, x1, y1)
+    end2 = _AxialEnd(s, x2, y2)
     active = torch.ones_like(long_wrap)
     for _ in range(_CYL_MAX_ITERATIONS):
-        theta = _cylinder_spiral_angle(r1, r2, long_wrap)
-        axial = r2[..., 2] - r1[..., 2]
+        axial = z2 - z1
         with torch.no_grad():
-            n_seg = torch.clamp(torch.floor(torch.sqrt((R * theta) ** 2 + axial ** 2)
-                                            / _CYL_SEGMENT), min=1)
+            n_seg = torch.clamp(torch.floor(torch.sqrt(R_theta_sq + axial ** 2) / _CYL_SEGMENT),
+                                min=1)
             active = active & (n_seg >= 2)
             if not bool(active.any()):
                 break
         t = 1.0 / n_seg
-        new1, adj1 = _cylinder_adjust_point(p, r1, _spiral_point(r1, sense * t * theta, t * axial))
-        new1 = _where3(adj1, new1, r1)
-        new2, adj2 = _cylinder_adjust_point(
-            s, r2, _spiral_point(new1, sense * (1.0 - t) * theta, (1.0 - t) * axial))
-        r1 = _where3(active, new1, r1)
-        r2 = _where3(active & adj2, new2, r2)
+        new1, adj1 = end1.adjust(z1, x1, y1, z1, sense * t * theta, t * axial)
+        new1 = torch.where(adj1, new1, z1)
+        new2, adj2 = end2.adjust(z2, x1, y1, new1, sense * (1.0 - t) * theta, (1.0 - t) * axial)
+        z1 = torch.where(active, new1, z1)
+        z2 = torch.where(active & adj2, new2, z2)
         active = active & (adj1 | adj2)
-    return r1, r2
+    return torch.stack([x1, y1, z1], -1), torch.stack([x2, y2, z2], -1)
 
 
-def _spiral_point(start: Tensor, angle: Tensor, rise: Tensor) -> Tensor:
-    """start rotated by angle about the z axis and raised by rise along it."""
-    c, sn = torch.cos(angle), torch.sin(angle)
-    x, y = start[..., 0], start[..., 1]
-    return torch.stack([x * c - y * sn, x * sn + y * c, start[..., 2] + rise], -1)
+class _AxialEnd:
+    """WrapCylinder::_adjust_tangent_point for one end: the fixed point pt (n, 3) and the fixed
+    horizontal place (x, y) (n,) of its tangent point r = (x, y, z), on scalars.
 
-
-def _cylinder_adjust_point(pt: Tensor, r: Tensor, w: Tensor):
-    """WrapCylinder::_adjust_tangent_point: move r along the axis toward tangency.
-
-    OpenSim intersects the line pt -> w with the axial line through r (WrapMath::IntersectLines)
-    and moves r 1.5 times the way to that point. The axial line is parallel to z, so the closest
-    approach is where the line pt -> w is horizontally nearest to r.
+    adjust(z, wx0, wy0, wz0, angle, rise): the chord's far end w is (wx0, wy0, wz0) rotated by
+    angle about the axis and raised by rise (_spiral_point); OpenSim intersects the line pt -> w
+    with the axial line through r (WrapMath::IntersectLines) and moves r 1.5 times the way to
+    that point. The axial line is parallel to z, so the closest approach is where the line
+    pt -> w is horizontally nearest to r. Returns (moved z, whether OpenSim adjusts).
     """
-    with torch.no_grad():
-        pr_z = _normalize(r - pt)[..., 2]
-        rw_z = _normalize(w - r)[..., 2]
-        alpha = torch.acos(torch.clamp(pr_z, -1.0, 1.0))
-        omega = torch.acos(torch.clamp(rw_z, -1.0, 1.0))
-        adjust = (alpha - omega).abs() > _CYL_TANGENCY_THRESHOLD
-    d = w - pt
-    dh2 = d[..., 0] ** 2 + d[..., 1] ** 2
-    ok = dh2 > _ROUNDOFF_ERROR * _dot(d, d)
-    s = _div(-((pt[..., 0] - r[..., 0]) * d[..., 0] + (pt[..., 1] - r[..., 1]) * d[..., 1]), dh2)
-    z = pt[..., 2] + s * d[..., 2]
-    moved = torch.stack([r[..., 0], r[..., 1], r[..., 2] + 1.5 * (z - r[..., 2])], -1)
-    return moved, adjust & ok
+
+    def __init__(self, pt: Tensor, x: Tensor, y: Tensor):
+        self.px, self.py, self.pz = pt.unbind(-1)
+        self.x, self.y = x, y
+        self.ex, self.ey = x - self.px, y - self.py  # r - pt, horizontally
+        self.qx, self.qy = self.px - x, self.py - y
+        self.eps2 = _eps2(x)
+
+    def _unit_z(self, vx: Tensor, vy: Tensor, vz: Tensor) -> Tensor:
+        """_normalize((vx, vy, vz))[..., 2]."""
+        n2 = vx * vx + vy * vy + vz * vz
+        ok = n2 > self.eps2
+        return torch.where(ok, vz / torch.sqrt(torch.where(ok, n2, torch.ones_like(n2))),
+                           torch.zeros_like(vz))
+
+    def adjust(self, z: Tensor, wx0: Tensor, wy0: Tensor, wz0: Tensor, angle: Tensor,
+               rise: Tensor):
+        c, sn = torch.cos(angle), torch.sin(angle)
+        wx = wx0 * c - wy0 * sn
+        wy = wx0 * sn + wy0 * c
+        wz = wz0 + rise
+        with torch.no_grad():
+            pr_z = self._unit_z(self.ex, self.ey, z - self.pz)
+            rw_z = self._unit_z(wx - self.x, wy - self.y, wz - z)
+            alpha = torch.acos(torch.clamp(pr_z, -1.0, 1.0))
+            omega = torch.acos(torch.clamp(rw_z, -1.0, 1.0))
+            adjust = (alpha - omega).abs() > _CYL_TANGENCY_THRESHOLD
+        dx, dy, dz = wx - self.px, wy - self.py, wz - self.pz
+        dh2 = dx * dx + dy * dy
+        ok = dh2 > _ROUNDOFF_ERROR * (dh2 + dz * dz)
+        s = _div(-(self.qx * dx + self.qy * dy), dh2)
+        return z + 1.5 * (self.pz + s * dz - z), adjust & ok
