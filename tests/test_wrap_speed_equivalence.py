@@ -8,6 +8,9 @@ random poses: values and autograd gradients within round-off (1e-12 in float64).
 """
 from __future__ import annotations
 
+import contextlib
+import math
+
 import pytest
 import torch
 
@@ -93,14 +96,17 @@ def random_wraps(n: int, seed: int):
     return p, s, r1, r2, R, long_wrap
 
 
+@pytest.mark.parametrize("first_order", [False, True])
 @pytest.mark.parametrize("seed", [0, 1])
-def test_adjust_tangents_match_naive_values_and_gradients(seed):
+def test_adjust_tangents_match_naive_values_and_gradients(seed, first_order):
     """Source: the naive 3-vector loop; tangent points and the gradient of a random functional
-    of them with respect to every input."""
+    of them with respect to every input, taped and with the replayed first-order backward."""
     p, s, r1, r2, R, long_wrap = random_wraps(400, seed)
     inputs = [x.clone().requires_grad_(True) for x in (p, s, r1, r2)]
     twins = [x.clone().requires_grad_(True) for x in (p, s, r1, r2)]
-    fast = C._cylinder_adjust_tangents(*inputs, R, long_wrap)
+    with C.first_order_gradients() if first_order else contextlib.nullcontext():
+        fast = C._cylinder_adjust_tangents(*inputs, R, long_wrap)
+    assert (fast[0].grad_fn.__class__.__name__ == "_TangencyLoopBackward") == first_order
     slow = adjust_tangents_naive(*twins, R, long_wrap)
     moved = (slow[0] - r1).abs().amax(-1) > 1e-6
     assert moved.float().mean() > 0.5, "the loop must move most tangent points for the test to bite"
@@ -124,6 +130,33 @@ def test_adjust_tangents_double_backward_matches_naive():
         outs.append(torch.autograd.grad((gp ** 2).sum(), xs)[1:])
     for a, b in zip(*outs):
         torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
+
+
+def test_first_order_loop_refuses_second_derivatives():
+    """A second derivative through the replayed backward is an error, not a wrong number."""
+    p, s, r1, r2, R, long_wrap = random_wraps(20, 4)
+    xs = [x.clone().requires_grad_(True) for x in (p, s, r1, r2)]
+    with C.first_order_gradients():
+        a, b = C._cylinder_adjust_tangents(*xs, R, long_wrap)
+    gp = torch.autograd.grad((a * b).sum(), xs[0], create_graph=True)[0]
+    with pytest.raises(RuntimeError):
+        torch.autograd.grad(gp.sum(), xs)
+
+
+def test_no_pass_needed_passes_gradients_through():
+    """Tangent points closer than two 2 mm chords take no pass: outputs are the inputs, and so
+    are their gradients (source: identity)."""
+    R = torch.full((3,), 0.05, dtype=DT)
+    r1 = torch.tensor([[0.05, 0.0, 0.0]] * 3, dtype=DT, requires_grad=True)
+    r2 = torch.tensor([[0.05 * math.cos(0.01), 0.05 * math.sin(0.01), 0.001]] * 3, dtype=DT,
+                      requires_grad=True)
+    p = torch.tensor([[0.1, -0.1, 0.0]] * 3, dtype=DT, requires_grad=True)
+    with C.first_order_gradients():
+        a, b = C._cylinder_adjust_tangents(p, p + 0.1, r1, r2, R, torch.zeros(3, dtype=torch.bool))
+    ga, gb, gp = torch.autograd.grad((2 * a + 3 * b).sum(), (r1, r2, p))
+    assert torch.equal(a, r1) and torch.equal(b, r2)
+    assert torch.equal(ga, torch.full_like(ga, 2.0)) and torch.equal(gb, torch.full_like(gb, 3.0))
+    assert torch.equal(gp, torch.zeros_like(gp))
 
 
 def test_rajagopal_lengths_and_moment_arms_match_naive_loop(monkeypatch):

@@ -20,6 +20,8 @@ small dot products per frame instead of a dense contraction with every body's Ja
 """
 from __future__ import annotations
 
+import contextlib
+
 import numpy as np
 import torch
 from torch import nn
@@ -349,7 +351,9 @@ class MusclePaths(nn.Module):
         leaves = [pts, obj_R, obj_p]
         if not create_graph:
             leaves = [t.detach().requires_grad_(True) for t in leaves]
-        with torch.enable_grad():
+        # without create_graph the cylinders' tangency loop needs no tape (one replay backward)
+        order = contextlib.nullcontext() if create_graph else W.first_order_gradients()
+        with torch.enable_grad(), order:
             l = W.wrapped_path(leaves[0], on, self.wrap_slot_object, self.wrap_range, self.wrap_table(),
                                leaves[1], leaves[2], self.wrap_method).length
             grads = torch.autograd.grad(l.sum(), leaves, create_graph=create_graph, allow_unused=True)

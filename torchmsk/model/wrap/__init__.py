@@ -61,7 +61,7 @@ object table, frames, quadrant/method parsing) and ``path`` (the path algorithm)
 """
 from .common import (AXIAL, CYLINDER, ELLIPSOID, HYBRID, INSIDE_RADIUS, MANDATORY_WRAP, MIDPOINT,
                      NO_WRAP, SPHERE, WRAPPED, SegmentWrap)
-from .cylinder import wrap_cylinder
+from .cylinder import first_order_gradients, wrap_cylinder
 from .ellipsoid import wrap_ellipsoid
 from .objects import (WrapObjectTable, body_fixed_xyz_rotation, parse_quadrant, parse_wrap_method,
                       path_wrap_tables, wrap_object_frames)
@@ -72,5 +72,5 @@ __all__ = [
     "NO_WRAP", "INSIDE_RADIUS", "WRAPPED", "MANDATORY_WRAP", "CYLINDER", "SPHERE", "ELLIPSOID",
     "HYBRID", "MIDPOINT", "AXIAL", "SegmentWrap", "WrapObjectTable", "WrappedPath",
     "parse_quadrant", "parse_wrap_method", "path_wrap_tables", "body_fixed_xyz_rotation",
-    "wrap_object_frames", "wrap_cylinder", "wrap_sphere", "wrap_ellipsoid", "wrapped_path",
+    "wrap_object_frames", "wrap_cylinder", "first_order_gradients", "wrap_sphere", "wrap_ellipsoid", "wrapped_path",
 ]

@@ -1,10 +1,13 @@
 """``WrapCylinder::wrapLine``: one straight path segment over a cylinder, in its frame."""
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import math
 
 import torch
 from torch import Tensor
+from torch.autograd.function import once_differentiable
 
 from ..kinematics import cross
 from .common import (
@@ -201,6 +204,21 @@ def _cylinder_spiral_length(r1: Tensor, r2: Tensor, R: Tensor, long_wrap: Tensor
     return _sqrt((R * theta) ** 2 + axial ** 2)
 
 
+_FIRST_ORDER = contextvars.ContextVar("torchmsk_wrap_first_order", default=False)
+
+
+@contextlib.contextmanager
+def first_order_gradients():
+    """Within it, gradients through the cylinder tangency loop are first order only: the loop
+    runs without a tape and its backward replays all passes at once (see _TangencyLoop). A
+    second derivative through it raises; outside it the loop is taped (any order)."""
+    token = _FIRST_ORDER.set(True)
+    try:
+        yield
+    finally:
+        _FIRST_ORDER.reset(token)
+
+
 def _cylinder_adjust_tangents(p, s, r1, r2, R, long_wrap):
     """The tangency loop of WrapCylinder::_make_spiral_path (used when singleWrap is false).
 
@@ -210,33 +228,117 @@ def _cylinder_adjust_tangents(p, s, r1, r2, R, long_wrap):
     spiral is rebuilt. OpenSim stops after 100 passes. (n, 3) elements.
 
     Only the axial coordinates z1, z2 of the tangent points move, so the loop runs on them alone
-    (the swept angle and everything horizontal is fixed before it): the same arithmetic as
-    _cylinder_adjust_point on 3-vectors, a third of the operations for the tape to replay.
+    (the swept angle and everything horizontal is fixed before it): the same arithmetic as on
+    3-vectors, a third of the operations.
     """
-    sense = torch.where(long_wrap, -1.0, 1.0).to(r1.dtype)
-    theta = _cylinder_spiral_angle(r1, r2, long_wrap)
-    R_theta_sq = ((R * theta) ** 2).detach()
+    needs_grad = torch.is_grad_enabled() and any(x.requires_grad for x in (p, s, r1, r2))
+    if needs_grad and _FIRST_ORDER.get():
+        return _TangencyLoop.apply(p, s, r1, r2, R, long_wrap)
     x1, y1, z1 = r1.unbind(-1)
     x2, y2, z2 = r2.unbind(-1)
-    end1 = _AxialEnd(p, x1, y1)
-    end2 = _AxialEnd(s, x2, y2)
-    active = torch.ones_like(long_wrap)
-    for _ in range(_CYL_MAX_ITERATIONS):
+    z1, z2 = _tangency_loop(_TangencyData(p, s, r1, r2, R, long_wrap), z1, z2)
+    return torch.stack([x1, y1, z1], -1), torch.stack([x2, y2, z2], -1)
+
+
+class _TangencyData:
+    """What the tangency loop keeps fixed: both ends (_AxialEnd), the swept angle and sense."""
+
+    def __init__(self, p, s, r1, r2, R, long_wrap):
+        self.sense = torch.where(long_wrap, -1.0, 1.0).to(r1.dtype)
+        self.theta = _cylinder_spiral_angle(r1, r2, long_wrap)
+        self.R_theta_sq = ((R * self.theta) ** 2).detach()
+        x1, y1, _ = r1.unbind(-1)
+        x2, y2, _ = r2.unbind(-1)
+        self.end1 = _AxialEnd(p, x1, y1)
+        self.end2 = _AxialEnd(s, x2, y2)
+
+    def step(self, z1, z2, t, active, adj1=None, adj2=None):
+        """One pass from (z1, z2) with chord fraction t and the pass's active elements; the
+        adjust decisions are computed, or given (replay). Returns (z1, z2, adj1, adj2)."""
+        th, sense, e1 = self.theta, self.sense, self.end1
         axial = z2 - z1
+        new1, a1 = e1.adjust(z1, e1.x, e1.y, z1, sense * t * th, t * axial, adj1 is None)
+        adj1 = a1 if adj1 is None else adj1
+        new1 = torch.where(adj1, new1, z1)
+        new2, a2 = self.end2.adjust(z2, e1.x, e1.y, new1, sense * (1.0 - t) * th,
+                                    (1.0 - t) * axial, adj2 is None)
+        adj2 = a2 if adj2 is None else adj2
+        return torch.where(active, new1, z1), torch.where(active & adj2, new2, z2), adj1, adj2
+
+
+def _tangency_loop(data: _TangencyData, z1: Tensor, z2: Tensor, record: list | None = None):
+    """The passes from (z1, z2) (n,); record collects each pass's (z1, z2, t, active, adj1,
+    adj2) before it."""
+    active = torch.ones_like(data.sense, dtype=torch.bool)
+    for _ in range(_CYL_MAX_ITERATIONS):
         with torch.no_grad():
-            n_seg = torch.clamp(torch.floor(torch.sqrt(R_theta_sq + axial ** 2) / _CYL_SEGMENT),
-                                min=1)
+            axial = z2 - z1
+            n_seg = torch.clamp(torch.floor(torch.sqrt(data.R_theta_sq + axial ** 2)
+                                            / _CYL_SEGMENT), min=1)
             active = active & (n_seg >= 2)
             if not bool(active.any()):
                 break
         t = 1.0 / n_seg
-        new1, adj1 = end1.adjust(z1, x1, y1, z1, sense * t * theta, t * axial)
-        new1 = torch.where(adj1, new1, z1)
-        new2, adj2 = end2.adjust(z2, x1, y1, new1, sense * (1.0 - t) * theta, (1.0 - t) * axial)
-        z1 = torch.where(active, new1, z1)
-        z2 = torch.where(active & adj2, new2, z2)
+        z1_new, z2_new, adj1, adj2 = data.step(z1, z2, t, active)
+        if record is not None:
+            record.append((z1, z2, t, active, adj1, adj2))
+        z1, z2 = z1_new, z2_new
         active = active & (adj1 | adj2)
-    return torch.stack([x1, y1, z1], -1), torch.stack([x2, y2, z2], -1)
+    return z1, z2
+
+
+class _TangencyLoop(torch.autograd.Function):
+    """The tangency loop with an exact first-order backward and no tape.
+
+    Forward runs the passes without gradients and keeps each pass's state and decisions.
+    Backward replays every pass at once, (K, n) elements, on the kept states: the per-pass
+    Jacobians of (z1, z2) from two reverse passes through that one replay, the adjoints of the
+    K passes by the chain rule (2 x 2 per element, last pass first), and then the inputs'
+    gradients from one more reverse pass with each pass weighted by its adjoint. The same
+    derivatives as the taped loop, up to round-off.
+    """
+
+    @staticmethod
+    def forward(ctx, p, s, r1, r2, R, long_wrap):
+        data = _TangencyData(p, s, r1, r2, R, long_wrap)
+        record: list = []
+        z1, z2 = _tangency_loop(data, r1[..., 2], r2[..., 2], record)
+        ctx.K = len(record)
+        states = ([torch.stack(c) for c in zip(*record)] if record else [])
+        ctx.save_for_backward(p, s, r1, r2, R, long_wrap, *states)
+        return (torch.stack([r1[..., 0], r1[..., 1], z1], -1),
+                torch.stack([r2[..., 0], r2[..., 1], z2], -1))
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, g1, g2):
+        p, s, r1, r2, R, long_wrap, *states = ctx.saved_tensors
+        l1, l2 = g1[..., 2], g2[..., 2]
+        if ctx.K == 0:
+            return torch.zeros_like(p), torch.zeros_like(s), g1.clone(), g2.clone(), None, None
+        Z1, Z2, T, ACT, ADJ1, ADJ2 = states
+        with torch.enable_grad():
+            leaves = [x.detach().requires_grad_(True) for x in (p, s, r1, r2)]
+            Z1 = Z1.detach().requires_grad_(True)
+            Z2 = Z2.detach().requires_grad_(True)
+            data = _TangencyData(*leaves, R, long_wrap)
+            N1, N2, _, _ = data.step(Z1, Z2, T, ACT, ADJ1, ADJ2)
+            one, zero = torch.ones_like(N1), torch.zeros_like(N1)
+            j11, j12 = torch.autograd.grad((N1, N2), (Z1, Z2), (one, zero), retain_graph=True)
+            j21, j22 = torch.autograd.grad((N1, N2), (Z1, Z2), (zero, one), retain_graph=True)
+            lam1, lam2 = [], []
+            for k in range(ctx.K - 1, -1, -1):
+                lam1.append(l1)
+                lam2.append(l2)
+                l1, l2 = j11[k] * l1 + j21[k] * l2, j12[k] * l1 + j22[k] * l2
+            w1 = torch.stack(lam1[::-1])
+            w2 = torch.stack(lam2[::-1])
+            gp, gs, gr1, gr2 = torch.autograd.grad((N1, N2), leaves, (w1, w2), allow_unused=True)
+        gp, gs, gr1, gr2 = [torch.zeros_like(x) if gx is None else gx
+                            for x, gx in zip(leaves, (gp, gs, gr1, gr2))]
+        gr1 = gr1 + torch.stack([g1[..., 0], g1[..., 1], l1], -1)
+        gr2 = gr2 + torch.stack([g2[..., 0], g2[..., 1], l2], -1)
+        return gp, gs, gr1, gr2, None, None
 
 
 class _AxialEnd:
@@ -265,19 +367,22 @@ class _AxialEnd:
                            torch.zeros_like(vz))
 
     def adjust(self, z: Tensor, wx0: Tensor, wy0: Tensor, wz0: Tensor, angle: Tensor,
-               rise: Tensor):
+               rise: Tensor, decide: bool = True):
         c, sn = torch.cos(angle), torch.sin(angle)
         wx = wx0 * c - wy0 * sn
         wy = wx0 * sn + wy0 * c
         wz = wz0 + rise
+        dx, dy, dz = wx - self.px, wy - self.py, wz - self.pz
+        dh2 = dx * dx + dy * dy
+        s = _div(-(self.qx * dx + self.qy * dy), dh2)
+        moved = z + 1.5 * (self.pz + s * dz - z)
+        if not decide:
+            return moved, None
         with torch.no_grad():
             pr_z = self._unit_z(self.ex, self.ey, z - self.pz)
             rw_z = self._unit_z(wx - self.x, wy - self.y, wz - z)
             alpha = torch.acos(torch.clamp(pr_z, -1.0, 1.0))
             omega = torch.acos(torch.clamp(rw_z, -1.0, 1.0))
             adjust = (alpha - omega).abs() > _CYL_TANGENCY_THRESHOLD
-        dx, dy, dz = wx - self.px, wy - self.py, wz - self.pz
-        dh2 = dx * dx + dy * dy
-        ok = dh2 > _ROUNDOFF_ERROR * (dh2 + dz * dz)
-        s = _div(-(self.qx * dx + self.qy * dy), dh2)
-        return z + 1.5 * (self.pz + s * dz - z), adjust & ok
+            ok = dh2 > _ROUNDOFF_ERROR * (dh2 + dz * dz)
+        return moved, adjust & ok
