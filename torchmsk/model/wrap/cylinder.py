@@ -357,11 +357,12 @@ class _AxialEnd:
         self.x, self.y = x, y
         self.ex, self.ey = x - self.px, y - self.py  # r - pt, horizontally
         self.qx, self.qy = self.px - x, self.py - y
+        self.e2 = (self.ex * self.ex + self.ey * self.ey).detach()
         self.eps2 = _eps2(x)
 
-    def _unit_z(self, vx: Tensor, vy: Tensor, vz: Tensor) -> Tensor:
-        """_normalize((vx, vy, vz))[..., 2]."""
-        n2 = vx * vx + vy * vy + vz * vz
+    def _unit_z(self, vxy2: Tensor, vz: Tensor) -> Tensor:
+        """_normalize(v)[..., 2] from vz and vx² + vy²."""
+        n2 = vxy2 + vz * vz
         ok = n2 > self.eps2
         return torch.where(ok, vz / torch.sqrt(torch.where(ok, n2, torch.ones_like(n2))),
                            torch.zeros_like(vz))
@@ -379,8 +380,9 @@ class _AxialEnd:
         if not decide:
             return moved, None
         with torch.no_grad():
-            pr_z = self._unit_z(self.ex, self.ey, z - self.pz)
-            rw_z = self._unit_z(wx - self.x, wy - self.y, wz - z)
+            pr_z = self._unit_z(self.e2, z - self.pz)
+            vx, vy = wx - self.x, wy - self.y
+            rw_z = self._unit_z(vx * vx + vy * vy, wz - z)
             alpha = torch.acos(torch.clamp(pr_z, -1.0, 1.0))
             omega = torch.acos(torch.clamp(rw_z, -1.0, 1.0))
             adjust = (alpha - omega).abs() > _CYL_TANGENCY_THRESHOLD
