@@ -8,6 +8,7 @@ differentiable (the hull's combinatorics are piecewise constant).
 """
 from __future__ import annotations
 
+import functools
 import math
 
 import torch
@@ -75,10 +76,16 @@ def _inside_hull(p: torch.Tensor, pts: torch.Tensor, mask: torch.Tensor, tol: fl
 
 def _same_foot_pairs(foot: torch.Tensor, diagonal: bool) -> tuple[torch.Tensor, torch.Tensor]:
     """Index pairs ``(i, j)`` of contact points on the same foot, i < j (i ≤ j with ``diagonal``)."""
-    K = foot.shape[0]
-    i, j = torch.triu_indices(K, K, offset=0 if diagonal else 1, device=foot.device)
-    same = foot[i] == foot[j]
-    return i[same], j[same]
+    return _pairs(tuple(foot.tolist()), diagonal, foot.device)
+
+
+@functools.lru_cache(maxsize=64)
+def _pairs(foot: tuple[int, ...], diagonal: bool, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`_same_foot_pairs` of a foot layout, built once (on the host, then moved)."""
+    K = len(foot)
+    pairs = [(i, j) for i in range(K) for j in range(i if diagonal else i + 1, K) if foot[i] == foot[j]]
+    ij = torch.tensor(pairs, dtype=torch.long).reshape(-1, 2).T.to(device)
+    return ij[0], ij[1]
 
 
 def _support_normals(uv: torch.Tensor, contact: torch.Tensor, foot: torch.Tensor
@@ -101,18 +108,40 @@ def _support_normals(uv: torch.Tensor, contact: torch.Tensor, foot: torch.Tensor
     return normals, valid
 
 
-def _support(normals: torch.Tensor, uv: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """Support function h(ν) = max over the active points of ν·x: ``(..., N)`` (−inf without one)."""
-    dots = normals @ uv.transpose(-1, -2)                                  # (..., N, K)
-    return torch.where(mask[..., None, :], dots, torch.full_like(dots, -torch.inf)).amax(-1)
+def _support(normals: torch.Tensor, uv: torch.Tensor, masks: torch.Tensor) -> torch.Tensor:
+    """Support functions h(ν) = max over each mask's active points of ν·x: ``normals (..., N, 2)``,
+    ``uv (..., K, 2)``, ``masks (..., F, K)`` → ``(..., F, N)`` (−inf without an active point).
+
+    One product ν·x for all F point sets. The max is taken without a graph; its gradient, where
+    one is wanted, flows through ν·x̄ with x̄ the mean of the points attaining it (so ties share
+    it, as ``amax``'s do), a (..., F, N, 2) graph instead of (..., F, N, K)."""
+    graph = torch.is_grad_enabled() and (normals.requires_grad or uv.requires_grad)
+    with torch.no_grad():
+        dots = torch.where(masks[..., :, None, :], (normals @ uv.transpose(-1, -2))[..., None, :, :], -torch.inf)
+        h = dots.amax(-1)                                                    # (..., F, N)
+        if not graph:
+            return h
+        tie = ((dots == h[..., None]) & masks[..., :, None, :]).to(uv.dtype)
+    # the tied points' sum and count in one product: [x, 1] summed over the ties
+    sums = tie @ torch.cat([uv, torch.ones_like(uv[..., :1])], -1)[..., None, :, :]   # (..., F, N, 3)
+    x_bar = sums[..., :2] / sums[..., 2:].clamp(min=1)
+    g = (normals[..., None, :, :] * x_bar).sum(-1)
+    return h + (g - g.detach())                                              # h's values, g's gradient
 
 
 def _outside(c: torch.Tensor, normals: torch.Tensor, valid: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
-    """How far the points ``c (..., C, 2)`` lie outside the polygon of support ``h (..., N)``:
-    max over the defined directions of ν·c − h(ν), ``(..., C)`` (≤ 0 inside, > 0 outside: the
-    distance where the nearest feature is an edge, less near a vertex)."""
-    h = torch.where(valid, h, torch.full_like(h, torch.inf))               # undefined: never binds
-    return (c @ normals.transpose(-1, -2) - h[..., None, :]).amax(-1)       # (..., C, N) → (..., C)
+    """How far the points ``c (..., C, 2)`` lie outside polygons of support ``h (..., C, N)`` (one
+    per point; ``(..., 1, N)``: one for all): max over the defined directions ``normals (..., N, 2)``
+    of ν·c − h(ν), ``(..., C)`` (≤ 0 inside, > 0 outside: the distance where the nearest feature
+    is an edge, less near a vertex). One fused product and shift per frame."""
+    h = torch.where(valid[..., None, :], h, torch.inf)                    # undefined: never binds
+    C, N = c.shape[-2], normals.shape[-2]
+    lead = torch.broadcast_shapes(c.shape[:-2], normals.shape[:-2], h.shape[:-2])
+
+    def rows(x):
+        return x.expand(lead + x.shape[-2:]).reshape((-1,) + x.shape[-2:])
+    out = torch.baddbmm(rows(-h), rows(c), rows(normals).transpose(-1, -2))
+    return out.amax(-1).reshape(lead + (C,))                               # (..., C, N) → (..., C)
 
 
 def split_support(p: torch.Tensor, uv: torch.Tensor, contact: torch.Tensor, foot: torch.Tensor,
@@ -152,7 +181,7 @@ def split_support(p: torch.Tensor, uv: torch.Tensor, contact: torch.Tensor, foot
     centres = (member[..., None].to(uv.dtype) * uv[..., None, :, :]).sum(-2) / member.sum(-1).clamp(min=1)[..., None]
     double = (count > 0).all(-1)
     normals, valid = _support_normals(uv, contact, foot)
-    h = torch.stack([_support(normals, uv, masks[..., f, :]) for f in (0, 1)], -2)   # (..., 2, N)
+    h = _support(normals, uv, masks)                                      # (..., 2, N)
     # the shares that admit CoPs inside the feet: w₀ (h₀ − h₁) ≥ p·ν − h₁ for every ν
     h_fin = torch.where(torch.isfinite(h), h, torch.zeros_like(h))
     D = h_fin[..., 0, :] - h_fin[..., 1, :]
@@ -170,7 +199,7 @@ def split_support(p: torch.Tensor, uv: torch.Tensor, contact: torch.Tensor, foot
     cops = centres + W[..., None] * mu[..., None, :]
     # ... unless one of them leaves its foot (the two-foot frames only)
     with torch.no_grad():
-        gap = torch.stack([_outside(cops, normals, valid, h[..., f, :])[..., f] for f in (0, 1)], -1)
+        gap = _outside(cops, normals, valid, h)                          # foot f's CoP in P_f
     bad = (double & (gap > tol).any(-1)).flatten().nonzero().squeeze(-1)
     if bad.numel() == 0:
         return W, cops
@@ -210,9 +239,9 @@ def split_support(p: torch.Tensor, uv: torch.Tensor, contact: torch.Tensor, foot
     cand_ok = torch.cat([torch.ones_like(seg_ok[:, :1]), seg_ok, cross_ok], 1)
     with torch.no_grad():
         h_big = h_b.gather(1, big[:, None, None].expand(-1, 1, h_b.shape[-1]))[:, 0]
-        h_R = _support(normals_b, z, on_b & ~on_big)
+        h_R = _support(normals_b, z, (on_b & ~on_big)[:, None])
         # R's points are P_s's scaled by w_s/w_b: its miss, so scaled back, is the small foot's
-        miss = torch.maximum(_outside(cand, normals_b, valid_b, h_big),
+        miss = torch.maximum(_outside(cand, normals_b, valid_b, h_big[:, None]),
                              _outside(cand, normals_b, valid_b, h_R) * w_big / w_small.clamp(min=tol))
         d2 = ((cand - target[:, None]) ** 2).sum(-1)
         fits = cand_ok & (miss <= tol)
