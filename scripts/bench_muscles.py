@@ -12,7 +12,7 @@ CSV of ``torchmsk muscles`` reports (all of them). OpenSim runs in this interpre
 ``pip install opensim==4.6``); without either, only torchmsk is timed and that is said.
 
     TORCHMSK_DATA=../shared/data python scripts/bench_muscles.py [--model rajagopal2016]
-        [--opensim-python /path/to/python] [--threads 2]
+        [--opensim-python /path/to/python] [--threads 2] [--profile ROWS]
 """
 from __future__ import annotations
 
@@ -99,6 +99,32 @@ def torchmsk_timing(model_path: str, motion_path: str, repeats: int) -> dict:
             "torch": torch.__version__}
 
 
+def torchmsk_profile(model_path: str, motion_path: str, rows: int) -> None:
+    """Where one lengths + moment arms call spends its time: torch.profiler's op families (self
+    CPU time, the autograd backward's families named evaluate_function: ...) and the Python
+    functions of torchmsk (cProfile, own time)."""
+    import cProfile
+    import io
+    import pstats
+
+    import torch
+    from torch.profiler import profile
+
+    import torchmsk
+    model = torchmsk.load_model(model_path)
+    q = torchmsk.motion_coordinates(torchmsk.read_motion(motion_path), model)
+    with torch.no_grad():
+        model.moment_arms(q)
+        with profile() as prof:
+            model.moment_arms(q)
+        print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=rows))
+        pr = cProfile.Profile()
+        pr.runcall(model.moment_arms, q)
+    out = io.StringIO()
+    pstats.Stats(pr, stream=out).sort_stats("tottime").print_stats("torchmsk|built-in|method", rows)
+    print(out.getvalue())
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--opensim-python", default=None, help="python with opensim==4.6 installed")
@@ -108,6 +134,9 @@ def main() -> int:
     ap.add_argument("--model", default="gait2392", choices=list(MODELS))
     ap.add_argument("--frames", type=int, default=200, help="rajagopal2016: poses timed")
     ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
+    ap.add_argument("--profile", type=int, default=0, metavar="ROWS",
+                    help="print torchmsk's profile (op families, Python functions; ROWS rows each) "
+                         "instead of timing")
     ap.add_argument("--opensim-only", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
     sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
@@ -128,6 +157,9 @@ def main() -> int:
     else:
         motion_path = os.path.join(tempfile.mkdtemp(prefix="bench_muscles_"), "poses.mot")
         random_poses_motion(model_path, args.frames, motion_path)
+    if args.profile:
+        torchmsk_profile(model_path, motion_path, args.profile)
+        return 0
     ours = torchmsk_timing(model_path, motion_path, args.repeats)
     theirs = None
     try:
