@@ -78,8 +78,7 @@ def _normalize(v: Tensor) -> Tensor:
     """WrapMath::NormalizeOrZero: unit vector, or zero for a (near) zero vector."""
     n2 = _dot(v, v)[..., None]
     ok = n2 > _eps2(v)
-    return torch.where(ok, v / torch.sqrt(torch.where(ok, n2, torch.ones_like(n2))),
-                       torch.zeros_like(v))
+    return torch.where(ok, v / torch.sqrt(torch.where(ok, n2, 1.0)), 0.0)
 
 
 def _sqrt(x: Tensor) -> Tensor:
@@ -88,8 +87,7 @@ def _sqrt(x: Tensor) -> Tensor:
 
 def _div(a: Tensor | float, b: Tensor, fallback: float = 0.0) -> Tensor:
     ok = b.abs() > _eps2(b)
-    out = a / torch.where(ok, b, torch.ones_like(b))
-    return torch.where(ok, out, torch.full_like(out, fallback))
+    return torch.where(ok, a / torch.where(ok, b, 1.0), fallback)
 
 
 def _angle(u: Tensor, v: Tensor) -> Tensor:

@@ -364,8 +364,7 @@ class _AxialEnd:
         """_normalize(v)[..., 2] from vz and vx² + vy²."""
         n2 = vxy2 + vz * vz
         ok = n2 > self.eps2
-        return torch.where(ok, vz / torch.sqrt(torch.where(ok, n2, torch.ones_like(n2))),
-                           torch.zeros_like(vz))
+        return torch.where(ok, vz / torch.sqrt(torch.where(ok, n2, 1.0)), 0.0)
 
     def adjust(self, z: Tensor, wx0: Tensor, wy0: Tensor, wz0: Tensor, angle: Tensor,
                rise: Tensor, decide: bool = True):
