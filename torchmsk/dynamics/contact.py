@@ -293,6 +293,10 @@ class GroundContact(nn.Module):
         self.register_buffer("body", torch.tensor([model.body_index[c.body] for c in points]))
         self.register_buffer("local", torch.tensor([c.location for c in points], dtype=torch.float64))
         self.register_buffer("foot", torch.tensor([0 if c.foot == "right" else 1 for c in points]))
+        feet = [0 if c.foot == "right" else 1 for c in points]
+        # the feet that have points (a slice of the shares) and each one's body for its reaction
+        self._feet = slice(min(feet), max(feet) + 1)
+        self.register_buffer("foot_body", self.body[[feet.index(f) for f in sorted(set(feet))]], persistent=False)
         if plane is None:
             g = model.gravity
             plane = GroundPlane((-g / g.norm()).tolist())
@@ -391,48 +395,32 @@ class GroundContact(nn.Module):
         m_com = moment - cross(com_g, force)
         s = torch.where(any_contact[..., None], m_tan, m_com)
         s_margin = s
+        # each foot's points in contact (..., 2, K) and their centre (..., 2, 2)
+        on_foot = contact[..., None, :] & (self.foot == torch.arange(2, device=self.foot.device)[:, None])
+        cnt = on_foot.sum(-1)
+        centre = (uv[..., None, :, :] * on_foot[..., None]).sum(-2) / cnt.clamp(min=1)[..., None]
         if self.margin > 0:  # the same violation about the nearest point of the shrunk polygon
-            shrunk = uv.clone()
-            for f in (0, 1):
-                m = (contact & (self.foot == f)).to(uv.dtype)
-                c = (uv * m[..., None]).sum(-2) / m.sum(-1).clamp(min=1)[..., None]
-                d = uv - c[..., None, :]
-                n_d = d.norm(dim=-1, keepdim=True)
-                fac = (1.0 - self.margin / n_d.clamp(min=1e-9)).clamp(min=0.0)
-                shrunk = torch.where((self.foot == f)[:, None], c[..., None, :] + d * fac, shrunk)
-            cop_m = plane.from_plane(closest_point_in_hull(plane.to_plane(zmp), shrunk, hull_mask)[0])
+            c = centre[..., self.foot, :]                                   # (..., K, 2) own foot's
+            d = uv - c
+            fac = (1.0 - self.margin / d.norm(dim=-1, keepdim=True).clamp(min=1e-9)).clamp(min=0.0)
+            cop_m = plane.from_plane(closest_point_in_hull(plane.to_plane(zmp), c + d * fac, hull_mask)[0])
             mm = moment - cross(cop_m, force)
             s_margin = torch.where(any_contact[..., None], mm - (mm @ n)[..., None] * n, m_com)
         # the ground cannot pull; in flight it gives nothing
         f_bad = torch.where(any_contact[..., None], torch.clamp(-fn, min=0.0)[..., None] * -n, force)
         # inverse-distance split between the feet (§6.1): foot i takes the share w_i of the force
         ref_uv = plane.to_plane(com_g) if self.split == "com" else cop_uv
-        W = []
-        for f in (0, 1):
-            m = contact & (self.foot == f)
-            cnt = m.sum(-1)
-            centre = (uv * m[..., None]).sum(-2) / cnt.clamp(min=1)[..., None]
-            d = (centre - ref_uv).norm(dim=-1)
-            W.append(torch.where(cnt > 0, 1.0 / (d + eps), torch.zeros_like(d)))
-        W = torch.stack(W, -1)
+        d = (centre - ref_uv[..., None, :]).norm(dim=-1)
+        W = torch.where(cnt > 0, 1.0 / (d + eps), torch.zeros_like(d))
         W = W / W.sum(-1, keepdim=True).clamp(min=1e-12)
         # ... realised by a floor: each foot's CoP inside it, the shares moved only where the
         # paper's cannot be so realised
         W, cops = split_support(cop_uv, uv, contact, self.foot, W)
-        cops = cops.unbind(-2)
         m_normal = (m_cop @ n)[..., None] * n
-        feet = [f for f in (0, 1) if bool((self.foot == f).any())]
-        applied = torch.zeros_like(moment)
-        forces, points = [], []
-        for f in feet:
-            F = W[..., f:f + 1] * force
-            P = plane.from_plane(cops[f])
-            forces.append(F)
-            points.append(P)
-            applied = applied + cross(P, F) + W[..., f:f + 1] * m_normal
+        w = W[..., self._feet, None]                                        # (..., feet, 1)
+        forces = w * force[..., None, :]
+        points = plane.from_plane(cops[..., self._feet, :])
+        applied = (cross(points, forces) + w * m_normal[..., None, :]).sum(-2)
         leftover = moment - applied        # the balance violation s (tangential), as torque: 0 inside
-        torques = [W[..., f:f + 1] * (m_normal + leftover) for f in feet]
-        bodies = [self.body[(self.foot == f).nonzero()[0, 0]] for f in feet]
-        loads = BodyLoads(torch.stack(bodies), torch.stack(forces, -2), torch.stack(points, -2),
-                          torch.stack(torques, -2))
+        loads = BodyLoads(self.foot_body, forces, points, w * (m_normal + leftover)[..., None, :])
         return Balance(contact, x, zmp, cop, inside, s, f_bad, loads, W, s_margin)

@@ -74,18 +74,23 @@ def _inside_hull(p: torch.Tensor, pts: torch.Tensor, mask: torch.Tensor, tol: fl
     return has_area & ((widest <= math.pi + tol) | on_point.any(-1))
 
 
-def _same_foot_pairs(foot: torch.Tensor, diagonal: bool) -> tuple[torch.Tensor, torch.Tensor]:
-    """Index pairs ``(i, j)`` of contact points on the same foot, i < j (i ≤ j with ``diagonal``)."""
+def _same_foot_pairs(foot: torch.Tensor, diagonal: bool) -> tuple[torch.Tensor, ...]:
+    """Index pairs ``(i, j)`` of contact points on the same foot, i < j (i ≤ j with ``diagonal``;
+    then also ``s0, s1``: the positions of the right and of the left foot's proper segments in
+    that list)."""
     return _pairs(tuple(foot.tolist()), diagonal, foot.device)
 
 
 @functools.lru_cache(maxsize=64)
-def _pairs(foot: tuple[int, ...], diagonal: bool, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+def _pairs(foot: tuple[int, ...], diagonal: bool, device: torch.device) -> tuple[torch.Tensor, ...]:
     """:func:`_same_foot_pairs` of a foot layout, built once (on the host, then moved)."""
     K = len(foot)
     pairs = [(i, j) for i in range(K) for j in range(i if diagonal else i + 1, K) if foot[i] == foot[j]]
-    ij = torch.tensor(pairs, dtype=torch.long).reshape(-1, 2).T.to(device)
-    return ij[0], ij[1]
+    ij = torch.tensor(pairs, dtype=torch.long).reshape(-1, 2).T
+    if not diagonal:
+        return ij[0].to(device), ij[1].to(device)
+    s0, s1 = ([n for n, (i, j) in enumerate(pairs) if foot[i] == f and i != j] for f in (0, 1))
+    return tuple(torch.as_tensor(x, dtype=torch.long).to(device) for x in (ij[0], ij[1], s0, s1))
 
 
 def _support_normals(uv: torch.Tensor, contact: torch.Tensor, foot: torch.Tensor
@@ -218,14 +223,13 @@ def split_support(p: torch.Tensor, uv: torch.Tensor, contact: torch.Tensor, foot
     on_big = foot[None, :] == big[:, None]                                   # (n, K)
     z = torch.where(on_big[..., None], uv_b, (p_b[:, None] - w_small[..., None] * uv_b) / w_big[..., None])
     target = c_b.gather(1, big[:, None, None].expand(-1, 1, 2))[:, 0]        # the unconstrained CoP
-    i, j = _same_foot_pairs(foot, diagonal=True)                             # segments (points too)
+    i, j, s0, s1 = _same_foot_pairs(foot, diagonal=True)                     # segments (points too)
     a, ab = z[:, i], z[:, j] - z[:, i]                                       # (n, S, 2)
     seg_ok = on_b[:, i] & on_b[:, j]
     L2 = (ab * ab).sum(-1)
     t = (((target[:, None] - a) * ab).sum(-1) / torch.where(L2 > 0, L2, torch.ones_like(L2))).clamp(0.0, 1.0)
     on_edges = a + t[..., None] * ab
     # intersections of a right-foot segment with a left-foot one (one of P_b, one of R)
-    s0, s1 = ((foot[i] == 0) & (i != j)).nonzero()[:, 0], ((foot[i] == 1) & (i != j)).nonzero()[:, 0]
     A, R_, B, S_ = a[:, s0, None], ab[:, s0, None], a[:, None, s1], ab[:, None, s1]   # (n, S0, S1, 2)
 
     def cross2(u, v):
