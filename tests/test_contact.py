@@ -376,6 +376,40 @@ def test_split_support_gradient():
     assert torch.autograd.gradcheck(f, (p, uv, shares))
 
 
+def test_support_function_matches_amax_with_ties():
+    """The support functions h(ν) of several point sets (values, and gradients with respect to
+    the directions and the points) equal ``amax``'s and its autograd, ties included (integer
+    points, axis directions: exact ties, whose gradient amax splits evenly), and −inf for an
+    empty set; the same-foot pair lists equal a brute-force enumeration."""
+    from torchmsk.dynamics.support import _same_foot_pairs, _support
+    g = torch.Generator().manual_seed(0)
+    uv = torch.randint(-2, 3, (5, 7, 2), generator=g).to(f64)
+    normals = torch.cat([torch.eye(2, dtype=f64), -torch.eye(2, dtype=f64),
+                         torch.randn(6, 2, generator=g, dtype=f64)]).expand(5, 10, 2)
+    masks = torch.rand(5, 3, 7, generator=g) < 0.6
+    masks[0, 2] = False                                                     # an empty set
+    w = torch.randn(5, 3, 10, generator=g, dtype=f64)
+
+    def grads(fn):
+        x, n = uv.clone().requires_grad_(), normals.clone().requires_grad_()
+        h = fn(n, x)
+        torch.where(torch.isfinite(h), h * w, 0.0).sum().backward()
+        return h.detach(), x.grad, n.grad
+    ref = grads(lambda n, x: torch.where(masks[..., :, None, :], (n @ x.mT)[..., None, :, :], -torch.inf).amax(-1))
+    new = grads(lambda n, x: _support(n, x, masks))
+    assert torch.isneginf(new[0][0, 2]).all() and torch.equal(new[0], ref[0])
+    for a, b in zip(new[1:], ref[1:]):
+        assert torch.allclose(a, b, atol=1e-12)
+    foot = torch.tensor([1, 0, 0, 1, 1, 0, 1])
+    for diagonal in (False, True):
+        i, j, *seg = _same_foot_pairs(foot, diagonal)
+        brute = [(a, b) for a in range(7) for b in range(7) if foot[a] == foot[b] and (a < b or diagonal and a == b)]
+        assert list(zip(i.tolist(), j.tolist())) == brute
+        if diagonal:
+            assert [[n for n, (a, b) in enumerate(brute) if a != b and foot[a] == f] for f in (0, 1)] == \
+                [s.tolist() for s in seg]
+
+
 def _two_foot_contact(model, kin, feet_uv):
     """Contact points on calcn_r / calcn_l placed (through the default pose) at ground points
     (x, z) = ``feet_uv``, all at one height, the plane through them."""
