@@ -396,7 +396,7 @@ def test_support_function_matches_amax_with_ties():
         torch.where(torch.isfinite(h), h * w, 0.0).sum().backward()
         return h.detach(), x.grad, n.grad
     ref = grads(lambda n, x: torch.where(masks[..., :, None, :], (n @ x.mT)[..., None, :, :], -torch.inf).amax(-1))
-    new = grads(lambda n, x: _support(n, x, masks))
+    new = grads(lambda n, x: _support(n, x[:, None], masks))
     assert torch.isneginf(new[0][0, 2]).all() and torch.equal(new[0], ref[0])
     for a, b in zip(new[1:], ref[1:]):
         assert torch.allclose(a, b, atol=1e-12)

@@ -114,24 +114,36 @@ def _support_normals(uv: torch.Tensor, contact: torch.Tensor, foot: torch.Tensor
 
 
 def _support(normals: torch.Tensor, uv: torch.Tensor, masks: torch.Tensor) -> torch.Tensor:
-    """Support functions h(ν) = max over each mask's active points of ν·x: ``normals (..., N, 2)``,
-    ``uv (..., K, 2)``, ``masks (..., F, K)`` → ``(..., F, N)`` (−inf without an active point).
+    """Support functions h(ν) = max over each set's active points of ν·x: ``normals (..., N, 2)``,
+    the sets' points ``uv (..., F, K, 2)`` (``(..., 1, K, 2)``: the same points for all) and
+    ``masks (..., F, K)`` → ``(..., F, N)`` (−inf without an active point).
 
-    One product ν·x for all F point sets. The max is taken without a graph; its gradient, where
-    one is wanted, flows through ν·x̄ with x̄ the mean of the points attaining it (so ties share
-    it, as ``amax``'s do), a (..., F, N, 2) graph instead of (..., F, N, K)."""
+    The max is taken without a graph; its gradient, where one is wanted, flows through ν·x̄ with
+    x̄ the mean of the points attaining it (so ties share it, as ``amax``'s do), a
+    (..., F, N, 2) graph instead of (..., F, N, K)."""
     graph = torch.is_grad_enabled() and (normals.requires_grad or uv.requires_grad)
     with torch.no_grad():
-        dots = torch.where(masks[..., :, None, :], (normals @ uv.transpose(-1, -2))[..., None, :, :], -torch.inf)
+        dots = torch.where(masks[..., :, None, :], normals[..., None, :, :] @ uv.transpose(-1, -2), -torch.inf)
         h = dots.amax(-1)                                                    # (..., F, N)
         if not graph:
             return h
         tie = ((dots == h[..., None]) & masks[..., :, None, :]).to(uv.dtype)
     # the tied points' sum and count in one product: [x, 1] summed over the ties
-    sums = tie @ torch.cat([uv, torch.ones_like(uv[..., :1])], -1)[..., None, :, :]   # (..., F, N, 3)
+    sums = tie @ torch.cat([uv, torch.ones_like(uv[..., :1])], -1)           # (..., F, N, 3)
     x_bar = sums[..., :2] / sums[..., 2:].clamp(min=1)
     g = (normals[..., None, :, :] * x_bar).sum(-1)
     return h + (g - g.detach())                                              # h's values, g's gradient
+
+
+@functools.lru_cache(maxsize=64)
+def _members(foot: tuple[int, ...], device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    """Each foot's points: indices ``(2, K_max)`` into the K points and which are real (the rest
+    pad a foot with fewer), built once per foot layout."""
+    rows = [[k for k, f in enumerate(foot) if f == side] for side in (0, 1)]
+    width = max(len(r) for r in rows)
+    idx = torch.tensor([r + [0] * (width - len(r)) for r in rows], dtype=torch.long)
+    real = torch.tensor([[True] * len(r) + [False] * (width - len(r)) for r in rows])
+    return idx.to(device), real.to(device)
 
 
 def _outside(c: torch.Tensor, normals: torch.Tensor, valid: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
@@ -186,7 +198,8 @@ def split_support(p: torch.Tensor, uv: torch.Tensor, contact: torch.Tensor, foot
     centres = (member[..., None].to(uv.dtype) * uv[..., None, :, :]).sum(-2) / member.sum(-1).clamp(min=1)[..., None]
     double = (count > 0).all(-1)
     normals, valid = _support_normals(uv, contact, foot)
-    h = _support(normals, uv, masks)                                      # (..., 2, N)
+    idx, real = _members(tuple(foot.tolist()), foot.device)               # each foot's own points
+    h = _support(normals, uv[..., idx, :], contact[..., idx] & real)     # (..., 2, N)
     # the shares that admit CoPs inside the feet: w₀ (h₀ − h₁) ≥ p·ν − h₁ for every ν
     h_fin = torch.where(torch.isfinite(h), h, torch.zeros_like(h))
     D = h_fin[..., 0, :] - h_fin[..., 1, :]
@@ -243,7 +256,7 @@ def split_support(p: torch.Tensor, uv: torch.Tensor, contact: torch.Tensor, foot
     cand_ok = torch.cat([torch.ones_like(seg_ok[:, :1]), seg_ok, cross_ok], 1)
     with torch.no_grad():
         h_big = h_b.gather(1, big[:, None, None].expand(-1, 1, h_b.shape[-1]))[:, 0]
-        h_R = _support(normals_b, z, (on_b & ~on_big)[:, None])
+        h_R = _support(normals_b, z[:, None], (on_b & ~on_big)[:, None])
         # R's points are P_s's scaled by w_s/w_b: its miss, so scaled back, is the small foot's
         miss = torch.maximum(_outside(cand, normals_b, valid_b, h_big[:, None]),
                              _outside(cand, normals_b, valid_b, h_R) * w_big / w_small.clamp(min=tol))
