@@ -1,7 +1,7 @@
 # @package _global_
 # The subject01 walk up a 30° slope (§8.2: gravity rotated about the walking direction's
 # horizontal normal).  torchmsk convert +experiment=slope30
-# 30° from a level walk in one go ends in a local minimum: continuation in ten 3° stages, every
+# 30° from a level walk in one go ends in a local minimum: continuation in fifteen 2° stages, every
 # contact point's lift-off held 0.1 s longer (support further back on the trailing foot), a
 # friction cone μ = 1 (scripts/slope_diagnostics.py shows the failing frames); L-BFGS only
 # diverges here, so Levenberg–Marquardt alone. The body must lean ahead of its feet by about COM
@@ -16,7 +16,7 @@ defaults:
 effect:
   angle_deg: 30
 optim:
-  effect_stages: 10
+  effect_stages: 15
   paths: exact
   effect_contact:
     double_support_extension: 0.1
