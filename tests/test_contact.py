@@ -9,8 +9,8 @@ import torch
 from scipy.spatial import ConvexHull, Delaunay
 
 import torchmsk
-from torchmsk.dynamics.contact import (GroundContact, GroundPlane, closest_point_in_hull, split_support,
-                                       zero_moment_point)
+from torchmsk.dynamics.contact import (ContactPoint, GroundContact, GroundPlane, closest_point_in_hull,
+                                       split_support, zero_moment_point)
 from torchmsk.dynamics.loads import measured_body_loads
 from torchmsk.dynamics.rnea import inverse_dynamics
 from torchmsk.dynamics.tool import prepare_motion
@@ -106,6 +106,37 @@ def test_balance_violation_inside_outside_pull_and_flight(data_root):
     assert torch.allclose(pull.force_residual, -f)
     fly = gc.balance(kin, f, torch.linalg.cross(centre, f), torch.zeros(4, dtype=torch.bool), com, g)
     assert torch.allclose(fly.force_residual, f)
+
+
+def test_balance_margin_is_the_violation_about_the_shrunk_foot(data_root):
+    """Closed form: the margin moves each of the rectangle's corners the margin m towards its
+    centre (all at L = √(0.1² + 0.05²) from it), i.e. scales the foot by 1 − m/L about its
+    centre, so s_margin is (p − p_m) × f about the shrunk front edge's midpoint
+    p_m = centre + (1 − m/L)(p* − centre); a ZMP inside the foot but past the shrunk edge has
+    s = 0 and s_margin ≠ 0; with margin 0, s_margin is s."""
+    model = torchmsk.load_model(data_root / SUBJECT)
+    m = 0.02
+    plain = _square_foot_contact(model)
+    gc = GroundContact(model, [ContactPoint(n, "calcn_r", tuple(loc.tolist()), "right")
+                               for n, loc in zip(plain.names, plain.local)], margin=m).double()
+    q = model.default_pose()
+    kin = model.kinematics(q)
+    x = gc.positions(kin)
+    for c in (gc, plain):
+        c.plane.point.copy_(torch.tensor([0.0, float(x[:, 1].mean()), 0.0], dtype=f64))
+    x = gc.positions(kin)
+    on, com, g = torch.ones(4, dtype=torch.bool), model.center_of_mass(q), model.gravity
+    centre, f = x.mean(0), torch.tensor([0.0, 700.0, 0.0], dtype=f64)
+    front = centre + torch.tensor([0.1, 0.0, 0.0], dtype=f64)
+    p_m = centre + (1 - m / np.hypot(0.1, 0.05)) * (front - centre)
+    for ahead in (0.5, 0.09):                                   # outside; inside, past the shrunk edge
+        p = centre + torch.tensor([ahead, 0.0, 0.0], dtype=f64)
+        b = gc.balance(kin, f, torch.linalg.cross(p, f), on, com, g)
+        assert torch.allclose(b.s_margin, torch.linalg.cross(p - p_m, f), atol=1e-9)
+        assert torch.allclose(b.s, torch.linalg.cross(p - front, f) if ahead > 0.1 else torch.zeros(3, dtype=f64),
+                              atol=1e-9)
+        assert torch.equal(plain.balance(kin, f, torch.linalg.cross(p, f), on, com, g).s_margin,
+                           plain.balance(kin, f, torch.linalg.cross(p, f), on, com, g).s)
 
 
 def test_tilted_plane_rotation_invariance():
