@@ -146,19 +146,23 @@ def _members(foot: tuple[int, ...], device: torch.device) -> tuple[torch.Tensor,
     return idx.to(device), real.to(device)
 
 
-def _outside(c: torch.Tensor, normals: torch.Tensor, valid: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
-    """How far the points ``c (..., C, 2)`` lie outside polygons of support ``h (..., C, N)`` (one
-    per point; ``(..., 1, N)``: one for all): max over the defined directions ``normals (..., N, 2)``
-    of ν·c − h(ν), ``(..., C)`` (≤ 0 inside, > 0 outside: the distance where the nearest feature
-    is an edge, less near a vertex). One fused product and shift per frame."""
-    h = torch.where(valid[..., None, :], h, torch.inf)                    # undefined: never binds
+def _outside(c: torch.Tensor, normals: torch.Tensor, valid: torch.Tensor, *hs: torch.Tensor) -> list[torch.Tensor]:
+    """How far the points ``c (..., C, 2)`` lie outside each polygon of support ``h (..., C, N)``
+    in ``hs`` (one per point; ``(..., 1, N)``: one for all): max over the defined directions
+    ``normals (..., N, 2)`` of ν·c − h(ν), ``(..., C)`` each (≤ 0 inside, > 0 outside: the
+    distance where the nearest feature is an edge, less near a vertex). One fused product and
+    shift per frame and polygon, all into one (..., C, N) buffer."""
     C, N = c.shape[-2], normals.shape[-2]
-    lead = torch.broadcast_shapes(c.shape[:-2], normals.shape[:-2], h.shape[:-2])
+    lead = torch.broadcast_shapes(c.shape[:-2], normals.shape[:-2], *(h.shape[:-2] for h in hs))
 
     def rows(x):
         return x.expand(lead + x.shape[-2:]).reshape((-1,) + x.shape[-2:])
-    out = torch.baddbmm(rows(-h), rows(c), rows(normals).transpose(-1, -2))
-    return out.amax(-1).reshape(lead + (C,))                               # (..., C, N) → (..., C)
+    c, nu, buf, out = rows(c), rows(normals).transpose(-1, -2), None, []
+    for h in hs:
+        shift = rows(-torch.where(valid[..., None, :], h, torch.inf))        # undefined: never binds
+        buf = torch.baddbmm(shift, c, nu) if buf is None else torch.baddbmm(shift, c, nu, out=buf)
+        out.append(buf.amax(-1).reshape(lead + (C,)))                      # (..., C, N) → (..., C)
+    return out
 
 
 def split_support(p: torch.Tensor, uv: torch.Tensor, contact: torch.Tensor, foot: torch.Tensor,
@@ -217,7 +221,7 @@ def split_support(p: torch.Tensor, uv: torch.Tensor, contact: torch.Tensor, foot
     cops = centres + W[..., None] * mu[..., None, :]
     # ... unless one of them leaves its foot (the two-foot frames only)
     with torch.no_grad():
-        gap = _outside(cops, normals, valid, h)                          # foot f's CoP in P_f
+        gap, = _outside(cops, normals, valid, h)                          # foot f's CoP in P_f
     bad = (double & (gap > tol).any(-1)).flatten().nonzero().squeeze(-1)
     if bad.numel() == 0:
         return W, cops
@@ -258,8 +262,8 @@ def split_support(p: torch.Tensor, uv: torch.Tensor, contact: torch.Tensor, foot
         h_big = h_b.gather(1, big[:, None, None].expand(-1, 1, h_b.shape[-1]))[:, 0]
         h_R = _support(normals_b, z[:, None], (on_b & ~on_big)[:, None])
         # R's points are P_s's scaled by w_s/w_b: its miss, so scaled back, is the small foot's
-        miss = torch.maximum(_outside(cand, normals_b, valid_b, h_big[:, None]),
-                             _outside(cand, normals_b, valid_b, h_R) * w_big / w_small.clamp(min=tol))
+        miss_big, miss_R = _outside(cand, normals_b, valid_b, h_big[:, None], h_R)
+        miss = torch.maximum(miss_big, miss_R * w_big / w_small.clamp(min=tol))
         d2 = ((cand - target[:, None]) ** 2).sum(-1)
         fits = cand_ok & (miss <= tol)
         key = torch.where(fits, d2, torch.full_like(d2, torch.inf))
