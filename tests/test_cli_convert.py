@@ -130,7 +130,7 @@ _LONG = ["optim.effect.lm_steps=120", "+optim.effect.lbfgs_steps=100"]
 _KICK = ["motion=kick_10"]
 SCRIPT_OVERRIDES = {
     "limp": ["effect=injury", "effect.strength=0.2", "effect.side=right", *_LONG],
-    "slope30": ["effect=slope", "effect.angle_deg=30", "optim.effect_stages=10", "optim.paths=exact",
+    "slope30": ["effect=slope", "effect.angle_deg=30", "optim.effect_stages=15", "optim.paths=exact",
                 "optim.effect_contact.double_support_extension=0.1", "optim.effect_contact.extension_points=all",
                 "+optim.effect.friction_coefficient=1.0", "+optim.effect.lean_weight=1000",
                 "+optim.effect.lean_start_steps=100",
