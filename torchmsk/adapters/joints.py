@@ -475,7 +475,7 @@ class JointsToModel(nn.Module):
         (and its last) from the default pose, then the frames at half that spacing from those
         solutions interpolated, and so on down to every frame; each stage one batch of all the
         motions' frames (class doc)."""
-        from ..optim.ik.starts import _interpolate_frames
+        from ..optim.ik.starts import interpolate_frames
         dev = x.device
         starts = torch.tensor((0,) + tuple(lengths), device=dev).cumsum(0)[:-1].tolist()
         frames = [torch.arange(T, device=dev) for T in lengths]
@@ -498,7 +498,7 @@ class JointsToModel(nn.Module):
                 pick[r] = False
                 pick &= f % stride == 0
                 new.append(pick.nonzero().squeeze(-1))
-                guess.append(_interpolate_frames(qk, r, len(f))[pick])
+                guess.append(interpolate_frames(qk, r, len(f))[pick])
             glob = torch.cat([o + r for o, r in zip(starts, new)])
             if not len(glob):
                 continue

@@ -11,8 +11,8 @@ from ...errors import ConfigError, ModelError, MotionError
 from . import determinacy
 from .core import (CoordinateTargets, IKResult, _evaluate, _lm, _lm_smooth, _normalised_weights,
                    _Problem, marker_errors)
-from .starts import (_free_mask, _global_restart, _interpolate_frames, _observes, _repair,
-                     _root_coordinates, _suspects, _warm_start)
+from .starts import (_free_mask, _global_restart, _observes, _repair, _root_coordinates, _suspects,
+                     _warm_start, interpolate_frames)
 
 UNDETERMINED = ("skip", "interpolate", "error")
 # fewer frames than this: no running median to tell a local minimum by
@@ -257,7 +257,7 @@ def _fill_gaps(model, q: torch.Tensor, status: np.ndarray, max_gap: int):
     good = np.nonzero(status == "solved")[0]
     if len(good) < 2:
         return q, status
-    span = _interpolate_frames(q[good], torch.as_tensor(good - good[0], device=q.device),
+    span = interpolate_frames(q[good], torch.as_tensor(good - good[0], device=q.device),
                                int(good[-1] - good[0] + 1))
     status = status.copy()
     for a, b in determinacy.runs(status == "undetermined"):

@@ -95,7 +95,7 @@ def _starts(q: torch.Tensor, prob: _Problem, free: torch.Tensor, heading: int | 
     return torch.minimum(torch.maximum(starts, prob.lo), prob.hi)
 
 
-def _interpolate_frames(q: torch.Tensor, rows: torch.Tensor, T: int) -> torch.Tensor:
+def interpolate_frames(q: torch.Tensor, rows: torch.Tensor, T: int) -> torch.Tensor:
     """Coordinates ``q (R, n)`` known at increasing frame indices ``rows (R,)`` (first 0, last
     ``T - 1``), interpolated to every frame by cubic Hermite segments with finite-difference
     slopes (Catmull–Rom on the non-uniform rows; linear with two rows): ``(T, n)``."""
@@ -149,7 +149,7 @@ def _warm_start(model, q: torch.Tensor, prob: _Problem, free: torch.Tensor, n_ra
     qc = best.expand(len(rows), -1).clone()
     qc, _, _, i3 = _lm(model, qc, prob, shift, 1, 1e-6, rows)
     qc, _, _, i4 = _lm(model, qc, prob, free, iterations, max(tolerance, 1e-4), rows)
-    q = _interpolate_frames(qc, rows, T) if T > 1 else qc
+    q = interpolate_frames(qc, rows, T) if T > 1 else qc
     q = model.enforce_couplers(torch.minimum(torch.maximum(q, prob.lo), prob.hi))
     return q, i1 + i2 + i3 + i4
 
