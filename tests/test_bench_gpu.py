@@ -4,6 +4,7 @@ refused with a clear message, and the benchlib helpers it is built of (tiling ag
 ``resize``, the device audit against a module whose bad lines are known)."""
 from __future__ import annotations
 
+import importlib
 import json
 import math
 import os
@@ -134,10 +135,30 @@ def test_timings_repeats_and_budget():
     assert s == {"best_s": 1.0, "median_s": 2.0, "repeats": 3}
 
 
-def test_device_audit_finds_the_known_lines(tmp_path):
-    pkg = tmp_path / "fakepkg"
+def _audit_fake_module(tmp_path, name: str, source: str, calls: int, **audit_kw) -> dict:
+    """Write ``source`` as ``NAME/mod.py`` under ``tmp_path``, import it, call its ``work(x)``
+    ``calls`` times inside a device audit of that package; the audit's table as
+    ``{(kind, where): count}``."""
+    pkg = tmp_path / name
     pkg.mkdir()
-    src = textwrap.dedent("""\
+    (pkg / "mod.py").write_text(textwrap.dedent(source))
+    sys.path.insert(0, str(tmp_path))
+    try:
+        mod = importlib.import_module(f"{name}.mod")
+        x = torch.ones(4)                # on "the device": it exists before the audit starts
+        audit = benchlib.device_audit(str(pkg), **audit_kw)
+        with audit:
+            for _ in range(calls):
+                mod.work(x)
+    finally:
+        sys.path.remove(str(tmp_path))
+        sys.modules.pop(f"{name}.mod", None)
+        sys.modules.pop(name, None)
+    return {(r["kind"], r["where"]): r["count"] for r in audit.table()}
+
+
+def test_device_audit_finds_the_known_lines(tmp_path):
+    src = """\
         import torch
 
         def work(x):
@@ -156,21 +177,8 @@ def test_device_audit_finds_the_known_lines(tmp_path):
             m = x + x.cpu()                             # line 16: read-back, then mixed: it is on the CPU
             o = torch.ones(4, device=m.cpu().device) + x   # line 17: read-back; mixed: made on the CPU's device
             return a, f, g, h, v, k, m, o
-        """)
-    (pkg / "mod.py").write_text(src)
-    sys.path.insert(0, str(tmp_path))
-    try:
-        from fakepkg import mod
-        x = torch.ones(4)                # on "the device": it exists before the audit starts
-        audit = benchlib.device_audit(str(pkg))
-        with audit:
-            mod.work(x)
-            mod.work(x)
-    finally:
-        sys.path.remove(str(tmp_path))
-        sys.modules.pop("fakepkg.mod", None)
-        sys.modules.pop("fakepkg", None)
-    got = {(r["kind"], r["where"]): r["count"] for r in audit.table()}
+        """
+    got = _audit_fake_module(tmp_path, "fakepkg", src, calls=2)
     assert got == {("factory", "fakepkg/mod.py:4"): 2, ("factory", "fakepkg/mod.py:8"): 2,
                    ("mixed", "fakepkg/mod.py:10"): 2, ("sync", "fakepkg/mod.py:12"): 2,
                    ("sync", "fakepkg/mod.py:13"): 2, ("sync", "fakepkg/mod.py:14"): 2,
@@ -221,9 +229,7 @@ def test_loss_runs_on_the_model_device(walk32):
 def test_device_audit_under_a_default_device(tmp_path):
     """Simulating ``with torch.device(GPU)``: factories make device tensors, a CPU generator
     drawing there and a read-back mixed in are what would fail."""
-    pkg = tmp_path / "fakepkg2"
-    pkg.mkdir()
-    (pkg / "mod.py").write_text(textwrap.dedent("""\
+    src = """\
         import torch
 
         def work(x):
@@ -233,19 +239,8 @@ def test_device_audit_under_a_default_device(tmp_path):
             b = x + a                                   # line 7: fine
             c = x + x.cpu()                             # line 8: read-back, then mixed
             return r, b, c
-        """))
-    sys.path.insert(0, str(tmp_path))
-    try:
-        from fakepkg2 import mod
-        x = torch.ones(4)
-        audit = benchlib.device_audit(str(pkg), default_device=True)
-        with audit:
-            mod.work(x)
-    finally:
-        sys.path.remove(str(tmp_path))
-        sys.modules.pop("fakepkg2.mod", None)
-        sys.modules.pop("fakepkg2", None)
-    got = {(r["kind"], r["where"]): r["count"] for r in audit.table()}
+        """
+    got = _audit_fake_module(tmp_path, "fakepkg2", src, calls=1, default_device=True)
     assert got == {("mixed", "fakepkg2/mod.py:6"): 1, ("sync", "fakepkg2/mod.py:8"): 1,
                    ("mixed", "fakepkg2/mod.py:8"): 1}
 
