@@ -54,3 +54,43 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if {"data_root", "shared_reference"} & set(getattr(item, "fixturenames", ())):
             item.add_marker(pytest.mark.data)
+
+
+def check_gauss_newton_system(conv, times, q, phases, footprints) -> None:
+    """The Levenberg–Marquardt stage of ``conv`` (a MotionConverter) on a B-spline fitted to
+    ``q`` at ``times`` and perturbed: g = Jᵀr equals half the autograd gradient of the objective,
+    and H = JᵀJ matches the Jacobian-vector products of the weighted residuals by central
+    differences along three random directions."""
+    from torchmsk.optim.trajectory import BSplineTrajectory
+    traj = BSplineTrajectory.fit(times, q, knot_spacing=0.05)
+    with torch.no_grad():
+        qdd_ref = traj()[2]
+        traj.delta.add_(0.01 * torch.randn(traj.delta.shape, generator=torch.Generator().manual_seed(0),
+                                           dtype=traj.delta.dtype))
+    tf_ref = float(times[-1])
+    args = (q, phases, footprints, tf_ref, qdd_ref)
+    H, g = conv._gauss_newton_system(traj, *args)
+    total = conv.objective(traj, *args)[0]
+    grad = torch.cat([t.reshape(-1) for t in torch.autograd.grad(total, [traj.delta, traj.log_duration])])
+    assert torch.allclose(g, grad / 2, rtol=1e-9, atol=1e-9 * float(grad.abs().max()))
+    n = traj.delta.numel()
+
+    def residual_vector(theta):
+        with torch.no_grad():
+            traj.delta.copy_(theta[:n].reshape(traj.delta.shape))
+            traj.log_duration.copy_(theta[n])
+            q_, qd, qdd = traj()
+            rho, _ = conv.residuals(q_, qd, qdd, q, phases, footprints, qdd_ref)
+            w = conv._frame_weights(traj.times()).sqrt()
+            return torch.cat([(w[:, None] * rho).reshape(-1), conv._time_residual(traj, tf_ref).reshape(1)])
+    theta0 = torch.cat([traj.delta.detach().reshape(-1), traj.log_duration.detach().reshape(1)])
+    gen = torch.Generator().manual_seed(1)
+    h = 1e-6
+    Jv = []
+    for _ in range(3):
+        v = torch.randn(theta0.shape, generator=gen, dtype=theta0.dtype)
+        v /= v.norm()
+        Jv.append((v, (residual_vector(theta0 + h * v) - residual_vector(theta0 - h * v)) / (2 * h)))
+    for u, Ju in Jv:
+        for v, Jvv in Jv:
+            assert abs(float(u @ H @ v) - float(Ju @ Jvv)) <= 1e-4 * float(Ju.norm() * Jvv.norm())

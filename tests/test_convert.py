@@ -24,6 +24,8 @@ from torchmsk.pipeline import stages
 from torchmsk.pipeline.checkpoint import Checkpoint, Task, evaluate
 from torchmsk.pipeline.config import default_settings, parse_config, parse_effects
 
+from conftest import check_gauss_newton_system
+
 SHORT = ["motion.start=0.9", "motion.end=1.4", "optim.progress=false"]
 
 
@@ -171,39 +173,7 @@ def test_gauss_newton_system_against_autograd_and_finite_differences(data_root):
     problem = pipeline.load_problem(cfg)
     conv = MotionConverter(Feasibility(problem.model, problem.muscles, problem.contact),
                            default_settings(progress=False))
-    traj = BSplineTrajectory.fit(problem.times, problem.q, knot_spacing=0.05)
-    with torch.no_grad():
-        qdd_ref = traj()[2]
-        traj.delta.add_(0.01 * torch.randn(traj.delta.shape, generator=torch.Generator().manual_seed(0),
-                                           dtype=traj.delta.dtype))
-    args = (problem.q, problem.phases, problem.footprints, float(problem.times[-1]), qdd_ref)
-    H, g = conv._gauss_newton_system(traj, *args)
-    total = conv.objective(traj, *args)[0]
-    grad = torch.cat([t.reshape(-1) for t in torch.autograd.grad(total, [traj.delta, traj.log_duration])])
-    assert torch.allclose(g, grad / 2, rtol=1e-9, atol=1e-9 * float(grad.abs().max()))
-
-    def residual_vector(theta):
-        with torch.no_grad():
-            n = traj.delta.numel()
-            traj.delta.copy_(theta[:n].reshape(traj.delta.shape))
-            traj.log_duration.copy_(theta[n])
-            q, qd, qdd = traj()
-            rho, _ = conv.residuals(q, qd, qdd, problem.q, problem.phases, problem.footprints, qdd_ref)
-            w = conv._frame_weights(traj.times()).sqrt()
-            return torch.cat([(w[:, None] * rho).reshape(-1), conv._time_residual(traj, args[3]).reshape(1)])
-    theta0 = torch.cat([traj.delta.detach().reshape(-1), traj.log_duration.detach().reshape(1)])
-    gen = torch.Generator().manual_seed(1)
-    h = 1e-6
-    Jv = []
-    for _ in range(3):
-        v = torch.randn(theta0.shape, generator=gen, dtype=theta0.dtype)
-        v /= v.norm()
-        Jv.append((residual_vector(theta0 + h * v) - residual_vector(theta0 - h * v)) / (2 * h))
-        Jv[-1] = (v, Jv[-1])
-    residual_vector(theta0)
-    for u, Ju in Jv:
-        for v, Jvv in Jv:
-            assert abs(float(u @ H @ v) - float(Ju @ Jvv)) <= 1e-4 * float(Ju.norm() * Jvv.norm())
+    check_gauss_newton_system(conv, problem.times, problem.q, problem.phases, problem.footprints)
 
 
 def _config(data_root, **over):

@@ -17,6 +17,8 @@ from torchmsk.optim.feasibility import Feasibility
 from torchmsk.optim.trajectory import BSplineTrajectory
 from torchmsk.pipeline.config import default_settings, parse_config
 
+from conftest import check_gauss_newton_system
+
 from tests.test_loss_closed_form import ARM_MASS, B, C, G, H, _model as pendulum_model
 
 
@@ -252,35 +254,4 @@ def test_gauss_newton_system_with_the_terms_on(walk):
     model = walk.model
     conv = _converter(walk, gravity=_rot_z(5 * math.pi / 180) @ model.gravity, regularization=EFFORT_REGULARIZATION,
                       effort_weight=2.0, trunk_weight=300.0, comfort_weight=50.0, comfort_fraction=0.5)
-    traj = BSplineTrajectory.fit(walk.times, walk.q, knot_spacing=0.05)
-    with torch.no_grad():
-        qdd_ref = traj()[2]
-        traj.delta.add_(0.01 * torch.randn(traj.delta.shape, generator=torch.Generator().manual_seed(0),
-                                           dtype=traj.delta.dtype))
-    tf_ref = float(walk.times[-1])
-    args = (walk.q, walk.phases, walk.footprints, tf_ref, qdd_ref)
-    H, g = conv._gauss_newton_system(traj, *args)
-    total = conv.objective(traj, *args)[0]
-    grad = torch.cat([t.reshape(-1) for t in torch.autograd.grad(total, [traj.delta, traj.log_duration])])
-    assert torch.allclose(g, grad / 2, rtol=1e-9, atol=1e-9 * float(grad.abs().max()))
-    n = traj.delta.numel()
-
-    def residual_vector(theta):
-        with torch.no_grad():
-            traj.delta.copy_(theta[:n].reshape(traj.delta.shape))
-            traj.log_duration.copy_(theta[n])
-            q, qd, qdd = traj()
-            rho, _ = conv.residuals(q, qd, qdd, walk.q, walk.phases, walk.footprints, qdd_ref)
-            w = conv._frame_weights(traj.times()).sqrt()
-            return torch.cat([(w[:, None] * rho).reshape(-1), conv._time_residual(traj, tf_ref).reshape(1)])
-    theta0 = torch.cat([traj.delta.detach().reshape(-1), traj.log_duration.detach().reshape(1)])
-    gen = torch.Generator().manual_seed(1)
-    h = 1e-6
-    Jv = []
-    for _ in range(3):
-        v = torch.randn(theta0.shape, generator=gen, dtype=theta0.dtype)
-        v /= v.norm()
-        Jv.append((v, (residual_vector(theta0 + h * v) - residual_vector(theta0 - h * v)) / (2 * h)))
-    for u, Ju in Jv:
-        for v, Jvv in Jv:
-            assert abs(float(u @ H @ v) - float(Ju @ Jvv)) <= 1e-4 * float(Ju.norm() * Jvv.norm())
+    check_gauss_newton_system(conv, walk.times, walk.q, walk.phases, walk.footprints)
