@@ -24,7 +24,7 @@ PACKAGE = Path(torchmsk.__file__).parent
 
 # rank of each top-level part of torchmsk; an import may point to the same rank or lower
 LAYERS = {
-    "errors": 0, "data": 0, "atomic": 0,
+    "errors": 0, "data": 0, "atomic": 0, "shapes": 0,
     "io": 1,
     "model": 2, "muscle": 2, "compiling": 2,
     "dynamics": 3,

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import torch
 
 from ..model.kinematics import cross, matmul, rotate, skew
+from ..shapes import broadcast_shapes
 
 __all__ = ["inverse_dynamics", "body_wrenches", "generalized_forces", "BodyWrenches", "Dynamics", "coupled_derivatives", "BodyLoads", "mass_matrix", "fold_generalized"]
 
@@ -46,7 +47,7 @@ class BodyLoads:
             return None
         if len(loads) == 1:
             return loads[0]
-        shape = torch.broadcast_shapes(*[l.force.shape[:-2] for l in loads])
+        shape = torch.Size(broadcast_shapes(*[l.force.shape[:-2] for l in loads]))
 
         def b(x):
             return x.expand(shape + x.shape[-2:])

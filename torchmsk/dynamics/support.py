@@ -13,6 +13,8 @@ import math
 
 import torch
 
+from ..shapes import broadcast_shapes
+
 
 def closest_point_in_hull(p: torch.Tensor, pts: torch.Tensor, mask: torch.Tensor
                           ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -152,8 +154,8 @@ def _outside(c: torch.Tensor, normals: torch.Tensor, valid: torch.Tensor, *hs: t
     ``normals (..., N, 2)`` of ν·c − h(ν), ``(..., C)`` each (≤ 0 inside, > 0 outside: the
     distance where the nearest feature is an edge, less near a vertex). One fused product and
     shift per frame and polygon, all into one (..., C, N) buffer."""
-    C, N = c.shape[-2], normals.shape[-2]
-    lead = torch.broadcast_shapes(c.shape[:-2], normals.shape[:-2], *(h.shape[:-2] for h in hs))
+    C = c.shape[-2]
+    lead = torch.Size(broadcast_shapes(c.shape[:-2], normals.shape[:-2], *(h.shape[:-2] for h in hs)))
 
     def rows(x):
         return x.expand(lead + x.shape[-2:]).reshape((-1,) + x.shape[-2:])

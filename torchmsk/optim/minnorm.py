@@ -23,6 +23,7 @@ from dataclasses import dataclass
 
 import torch
 
+from ..shapes import broadcast_shapes
 from ..errors import ConfigError
 from .qp import solve_box_lsq
 
@@ -127,7 +128,7 @@ def regularized_feasibility(A: torch.Tensor, tau: torch.Tensor, lower: torch.Ten
     """
     if epsilon <= 0:
         raise ConfigError(f"epsilon must be positive, got {epsilon}")
-    lead = torch.broadcast_shapes(A.shape[:-2], tau.shape[:-1], lower.shape[:-1], upper.shape[:-1])
+    lead = torch.Size(broadcast_shapes(A.shape[:-2], tau.shape[:-1], lower.shape[:-1], upper.shape[:-1]))
     n_q, n_m = A.shape[-2:]
     rows = torch.diag_embed(epsilon ** 0.5 / scale.to(A)).expand(lead + (n_m, n_m))
     aug = torch.cat([A.expand(lead + (n_q, n_m)), rows], -2)

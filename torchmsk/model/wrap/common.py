@@ -6,6 +6,8 @@ import math
 from dataclasses import dataclass
 
 import torch
+
+from ...shapes import broadcast_shapes as _broadcast_shapes  # noqa: F401 (wrap modules use it)
 from torch import Tensor
 
 from ..kinematics import cross
@@ -51,19 +53,6 @@ _PATH_LENGTH_TOL = 0.0005
 # --------------------------------------------------------------------------------------------
 def _eps2(x: Tensor) -> float:
     return float(torch.finfo(x.dtype).eps) ** 2
-
-
-def _broadcast_shapes(*shapes) -> tuple[int, ...]:
-    """torch.broadcast_shapes without its (slow, first-call) symbolic-shape import."""
-    ndim = max((len(sh) for sh in shapes), default=0)
-    out = [1] * ndim
-    for sh in shapes:
-        for i, n in enumerate(sh, start=ndim - len(sh)):
-            if n != 1:
-                if out[i] not in (1, n):
-                    raise ValueError(f"shapes {shapes} do not broadcast")
-                out[i] = n
-    return tuple(out)
 
 
 def _dot(a: Tensor, b: Tensor) -> Tensor:

@@ -9,6 +9,7 @@ from torch import Tensor, nn
 from torchdiffeq import odeint
 
 from ...errors import ConfigError, MotionError
+from ...shapes import broadcast_shapes
 
 
 _GOLDEN_SECTION = (3.0 - math.sqrt(5.0)) / 2.0   # 0.381966...: see _FatigueModel.integrate
@@ -119,7 +120,7 @@ class _FatigueModel(nn.Module):
         dtype = torch.promote_types(state0.dtype, activation.dtype)
         if not dtype.is_floating_point:
             dtype = torch.get_default_dtype()
-        batch = torch.broadcast_shapes(state0.shape[:state0.dim() - len(event)], activation.shape[:-2])
+        batch = torch.Size(broadcast_shapes(state0.shape[:state0.dim() - len(event)], activation.shape[:-2]))
         state0 = state0.to(dtype).expand(*batch, *event).contiguous()
         return state0, times.to(device=state0.device, dtype=dtype), activation.to(device=state0.device, dtype=dtype)
 

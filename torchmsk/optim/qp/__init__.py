@@ -98,7 +98,7 @@ import torch
 from torch import Tensor
 
 from torchmsk.errors import ConfigError, ModelError, MotionError
-from torchmsk.model.wrap.common import _broadcast_shapes
+from torchmsk.shapes import broadcast_shapes
 
 from .blocks import _solve_blocks, _sparsity_pattern, independent_blocks  # noqa: F401 (tests import them)
 from .gradients import _attribute_bounds, _box_lsq_naive, _BoxLSQFunction  # noqa: F401 (tests: the twin)
@@ -319,7 +319,7 @@ def _broadcast_inputs(A, tau, lower, upper, x0):
     leading = {"A": A.shape[:-2], "tau": tau.shape[:-1], "lower": lower.shape[:-1],
                "upper": upper.shape[:-1], **({} if x0 is None else {"x0": x0.shape[:-1]})}
     try:     # not torch.broadcast_shapes: its first call imports torch's symbolic shapes (~0.4 s)
-        batch = torch.Size(_broadcast_shapes(*leading.values()))
+        batch = torch.Size(broadcast_shapes(*leading.values()))
     except ValueError:
         raise MotionError("solve_box_lsq: the leading (frame) dims do not broadcast: "
                           + ", ".join(f"{k} {tuple(v)}" for k, v in leading.items())) from None
