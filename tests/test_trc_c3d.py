@@ -14,7 +14,7 @@ import pytest
 from torchmsk.errors import ConfigError, ModelError, MotionError
 from torchmsk.io.ik_setup import (read_ik_setup, read_ik_tasks, read_marker_set, read_measurements,
                                   read_scale_set)
-from torchmsk.io.trc import MarkerData, detect_up_axis, read_trc, to_y_up, write_trc
+from torchmsk.io.trc import MarkerData, detect_up_axis, read_markers, read_trc, to_y_up, write_trc
 
 TRC = ("PathFileType\t4\t(X/Y/Z)\tx.trc\n"
        "DataRate\tCameraRate\tNumFrames\tNumMarkers\tUnits\tOrigDataRate\tOrigDataStartFrame\tOrigNumFrames\n"
@@ -100,6 +100,26 @@ def test_c3d_round_trip(tmp_path):
     e = read_c3d(tmp_path / "x.c3d", up="z")
     assert e.names == ["a", "b", "c"] and e.rate == 100.0
     np.testing.assert_allclose(e.xyz, xyz, atol=1e-6)
+
+
+def test_read_markers_by_extension(tmp_path):
+    """read_markers: a .trc as read_trc reads it (Y up by default, detected with up='auto', an
+    axis as given), a .c3d through read_c3d (detected by default), anything else refused."""
+    pytest.importorskip("ezc3d")
+    from torchmsk.io.c3d import write_c3d
+    rng = np.random.default_rng(3)
+    xyz = rng.normal(size=(5, 2, 3))
+    xyz[..., 2] += 5.0                                      # vertical: file Z, clearly
+    d = MarkerData(np.arange(5) / 100.0, ["a", "b"], xyz, 100.0)
+    write_trc(tmp_path / "x.trc", d)
+    np.testing.assert_array_equal(read_markers(tmp_path / "x.trc").xyz, read_trc(tmp_path / "x.trc").xyz)
+    for up in ("auto", "z"):
+        np.testing.assert_array_equal(read_markers(tmp_path / "x.trc", up=up).xyz,
+                                      read_trc(tmp_path / "x.trc", up=None if up == "auto" else up).xyz)
+    write_c3d(tmp_path / "x.c3d", d, units="m", up="y")
+    np.testing.assert_allclose(read_markers(tmp_path / "x.c3d", up="y").xyz, xyz, atol=1e-6)
+    with pytest.raises(MotionError, match=r"x\.mot: expected a \.trc or \.c3d"):
+        read_markers(tmp_path / "x.mot")
 
 
 def test_c3d_without_ezc3d(monkeypatch, tmp_path):

@@ -35,6 +35,7 @@ import os
 import numpy as np
 
 from ..errors import ConfigError
+from ..io.trc import read_markers
 
 __all__ = ["add_parser", "run"]
 
@@ -92,16 +93,6 @@ def _time_range(args, setup):
     return None
 
 
-def _read_markers(path: str, args):
-    c3d = path.lower().endswith(".c3d")
-    up = args.up if args.up not in (None, "auto") else (None if (c3d or args.up == "auto") else "y")
-    if c3d:
-        from ..io.c3d import read_c3d
-        return read_c3d(path, units=args.units, up=up)
-    from ..io.trc import read_trc
-    return read_trc(path, units=args.units, up=up)
-
-
 def run(args) -> int:
     from ..model.model import load_model
     setup = None
@@ -145,7 +136,7 @@ def run(args) -> int:
                               "--setup whose marker_file names one)")
         from ..io.ik_setup import check_against_model
         from ..optim.ik import run_ik
-        data = _read_markers(marker_file, args)
+        data = read_markers(marker_file, units=args.units, up=args.up)
         weights, tasks, coords = None, [], None
         if setup is not None:
             check_against_model(setup, model)

@@ -20,7 +20,7 @@ import numpy as np
 from ..errors import MotionError
 from .storage import atomic_write_text
 
-__all__ = ["MarkerData", "read_trc", "write_trc", "UNIT_SCALE", "unit_scale", "to_y_up", "detect_up_axis"]
+__all__ = ["MarkerData", "read_markers", "read_trc", "write_trc", "UNIT_SCALE", "unit_scale", "to_y_up", "detect_up_axis"]
 
 # metres per unit
 UNIT_SCALE = {"m": 1.0, "meter": 1.0, "meters": 1.0, "metre": 1.0, "metres": 1.0,
@@ -232,3 +232,19 @@ def write_trc(path: str | os.PathLike, data: MarkerData, *, units: str = "mm") -
         cells = ["" if not np.isfinite(v) else f"{v:.6f}" for v in values[k]]
         lines.append(f"{k + 1}\t{data.time[k]:.6f}\t" + "\t".join(cells))
     atomic_write_text(path, "\n".join(lines) + "\n")
+
+
+def read_markers(path: str | os.PathLike, *, units: str | None = None, up: str | None = None) -> "MarkerData":
+    """A marker file by its extension: ``.trc`` (:func:`read_trc`) or ``.c3d``
+    (:func:`~torchmsk.io.c3d.read_c3d`, needs ezc3d). ``up``: None takes each format's default
+    (TRC: OpenSim's Y up; C3D: detected from the data), ``"auto"`` detects it for both, an axis
+    is taken as given; ``units`` as the readers take it."""
+    name = os.fspath(path)
+    c3d = name.lower().endswith(".c3d")
+    if not (c3d or name.lower().endswith(".trc")):
+        raise MotionError(f"{name}: expected a .trc or .c3d marker file")
+    axis = None if up == "auto" else (up if up is not None else (None if c3d else "y"))
+    if c3d:
+        from .c3d import read_c3d
+        return read_c3d(name, units=units, up=axis)
+    return read_trc(name, units=units, up=axis)

@@ -26,6 +26,7 @@ from ..dynamics.actuators import Actuator, check_actuators, from_model, read_act
 from ..dynamics.contact import ContactPoint, GroundContact
 from ..errors import ConfigError, DataNotFoundError, MotionError
 from ..io.motion import read_motion, write_motion
+from ..io.trc import read_markers
 from ..model.coordinates import motion_coordinates
 from ..model.model import load_model
 from ..muscle.hill import HillMuscles
@@ -208,18 +209,6 @@ def _existing(cfg: RunConfig) -> dict[str, str]:
     return files
 
 
-def _read_markers(path: str):
-    """A .trc (Y up, OpenSim's convention) or .c3d (vertical axis detected) marker file, as
-    ``torchmsk ik`` reads them."""
-    if path.lower().endswith(".c3d"):
-        from ..io.c3d import read_c3d
-        return read_c3d(path)
-    if not path.lower().endswith(".trc"):
-        raise ConfigError(f"motion.markers={path!r}: expected a .trc or .c3d marker file")
-    from ..io.trc import read_trc
-    return read_trc(path)
-
-
 def read_marker_motion(motion: MotionConfig, files: dict[str, str]) -> MarkerMotion:
     """The marker trial, the IK setup and the time range of a marker motion (``files``: the
     resolved input files). The IK setup's marker file and time range give way to
@@ -238,7 +227,9 @@ def read_marker_motion(motion: MotionConfig, files: dict[str, str]) -> MarkerMot
             raise ConfigError(f"motion.ik_setup={motion.ik_setup!r}: its <marker_file> {named}; give "
                               f"motion.markers=FILE.trc|.c3d")
         marker_file = setup.marker_file
-    data = _read_markers(marker_file)
+    if not str(marker_file).lower().endswith((".trc", ".c3d")):
+        raise ConfigError(f"motion.markers={marker_file!r}: expected a .trc or .c3d marker file")
+    data = read_markers(marker_file)
     if setup is not None:
         absent = [n for n, w in setup.marker_weights.items() if w > 0 and n not in data.names]
         if absent:
