@@ -15,7 +15,9 @@ import torch
 from scipy.optimize import lsq_linear
 
 from torchmsk.errors import ConfigError, ModelError, MotionError
-from torchmsk.optim.qp import BoxLSQConvergenceWarning, _box_lsq_naive, independent_blocks, solve_box_lsq
+from torchmsk.optim.qp import BoxLSQConvergenceWarning, solve_box_lsq
+from torchmsk.optim.qp.blocks import independent_blocks
+from torchmsk.optim.qp.gradients import _box_lsq_naive
 
 
 F64 = torch.float64

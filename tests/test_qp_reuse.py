@@ -14,7 +14,10 @@ import torch
 
 from tests.test_qp import assert_values_close, dense, feasible_tau, realistic, scipy_values
 from torchmsk.errors import MotionError
-from torchmsk.optim.qp import _box_lsq_naive, _ipm_step, _sparsity_pattern, solve_box_lsq
+from torchmsk.optim.qp import solve_box_lsq
+from torchmsk.optim.qp.blocks import _sparsity_pattern
+from torchmsk.optim.qp.gradients import _box_lsq_naive
+from torchmsk.optim.qp.interior_point import _ipm_step
 
 F64 = torch.float64
 

@@ -100,9 +100,8 @@ from torch import Tensor
 from torchmsk.errors import ConfigError, ModelError, MotionError
 from torchmsk.shapes import broadcast_shapes
 
-from .blocks import _solve_blocks, _sparsity_pattern, independent_blocks  # noqa: F401 (tests import them)
-from .gradients import _attribute_bounds, _box_lsq_naive, _BoxLSQFunction  # noqa: F401 (tests: the twin)
-from .interior_point import _ipm_step  # noqa: F401 (tests import it)
+from .blocks import _solve_blocks
+from .gradients import _attribute_bounds, _BoxLSQFunction
 from .linalg import _matvec, _rmatvec
 
 __all__ = ["BoxLSQResult", "BoxLSQConvergenceWarning", "solve_box_lsq"]
