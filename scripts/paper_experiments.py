@@ -36,20 +36,15 @@ from pathlib import Path
 from torchmsk.data import config_dir
 from torchmsk.errors import TorchmskError
 from torchmsk.io.storage import atomic_write_text
+from torchmsk.metrics.bands import is_feasible
 
 PAPER_ORDER = ("limp", "slope30", "spring_kick", "fatigue_kick")   # the table's row order
-FEASIBLE = {"tau_ext_rms": 1.0, "balance_rms": 1.0, "zmp_inside_fraction": 0.99}
 
 
 def experiments() -> list[str]:
     """The experiment configs (``configs/experiment/*.yaml``), the paper's first."""
     names = sorted(p.stem for p in (config_dir() / "experiment").glob("*.yaml"))
     return [n for n in PAPER_ORDER if n in names] + [n for n in names if n not in PAPER_ORDER]
-
-
-def feasible(r: dict) -> bool:
-    return (r["tau_ext_rms"] <= FEASIBLE["tau_ext_rms"] and r["balance_rms"] <= FEASIBLE["balance_rms"]
-            and r["zmp_inside_fraction"] >= FEASIBLE["zmp_inside_fraction"])
 
 
 def run_one(name: str, out: Path, extra: list[str], threads: int) -> tuple[str, int, float]:
@@ -176,9 +171,9 @@ def collect(out: Path, names: list[str]) -> dict:
             worst = {k: max(r[k] for r in reps) for k in ("tau_ext_rms", "balance_rms")}
             worst["zmp_inside_fraction"] = min(r["zmp_inside_fraction"] for r in reps)
             final = {**final, **{f"worst_{k}": v for k, v in worst.items()}}
-            ok = feasible(worst)
+            ok = is_feasible(worst)
         else:
-            ok = feasible(final)
+            ok = is_feasible(final)
         try:
             nat = natural(out / name, name)
         except (TorchmskError, OSError, SystemExit) as e:   # shown in the table, the run's numbers still

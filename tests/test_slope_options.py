@@ -82,7 +82,8 @@ def test_effect_contact_options_are_off_by_default():
     footprints; an unknown key is a ConfigError naming the group."""
     optim = yaml.safe_load((CONFIGS / "optim" / "default.yaml").read_text())
     assert optim["effect_contact"] == {"double_support_extension": 0.0, "extension_points": "last",
-                                       "heel_stance_fraction": 1.0}
+                                       "heel_stance_fraction": 1.0, "stance_shortening": [0.0],
+                                       "stance_side": "right"}
     on, prints, times, foot = _schedule()
 
     class _Contact:

@@ -35,6 +35,9 @@ comfort_weight: 0.0       # (N m)^2 per rad^2 (m^2) outside a coordinate's comfo
 comfort_fraction: 0.8     # the comfort band: this central fraction of each rotational coordinate's range
 comfort_bands: {}         # explicit bands replacing it, degrees (m for translations), e.g.
                           # +optim.comfort_bands.lumbar_extension=[-30,10]
+comfort_bands_about_mean: {}  # bands about the reference motion's mean over its frames: coordinate -> X, the
+                          # band [mean - X, mean + X] (degrees, m for translations; cut to the range), e.g.
+                          # +optim.comfort_bands_about_mean.lumbar_extension=15 (a coordinate takes one band)
 lbfgs_max_step: 0.1       # L-BFGS: the largest change of any variable in one iteration (rad of a B-spline
                           # coefficient; translations in units of translation_scale m, the duration relative)
 progress: true
@@ -52,6 +55,11 @@ effect_contact:           # the contact schedule of the conversions after an eff
                                   # lift-off is delayed by the extension (heels and metatarsals too)
   heel_stance_fraction: 1.0       # the heel points leave the ground after this fraction of each stance of
                                   # their foot (toe support on a steep ascent; 0: forefoot only; 1: as captured)
+  stance_shortening: [0.0]        # s: candidate shortenings of stance_side's stances (half at each end, the other
+                                  # foot covering: its stances grow as much, double supports and cadence kept); with
+                                  # several, the effect is converted on each schedule and the lowest objective among
+                                  # the feasible ones is kept (a limp: less time on the weak leg), all in report.json
+  stance_side: right
 # overrides for the conversion after an effect and for each fatigue repetition (null: as above;
 # any other setting with a +, e.g. +optim.effect.tracking_weight=1)
 effect:

@@ -12,7 +12,7 @@ from collections.abc import Mapping, Sequence
 
 from ..errors import ConfigError
 
-__all__ = ["BANDS", "EXPERIMENT_BANDS", "EXPERIMENT_KIND", "check_bands"]
+__all__ = ["BANDS", "EXPERIMENT_BANDS", "EXPERIMENT_KIND", "FEASIBLE", "check_bands", "is_feasible"]
 
 _SIDES = ("r", "l")                 # OpenSim's side suffixes: right, left
 
@@ -36,6 +36,16 @@ BANDS: dict[str, dict[str, tuple[list[float], str]]] = {
 
 
 # ---- the issue's "done when" bands of the paper experiments ------------------------------------------
+# feasible: τ_ext RMS and balance RMS (N·m) at most, ZMP-inside share of the frames at least
+FEASIBLE = {"tau_ext_rms": 1.0, "balance_rms": 1.0, "zmp_inside_fraction": 0.99}
+
+
+def is_feasible(report: Mapping) -> bool:
+    """A conversion's report (``tau_ext_rms``, ``balance_rms``, ``zmp_inside_fraction``) within :data:`FEASIBLE`."""
+    return (report["tau_ext_rms"] <= FEASIBLE["tau_ext_rms"] and report["balance_rms"] <= FEASIBLE["balance_rms"]
+            and report["zmp_inside_fraction"] >= FEASIBLE["zmp_inside_fraction"])
+
+
 EXPERIMENT_KIND = {"slope30": "uphill", "limp": "walk", "spring_kick": "kick", "fatigue_kick": "kick"}
 EXPERIMENT_BANDS = {
     "slope30": "lumbar extension within 20 deg of its captured mean; torso within 45 deg of vertical; "

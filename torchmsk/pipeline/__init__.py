@@ -110,7 +110,9 @@ def _run(config: RunConfig, run_dir: Path, ckpt: Checkpoint) -> dict:
             final = reps.final
             report["fatigue"] = [{k: v for k, v in r.items() if k != "fatigue"} for r in reps.rows]
         else:
-            final = stages.effect(base, retargeted, body, env, config.optim, ckpt)
+            final, search = stages.effect(base, retargeted, body, env, config.optim, ckpt)
+            if search:
+                report["stance_search"] = search
         report["effect"] = stages.report_of(final)
         report["effect_metrics"] = stages.effect_metrics(effects, Outcome(retargeted, base.body, base.world),
                                                          Outcome(final, body, env))

@@ -84,6 +84,8 @@ class MotionConfig:
     end: float | None                        # s
     fps: float | None = field(metadata={"gt": 0.0})
     lowpass: float | None = field(metadata={"gt": 0.0})     # Hz
+    # the trial's force plates (an OpenSim ExternalLoads .xml naming its GRF .mot): contact from them
+    external_loads: str | None
     # what the motion is (which naturalness measures and literature bands report.json gets)
     kind: str | None = field(metadata={"choices": ("walk", "kick", None), "hash": False})
 
@@ -108,8 +110,19 @@ class ContactConfig:
     margin: float = field(metadata={"ge": 0.0})              # m
     height_threshold: float = field(metadata={"gt": 0.0})    # m
     speed_threshold: float = field(metadata={"gt": 0.0})     # m/s
+    force_threshold: float = field(metadata={"gt": 0.0})     # N: a foot is down on its plate (motion.external_loads)
     ground_height: float | None = field(metadata={"parse": _ground_height})   # None: auto
     points: tuple[ContactPointConfig, ...] | None   # None: the model's Delp-style feet
+
+
+def _shortenings(value, key: str) -> tuple[float, ...]:
+    """A non-empty list of distinct stance shortenings (s, each >= 0)."""
+    if isinstance(value, (str, bytes)) or not isinstance(value, (list, tuple)) or not value:
+        raise ConfigError(f"{key}={_show(value)}: must be a non-empty list of seconds, e.g. [0, 0.03]")
+    out = tuple(_number(v, f"{key}[{i}]", float, {"ge": 0.0}) for i, v in enumerate(value))
+    if len(set(out)) != len(out):
+        raise ConfigError(f"{key}={_show(value)}: candidates must be distinct")
+    return out
 
 
 @dataclass(frozen=True)
@@ -117,10 +130,13 @@ class EffectContactConfig:
     double_support_extension: float = field(metadata={"ge": 0.0})   # s
     extension_points: str = field(metadata={"choices": ("last", "all")})
     heel_stance_fraction: float = field(metadata={"ge": 0.0, "le": 1.0})
+    stance_shortening: tuple[float, ...] = field(metadata={"parse": _shortenings})   # s: candidates
+    stance_side: str = field(metadata={"choices": ("right", "left")})
 
     @property
     def identity(self) -> bool:
-        return self.double_support_extension == 0.0 and self.heel_stance_fraction == 1.0
+        return (self.double_support_extension == 0.0 and self.heel_stance_fraction == 1.0
+                and self.stance_shortening == (0.0,))
 
 
 @dataclass(frozen=True)

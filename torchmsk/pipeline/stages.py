@@ -12,8 +12,10 @@ from dataclasses import dataclass
 import torch
 
 from ..dynamics.contact import extend_stance, limit_heel_stance
+from ..dynamics.schedule import shorten_stance
 from ..dynamics.tool import PreparedMotion
 from ..effects import Body, Fatigue, Outcome, World, blend
+from ..metrics.bands import is_feasible
 from ..optim.converter import Conversion, ConvertSettings
 from ..optim.trajectory import BSplineTrajectory
 from .checkpoint import Checkpoint, Task, evaluate
@@ -23,6 +25,7 @@ from .problem import Problem, ground_velocity
 __all__ = ["convert", "retarget", "effect", "repetitions", "effect_contact", "static_optimization_of",
            "effect_metrics", "kick_metrics", "summary", "report_of", "Repetitions"]
 
+_SIDE = {"right": 0, "left": 1}
 log = logging.getLogger("torchmsk.convert")
 
 
@@ -67,44 +70,78 @@ def retarget(problem: Problem, optim: OptimConfig, world: World, ckpt: Checkpoin
     return task, conv
 
 
-def effect_contact(problem: Problem, cfg: EffectContactConfig, footprints: torch.Tensor
-                   ) -> tuple[torch.Tensor, torch.Tensor]:
+def effect_contact(problem: Problem, cfg: EffectContactConfig, footprints: torch.Tensor,
+                   shortening: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
     """The contact schedule ``(T, K)`` and footprints ``(T, K, 3)`` of the conversions after an
     effect (``optim.effect_contact``; at its defaults: the captured schedule and ``footprints``).
     ``double_support_extension`` (s) keeps the trailing foot's last contact points on the ground
     that much longer after each captured lift-off (a steep ascent is walked with a longer double
     support; with ``extension_points: all`` every point's lift-off is delayed so);
     ``heel_stance_fraction`` (0..1) lifts the heel points after that fraction of each stance (toe
-    support; 0: forefoot only)."""
+    support; 0: forefoot only); ``shortening`` (s, one of ``stance_shortening``) shortens
+    ``stance_side``'s stances, the other foot covering (:func:`~torchmsk.dynamics.schedule.shorten_stance`)."""
     if cfg.identity:
         return problem.phases, footprints
     foot = problem.contact.foot
     phases = limit_heel_stance(problem.phases, problem.contact.names, foot, cfg.heel_stance_fraction)
     phases, footprints = extend_stance(phases, footprints, problem.times, foot, cfg.double_support_extension,
                                        ground_velocity(problem.contact), points=cfg.extension_points)
+    phases, footprints = shorten_stance(phases, footprints, problem.times, foot, _SIDE[cfg.stance_side],
+                                        shortening, ground_velocity(problem.contact))
 
     def double(p):
         return int((p[:, foot == 0].any(-1) & p[:, foot == 1].any(-1)).sum())
+
+    def stance(p, f):
+        return int(p[:, foot == f].any(-1).sum())
     log.info("effect contact schedule: double support %d -> %d frames (trailing toes held %.3g s longer), "
-             "stance points %d -> %d (heels down for %.3g of each stance)", double(problem.phases),
-             double(phases), cfg.double_support_extension, int(problem.phases.sum()), int(phases.sum()),
-             cfg.heel_stance_fraction)
+             "stance points %d -> %d (heels down for %.3g of each stance), stance frames right %d -> %d, "
+             "left %d -> %d (%s stances %.3g s shorter)", double(problem.phases), double(phases),
+             cfg.double_support_extension, int(problem.phases.sum()), int(phases.sum()), cfg.heel_stance_fraction,
+             stance(problem.phases, 0), stance(phases, 0), stance(problem.phases, 1), stance(phases, 1),
+             cfg.stance_side, shortening)
     return phases, footprints
 
 
 def effect(base: Task, retargeted: Conversion, body: Body, world: World, optim: OptimConfig,
-           ckpt: Checkpoint) -> Conversion:
+           ckpt: Checkpoint) -> tuple[Conversion, list[dict]]:
     """(3) The retargeted motion converted for the effect's ``body`` and ``world``, tracking it
     and keeping its footprints (or ``optim.effect_contact``'s schedule). With
     ``optim.effect_stages`` = n > 1 the effect is applied by continuation: converted at 1/n,
     2/n, ... of its strength (gravity turned, strengths and loads blended), each stage starting
     from the previous one — a strong effect (a 30° slope) from a motion made for none. The result
-    reports J from the retargeted motion in the full effect, and the stages' iterations and time."""
+    reports J from the retargeted motion in the full effect, and the stages' iterations and time.
+
+    With several ``optim.effect_contact.stance_shortening`` candidates the effect is converted on
+    each candidate's schedule and the feasible one with the lowest objective is kept (none
+    feasible: the lowest objective); returns (that conversion, one row per candidate — empty with
+    a single candidate)."""
+    candidates = optim.effect_contact.stance_shortening
+    if len(candidates) == 1:
+        return _effect_on_schedule(base, retargeted, body, world, optim, ckpt, candidates[0], "effect"), []
+    rows, results = [], []
+    for c, shortening in enumerate(candidates):
+        final = _effect_on_schedule(base, retargeted, body, world, optim, ckpt, shortening, f"effect_stance_{c}")
+        row = report_of(final)
+        rows.append({"stance_shortening_s": shortening, "feasible": is_feasible(row), **row})
+        results.append(final)
+        log.info("stance shortening %.3g s: %s", shortening, summary(final))
+    best = min(range(len(rows)), key=lambda c: (not rows[c]["feasible"], rows[c]["objective_final"]))
+    for c, row in enumerate(rows):
+        row["chosen"] = c == best
+    log.info("effect: the schedule with the %s stance %.3g s shorter (objective %.4g)",
+             optim.effect_contact.stance_side, candidates[best], rows[best]["objective_final"])
+    return results[best], rows
+
+
+def _effect_on_schedule(base: Task, retargeted: Conversion, body: Body, world: World, optim: OptimConfig,
+                        ckpt: Checkpoint, shortening: float, name: str) -> Conversion:
+    """:func:`effect` on one contact schedule (``shortening``); checkpoints under ``name``."""
     s = optim.effect
     problem = base.problem
     q_ref = retargeted.q.detach()
     phases, foot = effect_contact(problem, optim.effect_contact,
-                                  problem.contact.positions(retargeted.terms.kin).detach())
+                                  problem.contact.positions(retargeted.terms.kin).detach(), shortening)
     full = Task(problem, body, world, q_ref, phases, foot, optim.knot_spacing)
     start = evaluate(full, s, copy.deepcopy(retargeted.trajectory))
     traj, wall, iterations, history = retargeted.trajectory, start.wall_s, 0, []
@@ -114,7 +151,7 @@ def effect(base: Task, retargeted: Conversion, body: Body, world: World, optim: 
         muscles = copy.deepcopy(body.muscles)
         muscles.strength.copy_(strength)
         task = dataclasses.replace(full, body=Body(body.model, muscles), world=w)
-        final = convert(task, s, ckpt, "effect" if n == 1 else f"effect_stage_{k}", trajectory=traj)
+        final = convert(task, s, ckpt, name if n == 1 else f"{name}_stage_{k}", trajectory=traj)
         wall, iterations, history = wall + final.wall_s, iterations + final.iterations, history + final.history
         if k < n:
             log.info("effect stage %d/%d: %s", k, n, summary(final))

@@ -1,0 +1,60 @@
+"""dynamics.schedule.shorten_stance on a hand-built walk schedule whose retimed phases and
+footprints are known frame by frame."""
+import numpy as np
+import pytest
+import torch
+
+from torchmsk.dynamics.schedule import shorten_stance
+from torchmsk.errors import ConfigError
+
+T = 200
+TIMES = np.arange(T) * 0.01
+FOOT = torch.tensor([0, 1])                       # one point on the right foot, one on the left
+V = torch.tensor([-1.0, 0.0, 0.0], dtype=torch.float64)   # a treadmill belt
+
+
+def walk():
+    on = torch.zeros(T, 2, dtype=torch.bool)
+    on[20:82, 0] = on[120:182, 0] = True          # right stances (stride 1 s)
+    on[0:32, 1] = on[70:132, 1] = True            # left stances: double supports 20-32, 70-82, 120-132
+    prints = torch.randn(T, 2, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    return on, prints
+
+
+def frames(col):
+    return [k for k in range(T) if col[k]]
+
+
+def test_stance_shortened_half_at_each_end_other_foot_covering():
+    on, prints = walk()
+    new, newp = shorten_stance(on, prints, TIMES, FOOT, side=0, shortening=0.04, ground_velocity=V)
+    assert frames(new[:, 0]) == list(range(22, 80)) + list(range(122, 180))
+    assert frames(new[:, 1]) == list(range(0, 34)) + list(range(68, 134))
+    # the left point held where it was at its lift-off / landing, moving with the belt
+    for k, src in ((32, 31), (33, 31), (68, 70), (69, 70), (132, 131), (133, 131)):
+        assert torch.allclose(newp[k, 1], prints[src, 1] + (TIMES[k] - TIMES[src]) * V)
+    untouched = torch.ones(T, dtype=torch.bool)
+    untouched[[32, 33, 68, 69, 132, 133]] = False
+    assert torch.equal(newp[untouched], prints[untouched])
+    # whole stances 62 / 62 frames -> 58 / 66: the stance-time difference grows by 2 x 0.04 s
+    assert int(new[20:100, 0].sum()) == 58 and int(new[50:150, 1].sum()) == 66
+    assert torch.equal(on, walk()[0])             # inputs are not modified
+
+
+def test_window_edges_keep_their_ends_and_zero_is_identity():
+    on, prints = walk()
+    new, _ = shorten_stance(on, prints, TIMES, FOOT, side=1, shortening=0.02)
+    assert frames(new[:, 1]) == list(range(0, 31)) + list(range(71, 131))   # the first stance starts at 0
+    assert frames(new[:, 0]) == list(range(19, 83)) + list(range(119, 182))  # the right covers both ends
+    same, samep = shorten_stance(on, prints, TIMES, FOOT, side=0, shortening=0.0)
+    assert torch.equal(same, on) and torch.equal(samep, prints)
+
+
+def test_refusals():
+    on, prints = walk()
+    with pytest.raises(ConfigError, match="right foot's stance at 0.200–0.810 s"):
+        shorten_stance(on, prints, TIMES, FOOT, side=0, shortening=0.7)
+    with pytest.raises(ConfigError, match=">= 0"):
+        shorten_stance(on, prints, TIMES, FOOT, side=0, shortening=-0.01)
+    with pytest.raises(ConfigError, match="side"):
+        shorten_stance(on, prints, TIMES, FOOT, side=2, shortening=0.01)
