@@ -35,6 +35,7 @@ from dataclasses import dataclass, field
 
 import torch
 
+from ..dynamics.rnea import coupled_derivatives
 from ..errors import ConfigError
 from .converter_terms import TORSO_BODIES, ConverterTerms, _rotation_between
 from .feasibility import PULL_LEVER, Feasibility, FeasibilityTerms, feasibility_metrics
@@ -220,8 +221,10 @@ class MotionConverter(ConverterTerms):
         return math.sqrt(self.settings.time_weight) * (traj.tf - tf_ref) / (tf_ref - traj.t0)
 
     def objective(self, traj: BSplineTrajectory, q_ref, contact, footprints, tf_ref, qdd_ref=None):
-        """The objective and J (eq. 11); returns (total, J, terms, q, qd, qdd, times)."""
-        q, qd, qdd = traj()
+        """The objective and J (eq. 11); returns (total, J, terms, q, qd, qdd, times), with q, q̇, q̈
+        of the coupled coordinates following their couplers (the spline's own values for them are
+        no variables: no residual depends on them, so no optimiser moves them)."""
+        q, qd, qdd = coupled_derivatives(self.feasibility.model, *traj())
         rho, terms = self.residuals(q, qd, qdd, q_ref, contact, footprints, qdd_ref)
         times = traj.times()
         w = self._frame_weights(times)
