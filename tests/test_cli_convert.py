@@ -134,8 +134,9 @@ SCRIPT_OVERRIDES = {
                 "optim.effect_contact.double_support_extension=0.1", "optim.effect_contact.extension_points=all",
                 "+optim.effect.friction_coefficient=1.0", "+optim.effect.lean_weight=1000",
                 "+optim.effect.lean_start_steps=100",
-                # since 2026-12-18: the naturalness terms (trunk against gravity, a lumbar comfort band)
-                "+optim.comfort_bands.lumbar_extension=[-45,15]", "+optim.effect.trunk_weight=3000",
+                # since 2026-12-18: the naturalness terms (trunk against gravity, a lumbar comfort band
+                # about the reference's mean; [-45, 15] degrees until the band about the mean existed)
+                "+optim.comfort_bands_about_mean.lumbar_extension=15", "+optim.effect.trunk_weight=3000",
                 "+optim.effect.comfort_weight=10000"],
     "spring_kick": [*_KICK, "effect=spring", "effect.stiffness=100", "optim.effect_stages=8",  # 4 until 2026-12-18
                     "optim.paths=polynomial", *_LONG],

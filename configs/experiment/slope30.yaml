@@ -9,7 +9,10 @@
 # and, before each stage, a kinematic leaning start. Exact muscle paths: the lean takes the trunk
 # and ankles outside the range the polynomial paths are fitted to (there they report the converted
 # walk feasible, the exact paths then give τ_ext RMS 10.8 N·m at 21°). Without the trunk and
-# comfort terms the trunk folds (lumbar extension to −90°, the torso 92° from vertical).
+# comfort terms the trunk folds (lumbar extension to −90°, the torso 92° from vertical). The lumbar
+# comfort band is about the reference walk's mean (captured −18.6°): ± 15°, inside the issue's ± 20°
+# naturalness band with a margin for the soft penalty (lumbar flexion–extension has ~50° of range in all;
+# the captured walk sways 3.4°); the forward lean then comes from the pelvis and hips, not the spine.
 defaults:
   - override /effect: slope
 
@@ -21,8 +24,8 @@ optim:
   effect_contact:
     double_support_extension: 0.1
     extension_points: all
-  comfort_bands:               # deg: lumbar flexion–extension kept within about 50° of motion
-    lumbar_extension: [-45, 15]
+  comfort_bands_about_mean:    # deg: lumbar extension kept within 15° of the reference walk's mean
+    lumbar_extension: 15
   effect:
     friction_coefficient: 1.0
     lean_weight: 1000

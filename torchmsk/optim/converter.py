@@ -82,21 +82,30 @@ class ConvertSettings:
     comfort_fraction: float = field(metadata={"gt": 0.0, "le": 1.0})  # the band: this central fraction of the range
     comfort_bands: dict                                    # coordinate -> [lo, hi] in degrees (m for translations):
                                         # explicit bands, replacing the fraction's for those coordinates
+    comfort_bands_about_mean: dict                         # coordinate -> X in degrees (m for translations): the band
+                                        # [mean − X, mean + X] about the reference motion's mean (replacing the fraction's)
     lbfgs_max_step: float = field(metadata={"gt": 0.0})    # L-BFGS: largest change of any variable per iteration
                                         # (rad; translations in rad × translation_scale m, the duration relative)
     progress: bool = field(metadata={"hash": False})
 
     def validate(self, key: str) -> None:
-        """The explicit comfort bands: finite ``[lo, hi]`` pairs with lo < hi (names are checked
-        against the model by :class:`MotionConverter`)."""
+        """The explicit comfort bands: finite ``[lo, hi]`` pairs with lo < hi; the bands about the
+        reference's mean: finite half-widths > 0, each coordinate given one band only (names are
+        checked against the model by :class:`MotionConverter`)."""
+        def number(v):
+            return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
         for name, band in self.comfort_bands.items():
             where = f"{key}.comfort_bands.{name}"
-            ok = (isinstance(band, (list, tuple)) and len(band) == 2
-                  and all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in band))
-            if not ok:
+            if not (isinstance(band, (list, tuple)) and len(band) == 2 and all(number(v) for v in band)):
                 raise ConfigError(f"{where}={band!r}: must be two finite numbers [lo, hi]")
             if not band[0] < band[1]:
                 raise ConfigError(f"{where}={list(band)}: lo must be below hi")
+        for name, half in self.comfort_bands_about_mean.items():
+            where = f"{key}.comfort_bands_about_mean.{name}"
+            if not (number(half) and half > 0):
+                raise ConfigError(f"{where}={half!r}: must be a finite half-width > 0 (degrees; m for a translation)")
+            if name in self.comfort_bands:
+                raise ConfigError(f"{where}: {name} also has an explicit band ({key}.comfort_bands.{name}); give one")
 
 
 # (N·m)²: the feasibility QP's Tikhonov term ½ ε Σ (f/F0)² while effort is optimised. It makes the
@@ -204,7 +213,8 @@ class MotionConverter(ConverterTerms):
         if s.trunk_weight > 0:
             cols.append(math.sqrt(s.trunk_weight) * self.trunk_offset(kin, q_ref))
         if s.comfort_weight > 0:
-            out = torch.relu(q - self._comfort_hi) + torch.relu(self._comfort_lo - q)
+            lo, hi = self.comfort_limits(q_ref)
+            out = torch.relu(q - hi) + torch.relu(lo - q)
             cols.append(math.sqrt(s.comfort_weight) * out[:, self._free])
         return cols
 

@@ -22,28 +22,49 @@ TORSO_BODIES = ("torso", "thorax", "trunk")   # the trunk body, by name (as torc
 
 
 class ConverterTerms:
-    def comfort_band(self) -> tuple[torch.Tensor, torch.Tensor]:
+    def comfort_band(self, q_ref: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Each coordinate's comfort band ``(n_q,), (n_q,)``: the central ``comfort_fraction`` of
         a rotational coordinate's range (translations: none), or its explicit ``comfort_bands``
         entry (degrees for rotations, m for translations), which must lie inside the range (the
-        hard limits ``limit_weight`` holds)."""
+        hard limits ``limit_weight`` holds), or its ``comfort_bands_about_mean`` entry X: the
+        reference motion ``q_ref (T, n_q)``'s mean over its frames ± X, cut to the range (without
+        ``q_ref`` those coordinates keep the fraction's band; their names are checked either way)."""
         s, m = self.settings, self.feasibility.model
         mid, half = 0.5 * (m.range_hi + m.range_lo), 0.5 * s.comfort_fraction * (m.range_hi - m.range_lo)
         inf = torch.full_like(mid, math.inf)
         rot = self._rot.to(mid.device)
         lo, hi = torch.where(rot, mid - half, -inf), torch.where(rot, mid + half, inf)
-        for name, (a, b) in s.comfort_bands.items():
+
+        def index(key, name):
             k = m.coordinate_index.get(name)
             if k is None:
-                raise ConfigError(f"optim.comfort_bands.{name}: the model has no such coordinate")
-            scale = math.pi / 180.0 if self._rot[k] else 1.0
+                raise ConfigError(f"optim.{key}.{name}: the model has no such coordinate")
+            return k, (math.pi / 180.0 if self._rot[k] else 1.0)
+        for name, (a, b) in s.comfort_bands.items():
+            k, scale = index("comfort_bands", name)
             a, b = a * scale, b * scale
             if a < float(m.range_lo[k]) or b > float(m.range_hi[k]):
                 unit, f = ("deg", 180.0 / math.pi) if self._rot[k] else ("m", 1.0)
                 raise ConfigError(f"optim.comfort_bands.{name}=[{a * f:g}, {b * f:g}]: must lie inside the coordinate's "
                                   f"range [{float(m.range_lo[k]) * f:g}, {float(m.range_hi[k]) * f:g}] {unit}")
             lo[k], hi[k] = a, b
+        for name, x in s.comfort_bands_about_mean.items():
+            k, scale = index("comfort_bands_about_mean", name)
+            if q_ref is not None:
+                mean = q_ref[..., k].detach().mean().to(lo)
+                lo[k] = torch.clamp(mean - x * scale, m.range_lo[k], m.range_hi[k])
+                hi[k] = torch.clamp(mean + x * scale, m.range_lo[k], m.range_hi[k])
         return lo, hi
+
+    def comfort_limits(self, q_ref: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`comfort_band` for the reference ``q_ref (T, n_q)`` (kept while the same
+        ``q_ref`` comes back; without ``comfort_bands_about_mean`` the construction's bands)."""
+        if not self.settings.comfort_bands_about_mean:
+            return self._comfort_lo, self._comfort_hi
+        cached = getattr(self, "_comfort_reference", None)
+        if cached is None or cached[0] is not q_ref:
+            self._comfort_reference = cached = (q_ref, *self.comfort_band(q_ref))
+        return cached[1], cached[2]
 
     def torso_up(self, kin) -> torch.Tensor:
         """The torso body's long (y) axis in ground ``(T, 3)``, turned by the rotation that takes
