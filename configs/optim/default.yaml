@@ -35,6 +35,9 @@ comfort_weight: 0.0       # (N m)^2 per rad^2 (m^2) outside a coordinate's comfo
 comfort_fraction: 0.8     # the comfort band: this central fraction of each rotational coordinate's range
 comfort_bands: {}         # explicit bands replacing it, degrees (m for translations), e.g.
                           # +optim.comfort_bands.lumbar_extension=[-30,10]
+comfort_bands_about_mean: {}  # bands about the reference motion's mean over its frames: coordinate -> X, the
+                          # band [mean - X, mean + X] (degrees, m for translations; cut to the range), e.g.
+                          # +optim.comfort_bands_about_mean.lumbar_extension=15 (a coordinate takes one band)
 lbfgs_max_step: 0.1       # L-BFGS: the largest change of any variable in one iteration (rad of a B-spline
                           # coefficient; translations in units of translation_scale m, the duration relative)
 progress: true
