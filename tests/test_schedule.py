@@ -58,3 +58,45 @@ def test_refusals():
         shorten_stance(on, prints, TIMES, FOOT, side=0, shortening=-0.01)
     with pytest.raises(ConfigError, match="side"):
         shorten_stance(on, prints, TIMES, FOOT, side=2, shortening=0.01)
+
+
+# ---- through the pipeline: the retimed schedule is the one converted and written ----------------
+WINDOW = {"motion": {"start": 0.55, "end": 1.5}, "threads": 1}   # a whole right stance, 0.63-1.38 s
+QUICK = {"lm_steps": 1, "progress": False, "effect": {"lm_steps": 1}}
+
+
+def _stances(contact, foot, side):
+    return int(contact[:, foot == side].any(-1).sum())
+
+
+def test_the_pipeline_converts_on_the_retimed_schedule_and_keeps_the_best(data_root, tmp_path):
+    """With one candidate the conversion's schedule (ground.json) is shorten_stance of the captured
+    one; with two, both are converted, their rows reported, and the kept conversion is the
+    feasible one with the lowest objective (none feasible: the lowest)."""
+    import json
+    import os
+
+    from torchmsk import pipeline
+    os.environ["TORCHMSK_DATA"] = str(data_root)
+    problem = pipeline.load_problem(WINDOW)
+    foot = problem.contact.foot
+    effect = {"name": "injury", "strength": 0.2, "side": "right"}
+    contact = {"stance_shortening": [0.04], "stance_side": "right"}
+    pipeline.run({**WINDOW, "effect": effect, "optim": {**QUICK, "effect_contact": contact}}, tmp_path / "one")
+    written = torch.tensor(json.loads((tmp_path / "one" / "ground.json").read_text())["contact"], dtype=torch.bool)
+    expected, _ = shorten_stance(problem.phases, problem.footprints, problem.times, foot, 0, 0.04,
+                                 pipeline.ground_velocity(problem.contact))
+    assert torch.equal(written, expected) and not torch.equal(expected, problem.phases.bool())
+    assert _stances(written, foot, 0) < _stances(problem.phases, foot, 0)
+
+    contact["stance_shortening"] = [0.0, 0.04]
+    report = pipeline.run({**WINDOW, "effect": effect, "optim": {**QUICK, "effect_contact": contact}},
+                          tmp_path / "two")
+    rows = report["stance_search"]
+    assert [r["stance_shortening_s"] for r in rows] == [0.0, 0.04]
+    best = min(rows, key=lambda r: (not (r["tau_ext_rms"] <= 1 and r["balance_rms"] <= 1
+                                         and r["zmp_inside_fraction"] >= 0.99), r["objective_final"]))
+    assert [r["chosen"] for r in rows] == [r is best for r in rows]
+    assert report["effect"]["objective_final"] == best["objective_final"]
+    written = torch.tensor(json.loads((tmp_path / "two" / "ground.json").read_text())["contact"], dtype=torch.bool)
+    assert torch.equal(written, expected if best["stance_shortening_s"] else problem.phases.bool())
