@@ -16,6 +16,7 @@ contact:
   margin: 0.02            # m: the ZMP is kept this far inside the support polygon
   height_threshold: 0.04  # m above the ground (fitted to the motion's lowest contact points)
   speed_threshold: 0.6    # m/s relative to the ground (a treadmill's belt speed is estimated)
+  force_threshold: 20.0   # N: with motion.external_loads (force plates) a foot is down where its plate pushes more
   ground_height: auto     # auto | a number (m along the ground normal)
   points: null            # null: the model's Delp-style feet (calcn/toes); or [{body, location: [x, y, z], foot: right|left}]
 

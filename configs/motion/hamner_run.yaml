@@ -15,4 +15,5 @@ start: 1.75               # s: from before one foot strike (1.78 s in the force 
 end: 2.5
 fps: null
 lowpass: 12.0             # Hz: a run is faster than a walk
+external_loads: opensim-models/Pipelines/Hamner/External_Loads.xml   # contact from the force plates
 kind: null                # no literature bands for running in torchmsk.metrics.naturalness

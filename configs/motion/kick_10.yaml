@@ -12,4 +12,5 @@ start: 4.80               # s
 end: 5.6
 fps: 60
 lowpass: 12.0             # Hz: a kick is faster than a walk
+external_loads: null
 kind: kick                # walk | kick | null: the naturalness measures and literature bands in report.json

@@ -13,4 +13,5 @@ start: null               # s (null: the IK setup's <time_range>, the whole 0-2.
 end: null
 fps: null
 lowpass: 6.0              # Hz: the IK coordinates low-pass filtered (OpenSim's zero-lag filter)
+external_loads: null
 kind: walk

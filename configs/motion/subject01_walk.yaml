@@ -9,4 +9,5 @@ start: 0.5                # s
 end: 2.5                  # s
 fps: null                 # resample to this rate (null: keep the file's)
 lowpass: 6.0              # Hz: OpenSim's zero-lag low-pass of the captured coordinates (null: none)
+external_loads: null      # or the trial's force plates (an OpenSim ExternalLoads .xml): contact from them (see hamner_run)
 kind: walk                # walk | kick | null: the naturalness measures and literature bands in report.json

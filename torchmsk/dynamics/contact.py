@@ -290,6 +290,7 @@ class GroundContact(nn.Module):
             if c.foot not in ("right", "left"):
                 raise ConfigError(f"contact point {c.name!r}: foot must be 'right' or 'left'")
         self.names = [c.name for c in points]
+        self.body_names = list(model.body_names)
         self.register_buffer("body", torch.tensor([model.body_index[c.body] for c in points]))
         self.register_buffer("local", torch.tensor([c.location for c in points], dtype=torch.float64))
         self.register_buffer("foot", torch.tensor([0 if c.foot == "right" else 1 for c in points]))
@@ -337,13 +338,20 @@ class GroundContact(nn.Module):
         h = self.plane.height(x)
         low = h < self.height_threshold
         v = self._velocity(x, times)
-        belt = self.ground_velocity
-        if belt is None:  # "auto": the median velocity of low points (a treadmill's belt)
-            belt = v[low].median(0).values if low.any() else v.new_zeros(3)
-            belt = belt - (belt @ self.plane.normal) * self.plane.normal
-            self.estimated_ground_velocity = belt
+        belt = self._ground_velocity(v, low)
         on = low & ((v - belt).norm(dim=-1) < self.speed_threshold)
         return _fill_short_gaps(on, low, np.asarray(times, float), min_gap)
+
+    def _ground_velocity(self, v: torch.Tensor, down: torch.Tensor) -> torch.Tensor:
+        """The given ground velocity, or (None: "auto") the median velocity ``(3,)`` of the points
+        ``down (T, K)`` (their velocities ``v (T, K, 3)``) along the plane — a treadmill's belt —
+        kept as ``estimated_ground_velocity``."""
+        if self.ground_velocity is not None:
+            return self.ground_velocity
+        belt = v[down].median(0).values if down.any() else v.new_zeros(3)
+        belt = belt - (belt @ self.plane.normal) * self.plane.normal
+        self.estimated_ground_velocity = belt
+        return belt
 
     @staticmethod
     def _velocity(x: torch.Tensor, times) -> torch.Tensor:
@@ -352,21 +360,46 @@ class GroundContact(nn.Module):
             return torch.zeros_like(x)
         return torch.gradient(x, spacing=(t,), dim=0)[0]
 
-    def phases_from_loads(self, x: torch.Tensor, loads: BodyLoads, threshold: float = 20.0) -> torch.Tensor:
-        """Contact of each point where the measured load on its foot pushes with more than
-        ``threshold`` newtons along the plane normal: ``(..., K)`` bool."""
-        push = loads.force @ self.plane.normal                                # (..., n_loads)
-        foot_of_load = torch.full((len(loads.body),), -1, dtype=torch.long, device=x.device)
-        for i, b in enumerate(loads.body.tolist()):
+    def phases_from_loads(self, x: torch.Tensor, loads: BodyLoads, threshold: float = 20.0, times=None
+                          ) -> torch.Tensor:
+        """Contact from measured loads (force plates; the standard rule of biomechanics): a foot is
+        down where the loads on its bodies push with more than ``threshold`` newtons along the
+        plane normal. Its points down are its lowest — those less than ``height_threshold`` above
+        the foot's lowest point, the heel at a heel strike, the forefoot at push-off — and any
+        less than ``height_threshold`` above the ground; the lowest are down even where a model
+        that is not the subject's size holds the whole foot above the fitted ground. The ground
+        velocity (``ground_velocity`` None: "auto", as :meth:`phases_from_motion` estimates it)
+        is then the median velocity of the points down, over ``times (T,)`` (for ``x (T, K, 3)``).
+
+        Args:
+            x: ``(..., K, 3)`` contact points; loads: measured :class:`BodyLoads` with force
+                ``(..., n_loads, 3)``, each on a body that carries contact points; threshold: N (> 0).
+        Returns:
+            ``(..., K)`` bool. Raises ConfigError for a load on a body without contact points.
+        """
+        if not threshold > 0:
+            raise ConfigError(f"contact.force_threshold must be > 0 N, got {threshold}")
+        x = x.detach()
+        push = loads.force.detach() @ self.plane.normal                       # (..., n_loads)
+        feet = []
+        for b in loads.body.tolist():
             hit = (self.body == b).nonzero()
-            if len(hit):
-                foot_of_load[i] = self.foot[hit[0, 0]]
-        on = torch.zeros(push.shape[:-1] + (2,), dtype=torch.bool, device=x.device)
-        for f in (0, 1):
-            sel = foot_of_load == f
-            if sel.any():
-                on[..., f] = (push[..., sel] > threshold).any(-1)
-        return on[..., self.foot] & (self.plane.height(x) < 2 * self.height_threshold)
+            if not len(hit):
+                on_bodies = sorted({self.body_names[i] for i in self.body.tolist()})
+                raise ConfigError(f"a measured load acts on body {self.body_names[b]!r}, which carries no "
+                                  f"contact points (they are on {', '.join(on_bodies)}): apply the ground "
+                                  f"reactions to a foot body, or add its points in contact.points")
+            feet.append(int(self.foot[hit[0, 0]]))
+        feet = torch.tensor(feet, device=x.device)
+        loaded = torch.stack([(push[..., feet == f] > threshold).any(-1) for f in (0, 1)], -1)  # (..., 2)
+        h = self.plane.height(x)                                              # (..., K)
+        own = self.foot == torch.arange(2, device=x.device)[:, None]         # (2, K)
+        lowest = torch.where(own, h[..., None, :], torch.full_like(h[..., None, :], math.inf)).amin(-1)
+        down = loaded[..., self.foot] & ((h < self.height_threshold)
+                                         | (h - lowest[..., self.foot] < self.height_threshold))
+        if times is not None:
+            self._ground_velocity(self._velocity(x, times), down)
+        return down
 
     def balance(self, kin, force: torch.Tensor, moment: torch.Tensor, contact: torch.Tensor,
                 com: torch.Tensor, gravity: torch.Tensor, eps: float = 1e-3) -> Balance:

@@ -84,6 +84,8 @@ class MotionConfig:
     end: float | None                        # s
     fps: float | None = field(metadata={"gt": 0.0})
     lowpass: float | None = field(metadata={"gt": 0.0})     # Hz
+    # the trial's force plates (an OpenSim ExternalLoads .xml naming its GRF .mot): contact from them
+    external_loads: str | None
     # what the motion is (which naturalness measures and literature bands report.json gets)
     kind: str | None = field(metadata={"choices": ("walk", "kick", None), "hash": False})
 
@@ -108,6 +110,7 @@ class ContactConfig:
     margin: float = field(metadata={"ge": 0.0})              # m
     height_threshold: float = field(metadata={"gt": 0.0})    # m
     speed_threshold: float = field(metadata={"gt": 0.0})     # m/s
+    force_threshold: float = field(metadata={"gt": 0.0})     # N: a foot is down on its plate (motion.external_loads)
     ground_height: float | None = field(metadata={"parse": _ground_height})   # None: auto
     points: tuple[ContactPointConfig, ...] | None   # None: the model's Delp-style feet
 

@@ -24,7 +24,7 @@ import torch
 
 from ..dynamics.actuators import Actuator, check_actuators, from_model, read_actuators
 from ..dynamics.contact import ContactPoint, GroundContact
-from ..errors import ConfigError, DataNotFoundError, MotionError
+from ..errors import ConfigError, DataNotFoundError, ModelError, MotionError
 from ..io.motion import read_motion, write_motion
 from ..io.trc import read_markers
 from ..model.coordinates import motion_coordinates
@@ -34,7 +34,8 @@ from ..optim.feasibility import actuated_coordinates, bounded_actuators, unmuscl
 from .config import ActuatorConfig, ContactConfig, MotionConfig, RunConfig, parse_config
 
 __all__ = ["Problem", "load_problem", "load_motion", "load_actuators", "contact_points", "ground_velocity",
-           "actuator_report", "MarkerMotion", "read_marker_motion", "build_model", "solve_marker_motion"]
+           "actuator_report", "MarkerMotion", "read_marker_motion", "build_model", "solve_marker_motion",
+           "read_plates", "check_plates", "plate_phases"]
 
 log = logging.getLogger("torchmsk.convert")
 
@@ -195,7 +196,7 @@ def _existing(cfg: RunConfig) -> dict[str, str]:
     from ..data import resolve
     keys = {"model.scaleset": cfg.model.scaleset, "model.markerset": cfg.model.markerset,
             "motion.markers": cfg.motion.markers, "motion.ik_setup": cfg.motion.ik_setup,
-            "motion.scale_setup": cfg.motion.scale_setup}
+            "motion.scale_setup": cfg.motion.scale_setup, "motion.external_loads": cfg.motion.external_loads}
     files, problems = {}, []
     for key, value in keys.items():
         if value is None:
@@ -366,6 +367,7 @@ def load_problem(cfg, run_dir: str | Path | None = None) -> Problem:
     run_dir = Path(run_dir) if run_dir is not None else None
     files = _existing(cfg)
     markers = read_marker_motion(cfg.motion, files) if (cfg.motion.markers or cfg.motion.ik_setup) else None
+    plates = read_plates(cfg.motion, files)
     model, model_key, scaled = build_model(cfg, files, dtype, run_dir)
     cfg.check(model)
     sources = {"scale": scaled} if scaled is not None else {}
@@ -379,6 +381,8 @@ def load_problem(cfg, run_dir: str | Path | None = None) -> Problem:
     c = cfg.contact
     contact = GroundContact(model, points=contact_points(model, c), split=c.split, margin=c.margin,
                             height_threshold=c.height_threshold, speed_threshold=c.speed_threshold).to(dtype)
+    if plates is not None:
+        check_plates(plates, model, contact)
     ik = None
     if markers is not None:
         ik = solve_marker_motion(model, markers)
@@ -392,7 +396,10 @@ def load_problem(cfg, run_dir: str | Path | None = None) -> Problem:
         contact.fit_plane_height(x)
     else:
         contact.plane.point.copy_(c.ground_height * contact.plane.normal)
-    phases = contact.phases_from_motion(x, times)
+    if plates is None:
+        phases = contact.phases_from_motion(x, times)
+    else:
+        phases = plate_phases(model, contact, plates, x, q, times, c.force_threshold)
     if not bool(phases.any()):
         raise MotionError("the captured motion never touches the ground (no contact phases found); "
                           "check contact.height_threshold / contact.ground_height")
@@ -405,6 +412,70 @@ def load_problem(cfg, run_dir: str | Path | None = None) -> Problem:
                  "moment arm %.2f mm); reports use the exact paths", 1e3 * w["length_rms"],
                  1e3 * w["moment_arm_rms"])
     return Problem(model, muscles, contact, times, q, phases, x.detach(), model_key, paths, actuators, sources)
+
+
+def read_plates(motion: MotionConfig, files: dict[str, str]):
+    """The trial's force plates (``motion.external_loads``: an OpenSim ExternalLoads .xml and the
+    GRF .mot it names), or None. Read before any work: ConfigError for a file that is not such an
+    XML; MotionError for a window (``motion.start``/``end``) outside the plates' data."""
+    if not motion.external_loads:
+        return None
+    from ..io.external_loads import read_external_loads
+    file = files["motion.external_loads"]
+    if not file.lower().endswith(".xml"):
+        raise ConfigError(f"motion.external_loads={motion.external_loads!r}: give the OpenSim ExternalLoads .xml "
+                          f"that applies the trial's ground reactions (it names the GRF .mot as <datafile> and "
+                          f"the foot body each force acts on), not the data file itself")
+    try:
+        plates = read_external_loads(file)
+    except ModelError as e:
+        raise ConfigError(f"motion.external_loads={motion.external_loads!r}: {e}") from None
+    if not plates.forces:
+        raise ConfigError(f"motion.external_loads={motion.external_loads!r}: {file} applies no ExternalForce")
+    window = [t for t in (motion.start, motion.end) if t is not None]
+    if window:
+        plates.check_covers(np.asarray(window, float))
+    return plates
+
+
+def check_plates(plates, model, contact: GroundContact) -> None:
+    """Each force of the plates on a body of the model that carries contact points (ModelError /
+    ConfigError naming the file, the force and the body), before the motion's inverse kinematics."""
+    feet = {contact.body_names[b] for b in contact.body.tolist()}
+    for f in plates.forces:
+        if f.body not in model.body_index:
+            raise ModelError(f"{plates.file}: ExternalForce {f.name!r} acts on body {f.body!r}, which model "
+                             f"{model.spec.name!r} does not have")
+        if f.body not in feet:
+            raise ConfigError(f"{plates.file}: ExternalForce {f.name!r} acts on body {f.body!r}, which carries no "
+                              f"contact points (they are on {', '.join(sorted(feet))}): the plates say when a "
+                              f"foot is down; apply them to a foot body, or add its points in contact.points")
+
+
+def plate_phases(model, contact: GroundContact, plates, x: torch.Tensor, q: torch.Tensor, times: np.ndarray,
+                 threshold: float) -> torch.Tensor:
+    """Contact ``(T, K)`` from the trial's force plates at the motion's ``times (T,)``
+    (:meth:`GroundContact.phases_from_loads`: a foot is down where its plate pushes more than
+    ``threshold`` N, its lowest points down); the ground velocity estimated from the points down."""
+    from ..dynamics.loads import measured_body_loads
+    loads = measured_body_loads(model, plates, times, q=q, dtype=x.dtype, device=x.device)
+    phases = contact.phases_from_loads(x, loads, threshold, times)
+    h = contact.plane.height(x.detach())
+    loaded = phases.any(-1)
+    for f, side in enumerate(("right", "left")):
+        own = phases[:, contact.foot == f].any(-1)
+        if not bool(own.any()):
+            continue
+        lowest = torch.where(contact.foot == f, h, torch.full_like(h, math.inf)).amin(-1)[own]
+        log.info("%s foot down on its plate in %d of %d frames; its lowest point %.1f..%.1f mm above the ground "
+                 "there", side, int(own.sum()), len(times), 1e3 * float(lowest.min()), 1e3 * float(lowest.max()))
+        if float(lowest.max()) > 2 * contact.height_threshold:
+            log.warning("the model's %s foot is up to %.0f mm above the ground where its plate says it is down: "
+                        "is the model the subject's size (scale it), are the markers placed on it?",
+                        side, 1e3 * float(lowest.max()))
+    log.info("force plates %s: %d flight frames (no foot down) of %d", plates.data.file, int((~loaded).sum()),
+             len(times))
+    return phases
 
 
 def ground_velocity(contact: GroundContact) -> list[float]:
