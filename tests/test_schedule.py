@@ -100,3 +100,15 @@ def test_the_pipeline_converts_on_the_retimed_schedule_and_keeps_the_best(data_r
     assert report["effect"]["objective_final"] == best["objective_final"]
     written = torch.tensor(json.loads((tmp_path / "two" / "ground.json").read_text())["contact"], dtype=torch.bool)
     assert torch.equal(written, expected if best["stance_shortening_s"] else problem.phases.bool())
+
+
+def test_each_end_moves_by_whole_frames_the_same_number_for_every_move():
+    """At 60 Hz, 0.03 s is 0.9 frames per end: one frame off the right stance at each end, one
+    frame more of left stance at each (not one removed and none added)."""
+    t = np.arange(120) / 60.0
+    on = torch.zeros(120, 2, dtype=torch.bool)
+    on[10:50, 0] = on[45:100, 1] = on[0:15, 1] = True
+    prints = torch.zeros(120, 2, 3, dtype=torch.float64)
+    new, _ = shorten_stance(on, prints, t, FOOT, side=0, shortening=0.03)
+    assert [k for k in range(120) if new[k, 0]] == list(range(11, 49))
+    assert [k for k in range(120) if new[k, 1]] == list(range(0, 16)) + list(range(44, 100))

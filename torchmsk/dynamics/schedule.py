@@ -15,8 +15,6 @@ from ..errors import ConfigError
 
 __all__ = ["shorten_stance"]
 
-_EPS = 1e-9
-
 
 def _runs(col: list[bool]) -> list[tuple[int, int]]:
     """Maximal runs ``[start, end)`` of True in a column."""
@@ -37,8 +35,10 @@ def shorten_stance(phases: torch.Tensor, footprints: torch.Tensor, times, foot: 
     foot's lift-off after that landing waits as long; the foot leaves ``shortening / 2`` earlier,
     the other foot's landing before that lift-off comes as much earlier. So the other foot's
     stances grow by ``shortening``, cadence and step count stay, and a stride's stance-time
-    asymmetry grows by ``2 · shortening`` over the stride time. Only ends inside the window move
-    (a stance cut by the window's edge keeps that end).
+    asymmetry grows by ``2 · shortening`` over the stride time. Each end moves by
+    ``shortening / 2`` rounded to whole frames (of the median frame spacing), the same number of
+    frames for every move. Only ends inside the window move (a stance cut by the window's edge
+    keeps that end).
 
     The other foot's added frames hold the points it had down at its (captured) lift-off or
     landing, where they were then, riding with the ground (a treadmill's belt moves them at
@@ -62,16 +62,16 @@ def shorten_stance(phases: torch.Tensor, footprints: torch.Tensor, times, foot: 
     on, prints = phases.clone().bool(), footprints.clone()
     t = np.asarray(times, float)
     T = len(t)
-    if shortening == 0 or T < 2:
+    n = int(np.floor(0.5 * shortening / float(np.median(np.diff(t))) + 0.5)) if T > 1 else 0
+    if n == 0:
         return on, prints
     v = (torch.zeros(3, dtype=footprints.dtype, device=footprints.device) if ground_velocity is None
          else torch.as_tensor(ground_velocity, dtype=footprints.dtype, device=footprints.device))
-    d = 0.5 * shortening
     mine, other = foot == side, foot != side
     col = phases[:, mine].any(-1).tolist()
     oth = phases[:, other].any(-1).tolist()
 
-    def hold(src: int, frames: list[int]) -> None:
+    def hold(src: int, frames: range) -> None:
         """The other foot's points down at frame ``src`` also down at ``frames``, riding the ground."""
         held = phases[src] & other
         for k in frames:
@@ -79,19 +79,19 @@ def shorten_stance(phases: torch.Tensor, footprints: torch.Tensor, times, foot: 
             prints[k, held] = footprints[src, held] + float(t[k] - t[src]) * v
 
     for i, j in _runs(col):
-        if (i > 0 or j < T) and t[j - 1] - t[i] <= shortening + _EPS:
+        if (i > 0 or j < T) and j - i <= 2 * n:
             raise ConfigError(f"the {'right' if side == 0 else 'left'} foot's stance at {t[i]:.3f}–{t[j - 1]:.3f} s "
                               f"is not longer than the stance shortening of {shortening} s")
-        if i > 0:                                    # a landing inside the window: later
-            on[[k for k in range(i, j) if t[k] - t[i] < d - _EPS], :] &= ~mine
+        if i > 0:                                    # a landing inside the window: n frames later
+            on[i:i + n] &= ~mine
             if oth[i]:                               # ... and the other foot's lift-off after it
                 lift = next((k for k in range(i + 1, T) if oth[k - 1] and not oth[k]), None)
                 if lift is not None and lift < j:
-                    hold(lift - 1, [k for k in range(lift, T) if t[k] - t[lift - 1] <= d + _EPS])
-        if j < T:                                    # a lift-off inside the window: earlier
-            on[[k for k in range(i, j) if t[j - 1] - t[k] < d - _EPS], :] &= ~mine
+                    hold(lift - 1, range(lift, min(lift + n, T)))
+        if j < T:                                    # a lift-off inside the window: n frames earlier
+            on[j - n:j] &= ~mine
             if oth[j - 1]:                           # ... and the other foot's landing before it
                 land = next((k for k in range(j - 1, 0, -1) if oth[k] and not oth[k - 1]), None)
                 if land is not None and land > i:
-                    hold(land, [k for k in range(land) if t[land] - t[k] <= d + _EPS])
+                    hold(land, range(max(land - n, 0), land))
     return on, prints
