@@ -86,3 +86,33 @@ def test_score_polynomial_paths(motions, data_root, tmp_path, monkeypatch):
             assert abs(p - e) <= max(0.15 * abs(e), 0.01), (f, k, e, p)
     poly = out["polynomial"]
     assert float(poly["walk_joints.npy"]["tau_ext_rms_Nm_kg"]) < float(poly["walk_joints_noised.npy"]["tau_ext_rms_Nm_kg"])
+
+
+def test_score_mixed_lengths_and_float32(motions, data_root, monkeypatch):
+    """One chunk of motions of five lengths (the walk's joints, its noised copy, its HumanML3D
+    features, cut; the loss in one padded batch per kind) scores each motion as it scores alone
+    (batch 1; float64, to round-off); float32 (the CLI's default) stays within 5e-3 of float64 on
+    every metric (relative, or 1e-4 absolute) — the precision the --dtype help states."""
+    from torchmsk.cli.score import read_one, score
+    monkeypatch.setenv("TORCHMSK_DATA", str(data_root))
+    rows = {}
+    for dtype in (torch.float64, torch.float32):
+        m = torchmsk.load_model(data_root / PIPE / "OutputReference/subject01_simbody.osim").to(dtype=dtype)
+        items = []
+        for name, cut in (("walk_joints.npy", 40), ("walk_joints_noised.npy", 33), ("walk_h3d.npy", 47),
+                          ("walk_h3d_noised.npy", 29), ("walk_joints.npy", 12)):
+            kind, j, q = read_one(motions / name, "auto", 20.0, "y", m)
+            items.append((f"{name}:{cut}", kind, j[:cut], None))
+        rows[dtype] = score(items, m, 20.0, 64)
+        if dtype == torch.float64:
+            alone = [score([it], m, 20.0, 1)[0] for it in items]
+            for together, single in zip(rows[dtype], alone):
+                for k, v in single.items():
+                    if isinstance(v, str) or not np.isfinite(v):
+                        assert together[k] == v or not np.isfinite(together[k]), k
+                    else:
+                        assert abs(together[k] - v) <= 1e-6 * abs(v) + 1e-9, (single["file"], k, together[k], v)
+    for a, b in zip(rows[torch.float64], rows[torch.float32]):
+        for k, v in a.items():
+            if not isinstance(v, str) and np.isfinite(v):
+                assert abs(b[k] - v) <= 5e-3 * abs(v) + 1e-4, (a["file"], k, v, b[k])

@@ -31,6 +31,7 @@ import torch
 from torch import nn
 
 from .dynamics.contact import GroundContact, GroundPlane
+from .adapters.padding import check_lengths, hold, valid_frames
 from .errors import ConfigError, MotionError
 from .model.guards import check_coordinates
 from .muscle.hill import HillMuscles, model_family, select_muscles
@@ -46,9 +47,14 @@ DEFAULT_WEIGHTS = {"tau_ext": 1.0, "balance": 1.0, "pull": 1.0, "limits": 100.0,
 
 # the curve family of each OpenSim muscle class; classes without curves of their own
 # (RigidTendonMuscle) take the smooth De Groote family
-def finite_differences(q: torch.Tensor, dt: float) -> tuple[torch.Tensor, torch.Tensor]:
+def finite_differences(q: torch.Tensor, dt: float, lengths: torch.Tensor | None = None
+                       ) -> tuple[torch.Tensor, torch.Tensor]:
     """q̇, q̈ of ``q (..., T, n)`` on a uniform grid: second-order central differences inside,
-    second-order one-sided ones at both ends. T >= 3."""
+    second-order one-sided ones at both ends. T >= 3.
+
+    With ``lengths`` (B,) (``q (B, T, n)``, sample b in its first ``lengths[b]`` frames,
+    :mod:`torchmsk.adapters.padding`) each sample's last frame is its own end (one-sided
+    differences over its frames only) and the padded frames get zero."""
     T = q.shape[-2]
     if T < 3:
         raise MotionError(f"finite differences need at least 3 frames, got {T}")
@@ -64,6 +70,24 @@ def finite_differences(q: torch.Tensor, dt: float) -> tuple[torch.Tensor, torch.
     else:
         d2[..., 0, :] = d2[..., 1, :]
         d2[..., -1, :] = d2[..., 1, :]
+    if lengths is None:
+        return d1, d2
+    B, n = q.shape[0], q.shape[-1]
+    last = lengths - 1                                                        # (B,)
+
+    def at(k):                       # frame last − k of each sample (clamped to frame 0), (B, n)
+        return q.gather(1, (last - k).clamp_min(0).reshape(B, 1, 1).expand(B, 1, n))[:, 0]
+    q0, q1, q2, q3 = at(0), at(1), at(2), at(3)
+    short = (lengths < 4)[:, None]                       # 3 frames: q̈ constant, the central one
+    end1 = (3 * q0 - 4 * q1 + q2) / (2 * dt)
+    end2 = torch.where(short, (q0 - 2 * q1 + q2), (2 * q0 - 5 * q1 + 4 * q2 - q3)) / (dt * dt)
+    first2 = torch.where(short, d2[:, 1], d2[:, 0])
+    t = torch.arange(T, device=q.device)[None, :, None]
+    d2 = torch.cat([first2[:, None], d2[:, 1:]], 1)
+    end = t == last[:, None, None]
+    inside = t < last[:, None, None]
+    d1 = torch.where(end, end1[:, None], torch.where(inside, d1, torch.zeros_like(d1)))
+    d2 = torch.where(end, end2[:, None], torch.where(inside, d2, torch.zeros_like(d2)))
     return d1, d2
 
 
@@ -270,37 +294,60 @@ class PhysiologicalLoss(nn.Module):
             check_coordinates(self.model, q, where="PhysiologicalLoss q", warn=False)
 
     def forward(self, q: torch.Tensor, fps: float, contact: torch.Tensor | None = None,
-                return_parts: bool = False):
-        """Per-sample losses ``(B,)`` (and :class:`LossParts` with ``return_parts``)."""
+                return_parts: bool = False, lengths=None):
+        """Per-sample losses ``(B,)`` (and :class:`LossParts` with ``return_parts``).
+
+        ``lengths`` (B,): motions of different lengths padded to T — sample b's motion is its
+        first ``lengths[b]`` frames (each at least 3); the padded frames, whatever they hold,
+        count nowhere: its derivatives end at its own last frame, its floor and belt come from
+        its frames, the loss is the mean over them, and every per-frame part (and ``contact``,
+        ``support``) is zero there. The losses and parts equal those of each motion alone."""
+        if lengths is not None:
+            if not isinstance(q, torch.Tensor) or q.dim() != 3:
+                raise MotionError("q must be a (B, T, n_q) tensor")
+            lengths = check_lengths(lengths, q.shape[0], q.shape[1], q.device)
+            q = hold(q, lengths)
         self._check(q, fps)
         B, T, n = q.shape
         dt = 1.0 / float(fps)
         q = self.model.enforce_couplers(q)
-        qd, qdd = finite_differences(q, dt)
-        flat = (B * T, n)
+        qd, qdd = finite_differences(q, dt, lengths)
         lo, hi = self.model.range_lo, self.model.range_hi
         over = torch.relu(q - hi) + torch.relu(lo - q)
         limits = (over[..., self._free] ** 2).sum(-1)
+        valid = None if lengths is None else valid_frames(lengths, T)          # (B, T)
+        # the per-frame dynamics on the frames of the motions only: (B, T, ...) ⇄ (frames, ...)
+        rows = None if valid is None else valid.flatten().nonzero().squeeze(-1)
+
+        def pick(t):
+            t = t.reshape((B * T,) + t.shape[2:])
+            return t if rows is None else t.index_select(0, rows)
+
+        def put(v):
+            if rows is not None:
+                v = v.new_zeros((B * T,) + v.shape[1:]).index_copy(0, rows, v)
+            return v.reshape((B, T) + v.shape[1:])
         if self.contact is None:
-            terms = self.feasibility(q.reshape(flat), qd.reshape(flat), qdd.reshape(flat), None,
-                                     warm_start=False)
+            terms = self.feasibility(pick(q), pick(qd), pick(qdd), None, warm_start=False)
             zero = torch.zeros_like(limits)
-            parts = LossParts(self._tau_ext(terms, B, T), zero, zero,
+            parts = LossParts(self._tau_ext(terms, put), zero, zero,
                               limits, zero, zero, torch.zeros(B, T, 0, dtype=torch.bool, device=q.device),
-                              effort=self._effort(terms, B, T), zmp_distance=zero,
+                              effort=self._effort(terms, put), zmp_distance=zero,
                               support=torch.zeros(B, T, dtype=torch.bool, device=q.device))
-            return self._combine(parts, return_parts)
-        kin = self.feasibility.kinematics(q.reshape(flat))
-        x = self.contact.positions(kin).reshape(B, T, -1, 3)
-        v = finite_differences(x.flatten(-2), dt)[0].reshape(x.shape)
+            return self._combine(parts, return_parts, valid, lengths)
+        kin = self.feasibility.kinematics(pick(q))
+        x = put(self.contact.positions(kin))                                   # (B, T, K, 3)
+        v = finite_differences(x.flatten(-2), dt, lengths)[0].reshape(x.shape)
         h = self.contact.plane.height(x)                                     # (B, T, K)
         if self.ground_height == "auto":   # each sample's own floor: its lowest contact points
-            h = h - torch.quantile(h.detach().flatten(-2), 0.02, dim=-1).reshape(B, 1, 1)
+            hd = h.detach() if valid is None else torch.where(valid[..., None], h.detach(), torch.nan)
+            h = h - torch.nanquantile(hd.flatten(-2), 0.02, dim=-1).reshape(B, 1, 1)
         n_up = self.contact.plane.normal
         belt = (v.new_tensor(self.ground_velocity) if self.ground_velocity != "auto" else None)
         if belt is None:
             with torch.no_grad():
                 low = h.detach() < self.contact.height_threshold
+                low = low if valid is None else low & valid[..., None]
                 vv = torch.where(low[..., None], v.detach(), torch.full_like(v, float("nan")))
                 belt = vv.flatten(1, 2).nanmedian(dim=1).values.nan_to_num(0.0)[:, None, None, :]
                 belt = belt - (belt @ n_up)[..., None] * n_up
@@ -312,36 +359,43 @@ class PhysiologicalLoss(nn.Module):
         elif contact.shape != x.shape[:-1] or contact.dtype != torch.bool:
             raise MotionError(f"contact must be a bool tensor of shape {tuple(x.shape[:-1])} "
                               f"(B, T, contact points {self.contact.names})")
-        terms = self.feasibility(q.reshape(flat), qd.reshape(flat), qdd.reshape(flat),
-                                 contact.reshape(B * T, -1), warm_start=False, kin=kin)
+        if valid is not None:
+            contact = contact & valid[..., None]
+        terms = self.feasibility(pick(q), pick(qd), pick(qdd), pick(contact), warm_start=False, kin=kin)
         m2 = self.mass ** 2
         parts = LossParts(
-            tau_ext=self._tau_ext(terms, B, T),
-            balance=(terms.balance.s ** 2).sum(-1).reshape(B, T) / m2,
-            pull=(PULL_LEVER ** 2) * (terms.balance.force_residual ** 2).sum(-1).reshape(B, T) / m2,
+            tau_ext=self._tau_ext(terms, put),
+            balance=put((terms.balance.s ** 2).sum(-1)) / m2,
+            pull=(PULL_LEVER ** 2) * put((terms.balance.force_residual ** 2).sum(-1)) / m2,
             limits=limits,
             skate=((slip ** 2).sum(-1) * contact.to(q.dtype)).sum(-1),
             penetration=(torch.relu(-h) ** 2).sum(-1),
             contact=contact,
-            effort=self._effort(terms, B, T),
-            zmp_distance=(terms.balance.zmp - terms.balance.cop).detach().norm(dim=-1).clamp(max=ZMP_CAP)
-            .reshape(B, T) * contact.any(-1).to(q.dtype),
+            effort=self._effort(terms, put),
+            zmp_distance=put((terms.balance.zmp - terms.balance.cop).detach().norm(dim=-1).clamp(max=ZMP_CAP))
+            * contact.any(-1).to(q.dtype),
             support=contact.any(-1))
-        return self._combine(parts, return_parts)
+        return self._combine(parts, return_parts, valid, lengths)
 
     @staticmethod
-    def _effort(terms, B: int, T: int) -> torch.Tensor:
+    def _effort(terms, put) -> torch.Tensor:
+        """Mean a² per frame, ``put`` onto ``(B, T)``."""
         with torch.no_grad():
             span = (terms.f_max - terms.f_min).clamp(min=1e-9)
             a = ((terms.muscle_force - terms.f_min) / span).clamp(0.0, 1.0)
-            return (a ** 2).mean(-1).reshape(B, T)
+            return put((a ** 2).mean(-1))
 
-    def _tau_ext(self, terms, B: int, T: int) -> torch.Tensor:
-        return (2.0 * terms.qp_value).reshape(B, T) / self.mass ** 2
+    def _tau_ext(self, terms, put) -> torch.Tensor:
+        return put(2.0 * terms.qp_value) / self.mass ** 2
 
-    def _combine(self, parts: LossParts, return_parts: bool):
+    def _combine(self, parts: LossParts, return_parts: bool, valid=None, lengths=None):
         w = self.weights
-        loss = sum(w[k] * getattr(parts, k) for k in DEFAULT_WEIGHTS).mean(-1)
+        if valid is not None:                          # padded frames: every part zero, not averaged
+            for k in (*DEFAULT_WEIGHTS, "effort", "zmp_distance"):
+                setattr(parts, k, torch.where(valid, getattr(parts, k), torch.zeros_like(getattr(parts, k))))
+            parts.support = parts.support & valid
+        total = sum(w[k] * getattr(parts, k) for k in DEFAULT_WEIGHTS)
+        loss = total.mean(-1) if lengths is None else total.sum(-1) / lengths.to(total.dtype)
         return (loss, parts) if return_parts else loss
 
 
@@ -353,14 +407,20 @@ class JointsLoss(nn.Module):
         super().__init__()
         self.loss, self.ik, self.features, self.stats = loss, ik, features, stats
 
-    def forward(self, x: torch.Tensor, contact: torch.Tensor | None = None, return_parts: bool = False):
+    def forward(self, x: torch.Tensor, contact: torch.Tensor | None = None, return_parts: bool = False,
+                lengths=None):
         """Per-sample losses ``(B,)`` (and :class:`LossParts`) of joints ``(B, T, J, 3)`` or
-        features ``(B, T, 263)``."""
+        features ``(B, T, 263)``; ``lengths`` (B,): padded motions of different lengths (the
+        padding counts nowhere: :meth:`PhysiologicalLoss.forward`; each motion's IK on its own
+        frames, :meth:`~torchmsk.adapters.joints.JointsToModel.forward`)."""
         if self.features:
             from .adapters.humanml3d import features_to_joints
             if self.stats is not None:
                 x = x * self.stats[1] + self.stats[0]
-            x = features_to_joints(x)
+            if lengths is not None and isinstance(x, torch.Tensor) and x.dim() == 3:
+                x = hold(x, check_lengths(lengths, x.shape[0], x.shape[1], x.device))
+            x = features_to_joints(x)           # causal: a motion's joints do not see its padding
         if x.dim() != 4:
             raise MotionError(f"joint positions must be a (B, T, J, 3) tensor, got {tuple(x.shape)}")
-        return self.loss(self.ik(x), self.ik.fps, contact=contact, return_parts=return_parts)
+        return self.loss(self.ik(x, lengths=lengths), self.ik.fps, contact=contact,
+                         return_parts=return_parts, lengths=lengths)

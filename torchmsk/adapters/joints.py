@@ -20,6 +20,7 @@ from torch import nn
 from ..errors import ConfigError, ModelError, MotionError
 from .humanml3d import check_joints
 from .joint_map import TORSO_POINTS, JointMap, bvh_joints, check_up, joint_map, model_joints, to_y_up  # noqa: F401
+from .padding import check_lengths, hold_index, valid_frames
 from .skeletons import get_skeleton
 
 __all__ = ["JointMap", "joint_map", "model_joints", "bvh_joints", "to_y_up", "check_up",
@@ -537,14 +538,34 @@ class JointsToModel(nn.Module):
             q, _ = self._solve(x, lengths, self._weights_map(self._frame_scales(x, lengths)))
             return list(self.model.enforce_couplers(q).split(lengths))
 
-    def forward(self, joints: torch.Tensor) -> torch.Tensor:
+    def forward(self, joints: torch.Tensor, lengths=None) -> torch.Tensor:
         """Coordinates ``(..., T, n_q)`` of joints ``(..., T, J, 3)`` (metres, ``up`` as declared);
-        with ``scale="bones"`` of the model scaled to each motion's :meth:`scale_factors`."""
-        check_joints(joints, self.skeleton.n_joints)
-        x = to_y_up(joints.to(self.model.dtype), self.up)
-        check_up(x.detach(), self.skeleton, self.up)
-        lead, T = x.shape[:-2], x.shape[-3]
-        x = x.reshape(-1, self.skeleton.n_joints, 3)
-        lengths = (T,) * (len(x) // T)
-        q = _ImplicitIK.apply(x, self._frame_scales(x, lengths), self, lengths)
-        return self.model.enforce_couplers(q).reshape(lead + (q.shape[-1],))
+        with ``scale="bones"`` of the model scaled to each motion's :meth:`scale_factors`.
+
+        ``lengths`` (B,) for joints ``(B, T, J, 3)``: motion b is its first ``lengths[b]`` frames
+        (at least 3), fitted on those alone (its stages, scale factors and solution are those of
+        the motion by itself); its padded frames, whatever they hold, get its last frame's
+        coordinates (:func:`~torchmsk.adapters.padding.hold`) and pass no gradient to the joints."""
+        if lengths is None:
+            check_joints(joints, self.skeleton.n_joints)
+            x = to_y_up(joints.to(self.model.dtype), self.up)
+            check_up(x.detach(), self.skeleton, self.up)
+            lead, T = x.shape[:-2], x.shape[-3]
+            x = x.reshape(-1, self.skeleton.n_joints, 3)
+            lengths = (T,) * (len(x) // T)
+            q = _ImplicitIK.apply(x, self._frame_scales(x, lengths), self, lengths)
+            return self.model.enforce_couplers(q).reshape(lead + (q.shape[-1],))
+        if not isinstance(joints, torch.Tensor) or joints.dim() != 4:
+            shape = tuple(joints.shape) if isinstance(joints, torch.Tensor) else type(joints).__name__
+            raise MotionError(f"with lengths, joints must be a (B, T, J, 3) tensor, got {shape}")
+        B, T = joints.shape[:2]
+        L = check_lengths(lengths, B, T, joints.device)
+        inside = valid_frames(L, T)
+        x = to_y_up(joints[inside].to(self.model.dtype), self.up)          # (N, J, 3) motion by motion
+        check_joints(x, self.skeleton.n_joints)
+        lengths = tuple(L.tolist())
+        for xi in x.split(lengths):
+            check_up(xi.detach(), self.skeleton, self.up)
+        q = self.model.enforce_couplers(_ImplicitIK.apply(x, self._frame_scales(x, lengths), self, lengths))
+        start = torch.cat([L.new_zeros(1), L.cumsum(0)[:-1]])
+        return q[(start[:, None] + hold_index(L, T)).flatten()].reshape(B, T, q.shape[-1])

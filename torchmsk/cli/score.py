@@ -45,7 +45,11 @@ def add_parser(sub) -> None:
     p.add_argument("--model", default=DEFAULT_MODEL, help=f".osim model (default: {DEFAULT_MODEL})")
     p.add_argument("--device", default="cpu", help="cpu or cuda")
     p.add_argument("--batch", type=int, default=64, help="motions scored together (their IK in one "
-                   "batch whatever their lengths; the loss per length)")
+                   "batch, the loss in one padded batch, whatever their lengths)")
+    p.add_argument("--dtype", choices=["float32", "float64"], default="float32",
+                   help="precision of the IK and the loss (float32, the default: 1.6x faster than "
+                        "float64; on the real walk and CMU motions every score within 4e-3 of "
+                        "float64's, relative: effort 3e-3, tau_ext RMS 1e-3)")
     p.add_argument("--muscle-paths", choices=["exact", "polynomial"], default="exact",
                    help="muscle paths of the loss: the model's exact geometry, or polynomials fitted "
                         "around the motions' coordinates (faster; held-out errors in summary.json)")
@@ -138,7 +142,9 @@ def score(items, model, fps: float, batch: int, progress=None, paths: str = "exa
 
     Motions go in chunks of ``batch``, shortest first: a chunk's joint motions, whatever their
     lengths, are fitted by one :meth:`~torchmsk.adapters.joints.JointsToModel.fit` (all frames in
-    one IK batch); the metrics and the loss take the chunk's motions of one length together.
+    one IK batch); the loss takes the chunk's motions of one kind (``.mot``, HumanML3D, other
+    joints) in one batch padded to the longest (``lengths=``: the padding counts nowhere), the
+    joint metrics those of one length together.
     ``paths="polynomial"``: every motion's IK first, then the loss on
     :class:`~torchmsk.model.polynomial_paths.PolynomialPaths` fitted around all their frames
     (faster; their held-out errors go into ``info["paths"]``)."""
@@ -180,25 +186,31 @@ def score(items, model, fps: float, batch: int, progress=None, paths: str = "exa
         fit(chunk)
         groups: dict[tuple, list[int]] = {}
         for i in chunk:
-            groups.setdefault((length[i], items[i][1] == "mot", items[i][1] == "humanml3d"), []).append(i)
-        for (T, is_mot, is_h3d), part in groups.items():
+            groups.setdefault((items[i][1] == "mot", items[i][1] == "humanml3d"), []).append(i)
+        for (is_mot, is_h3d), part in groups.items():
             with torch.no_grad():
-                if is_mot:
-                    q = torch.stack([items[i][3] for i in part]).to(dev, model.dtype)
-                    j = model_joints(model, q)
-                    err = torch.full((len(part),), float("nan"))
-                else:
-                    j = torch.stack([items[i][2] for i in part]).to(dev, model.dtype)
-                    q = torch.stack([qs[i] for i in part])
-                    err = (model_joints(model, q) - j)[..., list(_FITTED), :].norm(dim=-1).pow(2).mean((-2, -1)).sqrt()
-                jm = joint_metrics(j, fps, ground=0.0 if is_h3d else "auto")
-                _, parts = loss(q, fps, return_parts=True)
-                mm = model_metrics(parts, loss.mass)
-            for b, i in enumerate(part):
-                row = {"file": items[i][0], "format": items[i][1], "frames": T,
-                       "ik_fit_mm": 1000 * float(err[b])}
-                row.update({key: float(v[b]) for key, v in {**jm, **mm}.items()})
-                rows[i] = row
+                q = [(items[i][3] if is_mot else qs[i]).to(dev, model.dtype) for i in part]
+                lengths = torch.tensor([length[i] for i in part], device=dev)
+                _, parts = loss(torch.nn.utils.rnn.pad_sequence(q, batch_first=True), fps,
+                                return_parts=True, lengths=lengths)
+                metrics = {key: v.tolist() for key, v in model_metrics(parts, loss.mass, lengths=lengths).items()}
+                for T in sorted(set(lengths.tolist())):            # joint metrics: one length at a time
+                    same = [b for b in range(len(part)) if length[part[b]] == T]
+                    qT = torch.stack([q[b] for b in same])
+                    if is_mot:
+                        j = model_joints(model, qT)
+                        err = torch.full((len(same),), float("nan"))
+                    else:
+                        j = torch.stack([items[part[b]][2] for b in same]).to(dev, model.dtype)
+                        err = (model_joints(model, qT) - j)[..., list(_FITTED), :].norm(dim=-1).pow(2).mean((-2, -1)).sqrt()
+                    jm = joint_metrics(j, fps, ground=0.0 if is_h3d else "auto")
+                    for k, b in enumerate(same):
+                        i = part[b]
+                        row = {"file": items[i][0], "format": items[i][1], "frames": T,
+                               "ik_fit_mm": 1000 * float(err[k])}
+                        row.update({key: float(v[k]) for key, v in jm.items()})
+                        row.update({key: v[b] for key, v in metrics.items()})
+                        rows[i] = row
             for i in part:
                 qs.pop(i, None)
         if progress is not None:
@@ -259,7 +271,7 @@ def run(args) -> int:
     if args.device.startswith("cuda") and not torch.cuda.is_available():
         raise ConfigError("--device cuda: no CUDA device is available")
     files = collect(args.paths)
-    model = load_model(args.model).to(args.device)
+    model = load_model(args.model).to(args.device, getattr(torch, args.dtype))
     items = []
     for f in files:
         kind, j, q = read_one(f, args.format, args.fps, args.up, model)

@@ -216,20 +216,26 @@ MODEL_METRICS = ("tau_ext_rms_Nm_kg", "infeasible_share", "effort", "balance_rms
                  "model_zmp_outside_pct", "model_zmp_distance_mm")
 
 
-def model_metrics(parts, mass: float, infeasible_Nm: float = 1.0) -> dict[str, torch.Tensor]:
+def model_metrics(parts, mass: float, infeasible_Nm: float = 1.0, lengths=None) -> dict[str, torch.Tensor]:
     """torchmsk's own metrics ``(B,)`` from :class:`~torchmsk.loss.LossParts` of a batch of model
     motions (``PhysiologicalLoss(..., return_parts=True)``; ``mass`` the model's, kg):
     :data:`MODEL_METRICS` — τ_ext RMS and balance RMS over frames (N·m/kg), the share of frames
     with ‖τ_ext‖ > ``infeasible_Nm``, muscle effort (mean over frames and muscles of a²), the
     share of supported frames with the ZMP outside the support polygon (%) and its mean distance
-    outside (mm)."""
+    outside (mm). ``lengths`` (B,): parts of a padded batch (the loss's ``lengths``, its padded
+    frames zero): the means are over each motion's own frames."""
     tau = parts.tau_ext.detach().clamp(min=0)
     support = parts.support
     n = support.sum(-1).clamp(min=1).to(tau.dtype)
     outside = (parts.zmp_distance > 1e-9) & support
-    return {"tau_ext_rms_Nm_kg": tau.mean(-1).sqrt(),
-            "infeasible_share": (tau.sqrt() * mass > infeasible_Nm).to(tau.dtype).mean(-1),
-            "effort": parts.effort.mean(-1),
-            "balance_rms_Nm_kg": parts.balance.detach().mean(-1).sqrt(),
+    frames = (torch.full(tau.shape[:-1], tau.shape[-1], dtype=tau.dtype, device=tau.device) if lengths is None
+              else torch.as_tensor(lengths, device=tau.device).to(tau.dtype))
+
+    def mean(v):                                                # over each motion's own frames
+        return v.sum(-1) / frames
+    return {"tau_ext_rms_Nm_kg": mean(tau).sqrt(),
+            "infeasible_share": mean((tau.sqrt() * mass > infeasible_Nm).to(tau.dtype)),
+            "effort": mean(parts.effort),
+            "balance_rms_Nm_kg": mean(parts.balance.detach()).sqrt(),
             "model_zmp_outside_pct": 100.0 * outside.sum(-1).to(tau.dtype) / n,
             "model_zmp_distance_mm": 1000.0 * parts.zmp_distance.sum(-1) / n}
