@@ -7,6 +7,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import logging
+import math
 from dataclasses import dataclass
 
 import torch
@@ -113,15 +114,19 @@ def effect(base: Task, retargeted: Conversion, body: Body, world: World, optim: 
     reports J from the retargeted motion in the full effect, and the stages' iterations and time.
 
     With several ``optim.effect_contact.stance_shortening`` candidates the effect is converted on
-    each candidate's schedule and the feasible one with the lowest objective is kept (none
-    feasible: the lowest objective); returns (that conversion, one row per candidate — empty with
-    a single candidate)."""
+    each candidate's schedule to convergence (without the early stop at the feasibility targets,
+    so that the objectives compared are minima, not the first feasible points), and the feasible
+    one with the lowest objective is kept (none feasible: the lowest objective); returns (that
+    conversion, one row per candidate — empty with a single candidate)."""
     candidates = optim.effect_contact.stance_shortening
     if len(candidates) == 1:
-        return _effect_on_schedule(base, retargeted, body, world, optim, ckpt, candidates[0], "effect"), []
+        return _effect_on_schedule(base, retargeted, body, world, optim, optim.effect, ckpt, candidates[0],
+                                   "effect"), []
+    converged = dataclasses.replace(optim.effect, target_tau_ext_rms=-math.inf)   # never met: no early stop
     rows, results = [], []
     for c, shortening in enumerate(candidates):
-        final = _effect_on_schedule(base, retargeted, body, world, optim, ckpt, shortening, f"effect_stance_{c}")
+        final = _effect_on_schedule(base, retargeted, body, world, optim, converged, ckpt, shortening,
+                                    f"effect_stance_{c}")
         row = report_of(final)
         rows.append({"stance_shortening_s": shortening, "feasible": is_feasible(row), **row})
         results.append(final)
@@ -135,9 +140,9 @@ def effect(base: Task, retargeted: Conversion, body: Body, world: World, optim: 
 
 
 def _effect_on_schedule(base: Task, retargeted: Conversion, body: Body, world: World, optim: OptimConfig,
-                        ckpt: Checkpoint, shortening: float, name: str) -> Conversion:
-    """:func:`effect` on one contact schedule (``shortening``); checkpoints under ``name``."""
-    s = optim.effect
+                        s: ConvertSettings, ckpt: Checkpoint, shortening: float, name: str) -> Conversion:
+    """:func:`effect` on one contact schedule (``shortening``) with settings ``s``; checkpoints
+    under ``name``."""
     problem = base.problem
     q_ref = retargeted.q.detach()
     phases, foot = effect_contact(problem, optim.effect_contact,
@@ -241,7 +246,6 @@ def repetitions(base: Task, retargeted: Conversion, body: Body, world: World, fa
 def kick_metrics(problem: Problem, conv: Conversion) -> dict:
     """Kick height: highest kicking-toe point above the ground; trunk sway: RMS angle (deg) of the
     torso about its mean orientation over the repetition."""
-    import math
     model, c = problem.model, problem.contact
     x = c.positions(conv.terms.kin)
     h = c.plane.height(x)                                              # (T, K)
