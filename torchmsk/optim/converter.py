@@ -249,7 +249,9 @@ class MotionConverter(ConverterTerms):
         trajectory's variables (``delta`` flattened, then ``log_duration`` if free).
 
         Frames are independent given their q, q̇, q̈, so the Jacobian of every residual column
-        with respect to all frames' (q, q̇, q̈) comes from one backward pass of the column's sum;
+        with respect to all frames' (q, q̇, q̈) is the gradient of the column's sum: one backward
+        pass per residual block, batched over the block's columns (``is_grads_batched``: the
+        columns' passes as one, a few large ops instead of a pass of ~10⁴ small ones per column);
         the B-spline basis (four control points per frame) and the end time's scaling of q̇, q̈
         chain it to the variables, and each frame adds its local 4·n_q (+1) block to H."""
         with torch.no_grad():
@@ -261,15 +263,16 @@ class MotionConverter(ConverterTerms):
             R = rho.shape[-1]
             jac = torch.zeros(rho.shape[0], R, 3, q.shape[-1], dtype=q.dtype, device=q.device)
             col = 0
-            for block in blocks:      # one backward pass per column, through its block's graph only
-                for i in range(block.shape[-1]):
-                    if block.requires_grad:
-                        grads = torch.autograd.grad(block[:, i].sum(), (q, qd, qdd), allow_unused=True,
-                                                    retain_graph=True)
-                        for k, g in enumerate(grads):
-                            if g is not None:
-                                jac[:, col, k] = g
-                    col += 1
+            for block in blocks:      # one batched backward pass per block, through its graph only
+                width = block.shape[-1]
+                if block.requires_grad:   # cotangent i: the sum of column i over the frames
+                    eye = torch.eye(width, dtype=block.dtype, device=block.device)[:, None, :].expand(width, *block.shape)
+                    grads = torch.autograd.grad(block, (q, qd, qdd), eye, allow_unused=True, retain_graph=True,
+                                                is_grads_batched=True)
+                    for k, g in enumerate(grads):                       # g (width, T, n_q)
+                        if g is not None:
+                            jac[:, col:col + width, k] = g.transpose(0, 1)
+                col += width
         with torch.no_grad():
             T, n = q.shape
             D = traj.log_duration.exp()
