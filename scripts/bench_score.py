@@ -7,14 +7,16 @@ Fixed workload, gait2392 scaled to subject01 (23 coordinates, 92 muscles), defau
    at shifted starts, scored as ``torchmsk score`` scores them (:func:`torchmsk.cli.score.score`:
    JointsToModel IK, every joint metric, the loss's model metrics) in batches of ``--batch``;
    motions per second (the HumanML3D test split is 4,384 motions), and the IK's share (the same
-   chunks through ``JointsToModel.fit``).
+   chunks through ``JointsToModel.fit``); at ``--score-dtype`` (default float32, ``torchmsk
+   score``'s default ``--dtype``).
 2. **from_joints vs coordinates**: forward + backward of ``PhysiologicalLoss.from_joints`` on
    B = 64 windows × T = 60 frames of the same joints (20 fps; IK to 1e-7, exact and Gauss–Newton
    Hessians in the backward) against the coordinate-input loss on the IK's coordinates of the
    same windows (the peer, in the same run): the ratio.
 
 Run:  TORCHMSK_DATA=../shared/data .venv/bin/python scripts/bench_score.py [--threads 2]
-      [--device cuda] [--dtype float32] [--motions 64] [--batch 64] [--repeats 3]
+      [--device cuda] [--score-dtype float64] [--dtype float32] [--motions 64] [--batch 64] [--repeats 3]
+(``--dtype``: the from_joints comparison's, default float64.)
 On CUDA (``--device cuda``, or ``auto`` when a GPU is present) the device is printed with the numbers.
 """
 from __future__ import annotations
@@ -62,7 +64,10 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--device", default="auto")
-    ap.add_argument("--dtype", default="float64", choices=["float32", "float64"])
+    ap.add_argument("--dtype", default="float64", choices=["float32", "float64"],
+                    help="precision of the from_joints comparison")
+    ap.add_argument("--score-dtype", default="float32", choices=["float32", "float64"],
+                    help="precision of the scoring (torchmsk score --dtype; default its default)")
     ap.add_argument("--motions", type=int, default=64)
     ap.add_argument("--frames", type=int, default=196)
     ap.add_argument("--batch", type=int, default=64)
@@ -75,11 +80,12 @@ def main() -> None:
     dtype = getattr(torch, args.dtype)
     model = torchmsk.load_model(MODEL).to(dev, dtype)
     where = torch.cuda.get_device_name(dev) if dev.type == "cuda" else f"CPU, {args.threads} threads"
-    print(f"device: {where}; {args.dtype}")
+    print(f"device: {where}; scoring in {args.score_dtype}, from_joints in {args.dtype}")
 
     # 1. scoring throughput
     ms = motions(args.motions, args.frames)
-    items = [(f"m{i}", "joints", j.to(dtype), None) for i, j in enumerate(ms)]
+    score_model = torchmsk.load_model(MODEL).to(dev, getattr(torch, args.score_dtype))
+    items = [(f"m{i}", "joints", j.to(score_model.dtype), None) for i, j in enumerate(ms)]
 
     def best_of(fn, repeats=args.repeats):
         fn()                                                                  # warm-up
@@ -92,13 +98,14 @@ def main() -> None:
             t = min(t, time.perf_counter() - t0)
         return t
 
-    best = best_of(lambda: score(items, model, 20.0, args.batch))
+    best = best_of(lambda: score(items, score_model, 20.0, args.batch))
     # the same chunks' IK alone (what score runs first on each chunk of --batch motions)
-    ik = JointsToModel(model, fps=20.0, iterations=30, tol=1e-4)
+    ik = JointsToModel(score_model, fps=20.0, iterations=30, tol=1e-4)
     joints = [j for _, _, j, _ in items]
     t_ik = best_of(lambda: [ik.fit(joints[k:k + args.batch]) for k in range(0, len(joints), args.batch)], 1)
     rate = len(items) / best
-    print(f"score: {len(items)} motions x {args.frames} frames in {best:.2f} s = {rate:.1f} motions/s "
+    print(f"score ({args.score_dtype}): {len(items)} motions x {args.frames} frames in {best:.2f} s "
+          f"= {rate:.1f} motions/s "
           f"(IK {t_ik:.2f} s of it, the loss and metrics the rest); "
           f"HumanML3D test split (4,384 motions): {4384 / rate / 60:.1f} min")
 

@@ -111,7 +111,7 @@ def test_score_mixed_lengths_and_float32(motions, data_root, monkeypatch):
                     if isinstance(v, str) or not np.isfinite(v):
                         assert together[k] == v or not np.isfinite(together[k]), k
                     else:
-                        assert abs(together[k] - v) <= 1e-6 * abs(v) + 1e-9, (single["file"], k, together[k], v)
+                        assert abs(together[k] - v) <= 1e-6 * abs(v) + 1e-9, (single["file"], k, v)
     for a, b in zip(rows[torch.float64], rows[torch.float32]):
         for k, v in a.items():
             if not isinstance(v, str) and np.isfinite(v):

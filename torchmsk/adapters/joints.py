@@ -40,6 +40,9 @@ WEAK = ("subtalar_angle", "hip_rotation")
 PRIOR_UNOBSERVED = 1e-3
 PRIOR_WEAK = 3e-5
 PRIOR = 1e-6
+# the implicit gradient's conjugate-gradient tolerance: 1e-6 leaves ~3e-7 of the gradient on CMU
+# joints (float64; float32 resolves √eps ≈ 3e-4)
+PCG_RTOL = 1e-6
 ROOT = ("pelvis_tilt", "pelvis_list", "pelvis_rotation", "pelvis_tx", "pelvis_ty", "pelvis_tz")
 
 
@@ -228,22 +231,24 @@ class _ImplicitIK(torch.autograd.Function):
         free = ~held
         pair = free[:, :, None] & free[:, None, :]
         b = torch.where(free, grad_q, torch.zeros_like(grad_q))
+        exact = ik.hessian == "exact"
+        with torch.set_grad_enabled(exact):          # the exact Hessian's products need the graph
+            qv = q.detach().requires_grad_(exact)
+            kin = ik.model.point_kinematics(qv, ik._body, ik._local)[1:]
+        xb, Jb = (t.detach() for t in kin)
         with torch.no_grad():
-            _, xb, Jb = ik.model.point_kinematics(q, ik._body, ik._local)
             Hgn = torch.where(pair, ik._normal(q, xb, Jb, x, C)[2], eye.expand(len(q), n, n))
             L = torch.linalg.cholesky(Hgn)
             u = torch.cholesky_solve(b[..., None], L)[..., 0]
-        if ik.hessian == "exact":
+        if exact:
             with torch.enable_grad():
-                qv = q.detach().requires_grad_()
-                g = ik._gradient(qv, x.detach(), C)                            # (N, n_q)
+                g = ik._gradient(qv, x.detach(), C, kin)                       # (N, n_q)
 
                 def apply_H(v):
                     v = torch.where(free, v, torch.zeros_like(v))
                     Hv, = torch.autograd.grad(g, qv, v, retain_graph=True)
                     return torch.where(free, Hv, v)
-                # 1e-6 leaves ~1e-7 of the gradient (float64; float32 resolves √eps ≈ 3e-4)
-                rtol = max(torch.finfo(q.dtype).eps ** 0.5, 1e-6)
+                rtol = max(torch.finfo(q.dtype).eps ** 0.5, PCG_RTOL)
                 u, met = _pcg(apply_H, b, L, u, rtol, 2 * n)
             if not bool(met.all()):
                 bad = (~met).nonzero().squeeze(-1)
@@ -410,9 +415,10 @@ class JointsToModel(nn.Module):
         H = rows @ (M @ Jc).flatten(1, 2) + torch.diag(self.lam)
         return E, g, H
 
-    def _gradient(self, q: torch.Tensor, x: torch.Tensor, C: torch.Tensor) -> torch.Tensor:
-        """∇_q E ``(N, n_q)`` (differentiable in q: the backward's Hessian)."""
-        _, xb, Jb = self.model.point_kinematics(q, self._body, self._local)
+    def _gradient(self, q: torch.Tensor, x: torch.Tensor, C: torch.Tensor, kin=None) -> torch.Tensor:
+        """∇_q E ``(N, n_q)`` (differentiable in q: the backward's Hessian); ``kin``: the fit
+        points and their Jacobians at q (``point_kinematics(q, ...)[1:]``) if already computed."""
+        xb, Jb = self.model.point_kinematics(q, self._body, self._local)[1:] if kin is None else kin
         r = _combine(C, xb) - x
         return torch.einsum("npci,npc->ni", Jb, _spread(C * self.w[:, None], r)) + self.lam * (q - self.q0)
 

@@ -202,7 +202,8 @@ def score(items, model, fps: float, batch: int, progress=None, paths: str = "exa
                         err = torch.full((len(same),), float("nan"))
                     else:
                         j = torch.stack([items[part[b]][2] for b in same]).to(dev, model.dtype)
-                        err = (model_joints(model, qT) - j)[..., list(_FITTED), :].norm(dim=-1).pow(2).mean((-2, -1)).sqrt()
+                        d = (model_joints(model, qT) - j)[..., list(_FITTED), :]
+                        err = d.norm(dim=-1).pow(2).mean((-2, -1)).sqrt()
                     jm = joint_metrics(j, fps, ground=0.0 if is_h3d else "auto")
                     for k, b in enumerate(same):
                         i = part[b]
