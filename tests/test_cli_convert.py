@@ -128,6 +128,8 @@ def test_failed_jobs_are_rows_with_their_error_and_the_exit_status_is_1(data_roo
 # the same config (slope30 has gained the naturalness terms since).
 _LONG = ["optim.effect.lm_steps=120", "+optim.effect.lbfgs_steps=100"]
 _KICK = ["motion=kick_10"]
+_RAJAGOPAL = ["model=rajagopal2016_walk", "motion=rajagopal_walk", "optim.paths=polynomial"]
+_STRIDE = ["motion.start=0.27", "motion.end=1.41"]
 SCRIPT_OVERRIDES = {
     "limp": ["effect=injury", "effect.strength=0.2", "effect.side=right", *_LONG],
     "slope30": ["effect=slope", "effect.angle_deg=30", "optim.effect_stages=15", "optim.paths=exact",
@@ -142,6 +144,9 @@ SCRIPT_OVERRIDES = {
                     "optim.paths=polynomial", *_LONG],
     "fatigue_kick": [*_KICK, "effect=fatigue", "effect.repetitions=50", "effect.save=[1,20,50]",
                      "optim.paths=polynomial"],
+    # issue #17: the Rajagopal2016 walk from its markers, and an effect on one right stride of it
+    "rajagopal_walk": [*_RAJAGOPAL],
+    "rajagopal_limp": [*_RAJAGOPAL, *_STRIDE, "effect=injury", "effect.strength=0.2", "effect.side=right", *_LONG],
 }
 
 
