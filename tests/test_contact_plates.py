@@ -236,7 +236,7 @@ def test_plates_refused_before_any_work(data_env, tmp_path, no_ik):
     short = tmp_path / "short_loads.xml"
     short.write_text(xml.replace("<datafile>subject02_running_grf.mot", f"<datafile>{tmp_path}/first_1.5s.mot"))
     with pytest.raises(MotionError, match=r"short_loads.xml: the load data .*first_1.5s.mot cover 0..1.5 s but the "
-                                          r"motion needs 1.75..2.5 s"):
+                                          r"motion needs 1.78..2.5 s"):
         load_problem(_hamner(external_loads=str(short)))
     lab = tmp_path / "tibia_loads.xml"
     lab.write_text(xml.replace("<applied_to_body>calcn_l</applied_to_body>", "<applied_to_body>tibia_l</applied_to_body>")
@@ -247,3 +247,22 @@ def test_plates_refused_before_any_work(data_env, tmp_path, no_ik):
         load_problem(_hamner(external_loads=str(lab)))
     with pytest.raises(ConfigError, match=r"contact.force_threshold=0: must be > 0"):
         parse_config({**_hamner(), "contact": {"force_threshold": 0}})
+
+
+def test_hamner_run_converts_through_a_flight(data_env, tmp_path):
+    """Smoke: a few Levenberg-Marquardt steps on the run from the right toe-off through the flight
+    to the left strike: the run's contact (ground.json) is the plates', flight frames included, and
+    the objective falls."""
+    import json
+
+    from torchmsk import pipeline
+    cfg = {**_hamner(start=1.98, end=2.2), "optim": {"lm_steps": 3, "progress": False}, "threads": 1}
+    report = pipeline.run(cfg, tmp_path / "run")
+    problem_phases = pipeline.load_problem(cfg).phases
+    ground = json.loads((tmp_path / "run" / "ground.json").read_text())
+    contact = np.asarray(ground["contact"], bool)
+    assert np.array_equal(contact, problem_phases.numpy())
+    flight = ~contact.any(-1)
+    assert flight.sum() == 7 and contact[0].any() and contact[-1].any()       # 2.033-2.133 s: both plates <= 20 N
+    r = report["retarget"]
+    assert r["J_final"] < 0.1 * r["J_initial"] and math.isfinite(r["force_residual_rms"])
