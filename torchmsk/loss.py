@@ -124,9 +124,10 @@ class PhysiologicalLoss(nn.Module):
             and so stretches long-tendon fibres (soleus, gastrocnemii) into passive forces no
             muscle has: the defaults (model's curves, rigid tendon, no passive force) are OpenSim
             static optimisation's muscle model. On the real subject01 walk (6 Hz, own scaled
-            model, six 60-frame windows) τ_ext RMS is 9.0 N·m at the defaults; 95.4 N·m with
-            rigid tendons and passive force, 20.7 N·m with rigid tendons on De Groote curves,
-            8.1 N·m with elastic tendons and passive force (De Groote).
+            model, six 60-frame windows) τ_ext RMS is 5.86 N·m at the defaults; 86.5 N·m with
+            rigid tendons and passive force, 16.1 N·m with rigid tendons on De Groote curves,
+            8.11 N·m with elastic tendons and passive force (De Groote; README, "Calibrated on
+            real motion", for every shared trial).
         weights: overrides of :data:`DEFAULT_WEIGHTS`.
         gravity: ``(3,)`` (default the model's).
         strength: per-muscle strength factors ``(n_muscles,)`` (fatigue, injury), or a mapping
