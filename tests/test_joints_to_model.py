@@ -282,6 +282,7 @@ def test_pcg_against_a_direct_solve():
     b = torch.randn(5, n, generator=g, dtype=torch.float64)
     d = torch.diagonal(A, dim1=-2, dim2=-1).abs().clamp_min(0.1)
     L = torch.linalg.cholesky(torch.diag_embed(d))
-    u, met = _pcg(lambda v: (A @ v[..., None])[..., 0], b, L, torch.zeros_like(b), 1e-12, 4 * n)
-    assert met[:4].all() and not met[4]
-    assert torch.allclose(u[:4], torch.linalg.solve(A[:4], b[:4]), rtol=1e-8, atol=1e-10)
+    for start in (torch.zeros_like(b), torch.randn(b.shape, generator=g, dtype=b.dtype), None):   # None: zero,
+        u, met = _pcg(lambda v: (A @ v[..., None])[..., 0], b, L, start, 1e-12, 4 * n)    # no first product
+        assert met[:4].all() and not met[4]
+        assert torch.allclose(u[:4], torch.linalg.solve(A[:4], b[:4]), rtol=1e-8, atol=1e-10)

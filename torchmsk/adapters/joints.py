@@ -160,13 +160,17 @@ def _fit_points(jmap: JointMap) -> tuple[torch.Tensor, torch.Tensor, torch.Tenso
     return torch.tensor(body, device=jmap.body.device), torch.stack(local), C
 
 
-def _pcg(apply_A, b: torch.Tensor, L: torch.Tensor, u: torch.Tensor, rtol: float, iterations: int):
+def _pcg(apply_A, b: torch.Tensor, L: torch.Tensor, u: torch.Tensor | None, rtol: float, iterations: int):
     """Preconditioned conjugate gradients, batched: ``A u = b`` for ``b (N, n)`` with ``apply_A``
     the products ``(N, n) → (N, n)`` of a symmetric positive definite ``A`` per row, the
-    preconditioner's Cholesky factor ``L (N, n, n)`` and the start ``u``. Returns ``u`` and a mask
-    ``(N,)`` of the rows that met ``‖r‖ ≤ rtol ‖b‖`` (a row whose curvature ``pᵀAp`` is not
-    positive — A indefinite there — stops and is not met)."""
-    r = b - apply_A(u)
+    preconditioner's Cholesky factor ``L (N, n, n)`` and the start ``u`` (None: zero, which costs
+    no product; the first iterate is then the preconditioned solution M⁻¹b at its best scale).
+    Returns ``u`` and a mask ``(N,)`` of the rows that met ``‖r‖ ≤ rtol ‖b‖`` (a row whose
+    curvature ``pᵀAp`` is not positive — A indefinite there — stops and is not met)."""
+    if u is None:
+        u, r = torch.zeros_like(b), b
+    else:
+        r = b - apply_A(u)
     scale = b.norm(dim=-1).clamp_min(torch.finfo(b.dtype).tiny)
     met = r.norm(dim=-1) <= rtol * scale
     z = torch.cholesky_solve(r[..., None], L)[..., 0]
@@ -249,7 +253,8 @@ class _ImplicitIK(torch.autograd.Function):
                     Hv, = torch.autograd.grad(g, qv, v, retain_graph=True)
                     return torch.where(free, Hv, v)
                 rtol = max(torch.finfo(q.dtype).eps ** 0.5, PCG_RTOL)
-                u, met = _pcg(apply_H, b, L, u, rtol, 2 * n)
+                # from zero: its first step is the Gauss–Newton solution, optimally scaled
+                u, met = _pcg(apply_H, b, L, None, rtol, 2 * n)
             if not bool(met.all()):
                 bad = (~met).nonzero().squeeze(-1)
                 H = torch.where(pair[bad], ik._hessian(q[bad], x[bad], C if C.dim() == 2 else C[bad]),
