@@ -17,7 +17,8 @@
 # residual 11 N RMS, 1.5 % of body weight), ZMP inside 100 %; 2.1 deg RMS from the IK motion.
 # With the default optim.lm_steps=60: tau_ext 0.045, balance 0.316 N m, ZMP inside 93.8 % (the ZMP
 # 1.7 mm off the right toes' two-point support at the last frame before the flight, 6.6 mm off
-# the left foot at its strike).
+# the left foot at its strike). With the height-and-speed contact (external_loads=null: 26 flight
+# frames of 44) 200 iterations end at ZMP inside 94.4 %, a 25 N RMS force residual, J 5.0 (0.37 here).
 file: null
 bvh: null
 map: null
