@@ -30,8 +30,8 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from .dynamics.contact import GroundContact, GroundPlane
 from .adapters.padding import check_lengths, hold, valid_frames
+from .dynamics.contact import GroundContact, GroundPlane
 from .errors import ConfigError, MotionError
 from .model.guards import check_coordinates
 from .muscle.hill import HillMuscles, model_family, select_muscles
