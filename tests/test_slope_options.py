@@ -13,7 +13,7 @@ import pytest
 import torch
 import yaml
 
-from torchmsk.dynamics.contact import extend_stance
+from torchmsk.dynamics.schedule import extend_stance
 from torchmsk.errors import ConfigError
 from torchmsk.pipeline import Problem
 from torchmsk.pipeline.config import config_hash, default_settings, parse_config
@@ -117,7 +117,7 @@ def test_heel_stance_fraction_lifts_the_heels_late_in_stance():
     """Analytic case: the left foot's stance covers frames 4-9 (6 frames); with fraction 0.5 its
     heel point is down for the first 3 and off after, the toe untouched; 0 removes the heels from
     every stance, 1 changes nothing; outside [0, 1] is an error."""
-    from torchmsk.dynamics.contact import limit_heel_stance
+    from torchmsk.dynamics.schedule import limit_heel_stance
     on, _, _, foot = _schedule()
     names = ["heel_r", "toe_r", "heel_l", "toe_l"]
     half = limit_heel_stance(on, names, foot, 0.5)

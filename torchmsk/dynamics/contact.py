@@ -35,10 +35,11 @@ from torch import nn
 from ..errors import ConfigError
 from ..model.kinematics import cross
 from .rnea import BodyLoads
+from .schedule import runs_of
 from .support import closest_point_in_hull, split_support
 
 __all__ = ["ContactPoint", "GroundPlane", "GroundContact", "Balance", "default_contact_points",
-           "zero_moment_point", "closest_point_in_hull", "split_support", "extend_stance", "limit_heel_stance"]
+           "zero_moment_point", "closest_point_in_hull", "split_support"]
 
 
 @dataclass(frozen=True)
@@ -172,18 +173,6 @@ class Balance:
     s_margin: torch.Tensor         # (..., 3) τ+ for the support polygon shrunk by the margin
 
 
-def _runs(col: list[bool], value: bool) -> list[tuple[int, int]]:
-    """Maximal runs ``[start, end)`` of ``value`` in a schedule column (a contact phase)."""
-    runs, start = [], None
-    for t, c in enumerate(list(col) + [not value]):
-        if c == value and start is None:
-            start = t
-        elif c != value and start is not None:
-            runs.append((start, t))
-            start = None
-    return runs
-
-
 def _fill_short_gaps(on: torch.Tensor, low: torch.Tensor, times: np.ndarray, min_gap: float) -> torch.Tensor:
     """``on (T, K)`` with each run of False shorter than ``min_gap`` s, between two contacts and
     with the point low throughout, set True."""
@@ -191,70 +180,10 @@ def _fill_short_gaps(on: torch.Tensor, low: torch.Tensor, times: np.ndarray, min
     T = on.shape[0]
     for k in range(on.shape[1]):
         lk = low[:, k].tolist()
-        for t, end in _runs(on[:, k].tolist(), False):
+        for t, end in runs_of(on[:, k].tolist(), False):
             if 0 < t and end < T and times[end] - times[t - 1] <= min_gap + 1e-9 and all(lk[t:end]):
                 out[t:end, k] = True
     return out
-
-
-def extend_stance(phases: torch.Tensor, footprints: torch.Tensor, times, foot: torch.Tensor,
-                  duration: float, ground_velocity=None, points: str = "last") -> tuple[torch.Tensor, torch.Tensor]:
-    """A longer double support: at each lift-off of a foot, the contact points that were the
-    last on the ground (the trailing toes at push-off) stay on it ``duration`` seconds longer,
-    riding with the ground (a treadmill's belt moves them at ``ground_velocity`` (3,); None: at
-    rest) from where they last were. With ``points="all"`` every point's own lift-off is delayed
-    so (heel and metatarsals too). Phases are data (a schedule held fixed in an optimisation).
-
-    Args:
-        phases: ``(T, K)`` bool contact; footprints: ``(T, K, 3)`` where each point must be while
-            in contact; times: ``(T,)``; foot: ``(K,)`` 0 right / 1 left; duration: s (>= 0);
-            points: ``"last"`` or ``"all"``.
-    Returns:
-        (phases, footprints) with the extensions (copies; unchanged where ``duration`` is 0).
-    """
-    if duration < 0:
-        raise ConfigError(f"double_support_extension must be >= 0 s, got {duration}")
-    if points not in ("last", "all"):
-        raise ConfigError(f"extension_points must be 'last' (the foot's last points) or 'all', got {points!r}")
-    on, prints = phases.clone().bool(), footprints.clone()
-    t = torch.as_tensor(np.asarray(times, float), dtype=footprints.dtype, device=footprints.device)
-    v = (torch.zeros(3, dtype=footprints.dtype, device=footprints.device) if ground_velocity is None
-         else torch.as_tensor(ground_velocity, dtype=footprints.dtype, device=footprints.device))
-    if duration == 0 or len(t) < 2:
-        return on, prints
-    K = phases.shape[1]
-    # a lift-off of each member set (a foot, or with "all" each point alone) holds the points
-    # of the set that were down just before it
-    members = ([torch.arange(K, device=phases.device) == k for k in range(K)] if points == "all"
-               else [foot == f for f in (0, 1)])
-    for member in members:
-        col = phases[:, member].any(-1).tolist()
-        for i in range(1, len(col)):
-            if not (col[i - 1] and not col[i]):
-                continue
-            held = phases[i - 1] & member                                            # (K,)
-            j = i
-            while j < len(col) and not col[j] and float(t[j] - t[i - 1]) <= duration + 1e-9:
-                on[j] |= held
-                prints[j, held] = footprints[i - 1, held] + (t[j] - t[i - 1]) * v
-                j += 1
-    return on, prints
-
-
-def limit_heel_stance(phases: torch.Tensor, names: list[str], foot: torch.Tensor,
-                      fraction: float) -> torch.Tensor:
-    """Toe support: the heel points (names starting with ``heel``) leave the ground once
-    ``fraction`` of each stance of their foot (a run of frames with any of its points down) has
-    passed — 0 walks on the forefoot, 1 keeps the schedule. Returns ``(T, K)`` bool (a copy)."""
-    if not 0.0 <= fraction <= 1.0:
-        raise ConfigError(f"heel_stance_fraction must be within [0, 1], got {fraction}")
-    on = phases.clone().bool()
-    heel = torch.tensor([n.startswith("heel") for n in names], device=phases.device)
-    for f in (0, 1):
-        for i, j in _runs(phases[:, foot == f].any(-1).tolist(), True):
-            cut = i + int(math.floor(fraction * (j - i) + 1e-9))     # first frame without the heel
-            on[cut:j] &= ~(heel & (foot == f))
-    return on
 
 
 class GroundContact(nn.Module):

@@ -12,8 +12,7 @@ from dataclasses import dataclass
 
 import torch
 
-from ..dynamics.contact import extend_stance, limit_heel_stance
-from ..dynamics.schedule import shorten_stance
+from ..dynamics.schedule import extend_stance, limit_heel_stance, shorten_stance
 from ..dynamics.tool import PreparedMotion
 from ..effects import Body, Fatigue, Outcome, World, blend
 from ..metrics.bands import is_feasible
