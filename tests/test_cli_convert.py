@@ -131,7 +131,9 @@ _KICK = ["motion=kick_10"]
 _RAJAGOPAL = ["model=rajagopal2016_walk", "motion=rajagopal_walk", "optim.paths=polynomial"]
 _STRIDE = ["motion.start=0.27", "motion.end=1.41"]
 SCRIPT_OVERRIDES = {
-    "limp": ["effect=injury", "effect.strength=0.2", "effect.side=right", *_LONG],
+    "limp": ["effect=injury", "effect.strength=0.2", "effect.side=right", *_LONG,
+             # since 2026-12-18: the right stance's timing chosen among four
+             "optim.effect_contact.stance_shortening=[0.0,0.03,0.06,0.09]"],
     "slope30": ["effect=slope", "effect.angle_deg=30", "optim.effect_stages=15", "optim.paths=exact",
                 "optim.effect_contact.double_support_extension=0.1", "optim.effect_contact.extension_points=all",
                 "+optim.effect.friction_coefficient=1.0", "+optim.effect.lean_weight=1000",

@@ -11,3 +11,6 @@ defaults:
 motion:
   start: 0.27
   end: 1.41
+optim:
+  effect_contact:           # the captured schedule only: limp's search over four stance timings
+    stance_shortening: [0.0]  # is four conversions of hundreds of iterations on this model
