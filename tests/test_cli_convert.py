@@ -149,6 +149,8 @@ SCRIPT_OVERRIDES = {
     # issue #17: the Rajagopal2016 walk from its markers, and an effect on one right stride of it
     "rajagopal_walk": [*_RAJAGOPAL],
     "rajagopal_limp": [*_RAJAGOPAL, *_STRIDE, "effect=injury", "effect.strength=0.2", "effect.side=right", *_LONG],
+    "rajagopal_slope10": [*_RAJAGOPAL, *_STRIDE, "effect=slope", "effect.angle_deg=10", "optim.paths=exact",
+                          "optim.effect_stages=2", "+optim.effect.lean_weight=1000", "+optim.effect.lean_start_steps=100"],
     # issue #17: the Hamner2010 run, flight phases included
     "hamner_run": ["model=hamner2010", "motion=hamner_run", "optim.lm_steps=200"],
 }
