@@ -355,9 +355,11 @@ class MotionConverter(ConverterTerms):
         """
         s = self.settings
         t0 = time.perf_counter()
+        # a locked coordinate is no variable: its scale 0 holds it at the start's values (a free one
+        # that no term costs, a locked mtp or subtalar, would turn the toes through whole turns)
+        scale = torch.where(self._rot, 1.0, s.translation_scale) * (~self.feasibility.model.locked)
         traj = trajectory or BSplineTrajectory.fit(times, q_init, knot_spacing=knot_spacing,
-                                                   fixed_tf=not s.free_end_time,
-                                                   scale=torch.where(self._rot, 1.0, s.translation_scale).to(q_init.dtype))
+                                                   fixed_tf=not s.free_end_time, scale=scale.to(q_init.dtype))
         if not s.free_end_time:
             traj.log_duration.requires_grad_(False)
         contact = contact.bool()
