@@ -2,8 +2,8 @@
 # Hamner's treadmill run (subject02) from its markers on the generic Hamner2010 model, one stride
 # from the right foot strike with its flight phases, contact from the force plates
 # (configs/motion/hamner_run.yaml):  torchmsk convert +experiment=hamner_run
-# The default 60 Levenberg–Marquardt iterations end with the ZMP inside on 93.8 % of the frames;
-# 200 end feasible (138 iterations: tau_ext RMS 0.074, balance RMS 0.18 N m, ZMP inside 100 %).
+# Not yet feasible (README, "From markers"): 200 Levenberg–Marquardt iterations allowed, it stops
+# after 57 at tau_ext RMS 0.054, balance RMS 0.81 N m, ZMP inside 81 % (the toe-only frames).
 defaults:
   - override /model: hamner2010
   - override /motion: hamner_run

@@ -12,13 +12,11 @@
 # are up to 82 mm above the fitted ground at a strike and 1-3 m/s off the belt (4 m/s) in a
 # stance's first frames, where the height-and-speed rule (external_loads: null) found no foot
 # down in 29 of 46 frames; the plates say 14 (12 of the 44 from 1.78 s).
-# Measured (threads=1): feasible after 138 LM iterations — tau_ext RMS 0.074 N m, balance RMS
-# 0.176 N m (flight frames 0.33: the moment about the centre of mass; their ballistic force
-# residual 11 N RMS, 1.5 % of body weight), ZMP inside 100 %; 2.1 deg RMS from the IK motion.
-# With the default optim.lm_steps=60: tau_ext 0.045, balance 0.316 N m, ZMP inside 93.8 % (the ZMP
-# 1.7 mm off the right toes' two-point support at the last frame before the flight, 6.6 mm off
-# the left foot at its strike). With the height-and-speed contact (external_loads=null: 26 flight
-# frames of 44) 200 iterations end at ZMP inside 94.4 %, a 25 N RMS force residual, J 5.0 (0.37 here).
+# Measured (threads=1, +experiment=hamner_run: 200 LM iterations allowed) with the locked toes
+# held (ad6dfa1): not feasible, a local minimum after 57 iterations at tau_ext RMS 0.054, balance
+# RMS 0.81 N m, ZMP inside 81 % (the toe-only frames: two points, a line). The numbers measured
+# before that fix (feasible after 138 iterations, ZMP inside 100 %) had the locked mtp and subtalar
+# turning through whole turns.
 file: null
 bvh: null
 map: null
