@@ -230,7 +230,8 @@ def table(results: dict) -> str:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--out", default="renders/paper_experiments")
-    ap.add_argument("--only", default=",".join(experiments()), help="comma-separated experiment names")
+    ap.add_argument("--only", default=",".join(PAPER_ORDER),
+                    help=f"comma-separated experiment names (default: the paper's four; all: {','.join(experiments())})")
     ap.add_argument("--jobs", type=int, default=2, help="experiments run in parallel")
     ap.add_argument("--threads", type=int, default=1, help="torch threads per experiment")
     ap.add_argument("--collect-only", action="store_true", help="only gather finished runs' reports")
