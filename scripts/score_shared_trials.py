@@ -78,13 +78,13 @@ def hamner_run():
 
 def cmu(clip: str, bvh_map: str, lowpass: float):
     def load():
-        from torchmsk.pipeline.config import MotionConfig
+        from torchmsk.pipeline.config import parse_config
         from torchmsk.pipeline.problem import load_motion
         model = torchmsk.load_model(torchmsk.resolve(GAIT + "OutputReference/subject01_simbody.osim"))
-        cfg = MotionConfig(file=None, bvh=str(torchmsk.resolve(f"cmu-mocap/{clip}.bvh")),
-                           map=str(ROOT / "configs" / "bvh_maps" / f"{bvh_map}.yaml"), markers=None, ik_setup=None,
-                           scale_setup=None, start=None, end=None, fps=FPS, lowpass=lowpass, external_loads=None,
-                           kind=None)
+        cfg = parse_config({"motion": {"file": None, "bvh": str(torchmsk.resolve(f"cmu-mocap/{clip}.bvh")),
+                                       "map": str(ROOT / "configs" / "bvh_maps" / f"{bvh_map}.yaml"),
+                                       "start": None, "end": None, "fps": FPS, "lowpass": lowpass,
+                                       "kind": None}}).motion        # the other keys: the shipped defaults
         return model, load_motion(model, cfg)[1]
     return load
 

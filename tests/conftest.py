@@ -94,3 +94,16 @@ def check_gauss_newton_system(conv, times, q, phases, footprints) -> None:
     for u, Ju in Jv:
         for v, Jvv in Jv:
             assert abs(float(u @ H @ v) - float(Ju @ Jvv)) <= 1e-4 * float(Ju.norm() * Jvv.norm())
+
+
+@pytest.fixture(scope="module")
+def gait(data_root):
+    """(subject01's scaled gait2392, its walk's IK coordinates ``(T, n_q)`` low-pass filtered at
+    6 Hz as OpenSim's ID setup does)."""
+    import torchmsk
+    from torchmsk.dynamics.filtering import lowpass_opensim
+    pipe = data_root / "opensim-models/Pipelines/Gait2392_Simbody"
+    model = torchmsk.load_model(pipe / "OutputReference/subject01_simbody.osim")
+    mot = torchmsk.read_motion(pipe / "subject01_walk1_ik.mot")
+    q = torch.as_tensor(lowpass_opensim(mot.time, torchmsk.motion_coordinates(mot, model).numpy(), 6.0))
+    return model, q

@@ -11,19 +11,10 @@ import pytest
 import torch
 
 import torchmsk
-from torchmsk.dynamics.filtering import lowpass_opensim
 from torchmsk.errors import ConfigError, MotionError
 from torchmsk.loss import PhysiologicalLoss, finite_differences
 
 PIPE = "opensim-models/Pipelines/Gait2392_Simbody/"
-
-
-@pytest.fixture(scope="module")
-def gait(data_root):
-    model = torchmsk.load_model(data_root / PIPE / "OutputReference/subject01_simbody.osim")
-    mot = torchmsk.read_motion(data_root / PIPE / "subject01_walk1_ik.mot")
-    q = torch.as_tensor(lowpass_opensim(mot.time, torchmsk.motion_coordinates(mot, model).numpy(), 6.0))
-    return model, q
 
 
 def test_finite_differences_exact_for_quadratics():

@@ -7,23 +7,12 @@ from __future__ import annotations
 import pytest
 import torch
 
-import torchmsk
 from torchmsk.adapters.humanml3d import joints_to_features
 from torchmsk.adapters.joints import model_joints
-from torchmsk.dynamics.filtering import lowpass_opensim
 from torchmsk.errors import MotionError
 from torchmsk.loss import PhysiologicalLoss, finite_differences
 
-PIPE = "opensim-models/Pipelines/Gait2392_Simbody/"
 PARTS = ("tau_ext", "balance", "pull", "limits", "skate", "penetration", "effort", "zmp_distance")
-
-
-@pytest.fixture(scope="module")
-def gait(data_root):
-    model = torchmsk.load_model(data_root / PIPE / "OutputReference/subject01_simbody.osim")
-    mot = torchmsk.read_motion(data_root / PIPE / "subject01_walk1_ik.mot")
-    q = torch.as_tensor(lowpass_opensim(mot.time, torchmsk.motion_coordinates(mot, model).numpy(), 6.0))
-    return model, q
 
 
 def _padded(motions, T, fill):
